@@ -1,0 +1,44 @@
+#include "brute_force.hpp"
+
+#include <cmath>
+
+namespace clc {
+
+ShadowRayBatch all_pairs(const GatherPoints& points, const Materials& materials,
+                         const VPLs& vpls, std::size_t vpl_begin, std::size_t vpl_end,
+                         const ShadingParams& sp, float ray_offset) {
+    ShadowRayBatch batch;
+    for (std::size_t i = 0; i < points.count; ++i) {
+        const Vec3 x = load3(points.position + 3 * i);
+        const Vec3 n = load3(points.normal + 3 * i);
+        const Vec3 wo = load3(points.wo + 3 * i);
+        const Vec3 origin = x + load3(points.geo_normal + 3 * i) * ray_offset;
+        const int32_t mat = points.material[i];
+        for (std::size_t j = vpl_begin; j < vpl_end; ++j) {
+            const LightSample s = sample_vpl(vpls, j, x, sp);
+            if (!(s.geometric > 0.f)) continue;
+            const Vec3 m = material_term(materials, mat, n, s.wi, wo, sp);
+            const Vec3 c = m * load3(vpls.intensity + 3 * j) * s.geometric;
+            if (!(max_component(c) > 0.f)) continue;
+            Vec3 dir = s.wi;
+            float tfar = INFINITY;
+            if (vpls.kind[j] != kDirectional) {
+                // Aim from the offset origin; stop `ray_offset` short of the VPL, which
+                // lies on a surface that would otherwise occlude its own light.
+                const Vec3 d = load3(vpls.position + 3 * j) - origin;
+                const float len = length(d);
+                if (!(len > 0.f)) continue;
+                dir = d * (1.f / len);
+                tfar = std::fmax(0.f, len - ray_offset);
+            }
+            batch.point.push_back(static_cast<int32_t>(i));
+            batch.contribution.insert(batch.contribution.end(), {c.x, c.y, c.z});
+            batch.origin.insert(batch.origin.end(), {origin.x, origin.y, origin.z});
+            batch.direction.insert(batch.direction.end(), {dir.x, dir.y, dir.z});
+            batch.tfar.push_back(tfar);
+        }
+    }
+    return batch;
+}
+
+}  // namespace clc

@@ -1,0 +1,155 @@
+// The only file that includes pybind11: argument checks, conversions and GIL release.
+// Every array is checked for dtype, shape and C-contiguity; bad input raises ValueError
+// (std::invalid_argument) naming the argument, expected and actual.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "brute_force.hpp"
+
+namespace py = pybind11;
+using namespace clc;
+
+namespace {
+
+std::string describe(const py::array& a) {
+    std::ostringstream s;
+    s << py::str(a.dtype()).cast<std::string>() << " (";
+    for (py::ssize_t d = 0; d < a.ndim(); ++d) s << (d ? ", " : "") << a.shape(d);
+    s << (a.ndim() == 1 ? ",)" : ")");
+    return s.str();
+}
+
+// Fetches `group[key]` and checks it is a C-contiguous array of T with the given shape;
+// a -1 in `shape` is bound to `count` (the group's element count) on first use.
+template <typename T>
+const T* field(const py::dict& group, const char* group_name, const char* key,
+               std::vector<py::ssize_t> shape, py::ssize_t& count) {
+    const std::string name = std::string(group_name) + "['" + key + "']";
+    if (!group.contains(key)) throw std::invalid_argument(name + " is missing");
+    py::object obj = group[key];
+    if (!py::isinstance<py::array>(obj)) throw std::invalid_argument(name + " must be a NumPy array");
+    py::array a = obj.cast<py::array>();
+    if (count < 0 && !shape.empty() && shape[0] == -1 && a.ndim() >= 1) count = a.shape(0);
+    for (auto& d : shape) if (d == -1) d = count;
+    bool ok = py::isinstance<py::array_t<T>>(a) && a.ndim() == static_cast<py::ssize_t>(shape.size());
+    for (std::size_t d = 0; ok && d < shape.size(); ++d) ok = a.shape(d) == shape[d];
+    if (!ok) {
+        std::ostringstream s;
+        s << name << ": expected " << py::str(py::dtype::of<T>()).cast<std::string>() << " (";
+        for (std::size_t d = 0; d < shape.size(); ++d) s << (d ? ", " : "") << shape[d];
+        s << (shape.size() == 1 ? ",)" : ")") << ", got " << describe(a);
+        throw std::invalid_argument(s.str());
+    }
+    if (!(a.flags() & py::array::c_style))
+        throw std::invalid_argument(name + " must be C-contiguous");
+    return static_cast<const T*>(a.data());
+}
+
+GatherPoints gather_points(const py::dict& d) {
+    py::ssize_t n = -1;
+    GatherPoints g{};
+    g.position = field<float>(d, "points", "position", {-1, 3}, n);
+    g.normal = field<float>(d, "points", "normal", {-1, 3}, n);
+    g.geo_normal = field<float>(d, "points", "geo_normal", {-1, 3}, n);
+    g.wo = field<float>(d, "points", "wo", {-1, 3}, n);
+    g.material = field<int32_t>(d, "points", "material", {-1}, n);
+    g.count = static_cast<std::size_t>(n);
+    return g;
+}
+
+Materials materials(const py::dict& d) {
+    py::ssize_t m = -1;
+    Materials t{};
+    t.diffuse = field<float>(d, "materials", "diffuse", {-1, 3}, m);
+    t.specular = field<float>(d, "materials", "specular", {-1, 3}, m);
+    t.exponent = field<float>(d, "materials", "exponent", {-1}, m);
+    t.count = static_cast<std::size_t>(m);
+    return t;
+}
+
+VPLs vpls(const py::dict& d) {
+    py::ssize_t k = -1;
+    VPLs v{};
+    v.kind = field<uint8_t>(d, "vpls", "kind", {-1}, k);
+    v.position = field<float>(d, "vpls", "position", {-1, 3}, k);
+    v.normal = field<float>(d, "vpls", "normal", {-1, 3}, k);
+    v.intensity = field<float>(d, "vpls", "intensity", {-1, 3}, k);
+    v.count = static_cast<std::size_t>(k);
+    for (std::size_t j = 0; j < v.count; ++j)
+        if (v.kind[j] > kDirectional)
+            throw std::invalid_argument("vpls['kind'][" + std::to_string(j) + "] = " +
+                                        std::to_string(v.kind[j]) + " is not 0, 1 or 2");
+    return v;
+}
+
+void check_materials_in_range(const GatherPoints& g, const Materials& m) {
+    for (std::size_t i = 0; i < g.count; ++i)
+        if (g.material[i] < 0 || static_cast<std::size_t>(g.material[i]) >= m.count)
+            throw std::invalid_argument("points['material'][" + std::to_string(i) + "] = " +
+                                        std::to_string(g.material[i]) + " is outside [0, " +
+                                        std::to_string(m.count) + ")");
+}
+
+ShadingParams shading_params(float min_cos_view, float min_distance2) {
+    if (!(min_cos_view > 0.f && min_cos_view <= 1.f))
+        throw std::invalid_argument("min_cos_view must be in (0, 1], got " + std::to_string(min_cos_view));
+    if (!(min_distance2 >= 0.f && std::isfinite(min_distance2)))
+        throw std::invalid_argument("min_distance2 must be finite and >= 0, got " + std::to_string(min_distance2));
+    return {min_cos_view, min_distance2};
+}
+
+// Moves a std::vector into a NumPy array without copying.
+template <typename T>
+py::array_t<T> to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) {
+    auto* heap = new std::vector<T>(std::move(v));
+    py::capsule owner(heap, [](void* p) { delete static_cast<std::vector<T>*>(p); });
+    return py::array_t<T>(shape, heap->data(), owner);
+}
+
+py::dict all_pairs_py(const py::dict& points, const py::dict& mats, const py::dict& lights,
+                      py::ssize_t vpl_begin, py::ssize_t vpl_end, float min_cos_view,
+                      float min_distance2, float ray_offset) {
+    const GatherPoints g = gather_points(points);
+    const Materials m = materials(mats);
+    const VPLs v = vpls(lights);
+    check_materials_in_range(g, m);
+    const ShadingParams sp = shading_params(min_cos_view, min_distance2);
+    if (vpl_begin < 0 || vpl_end < vpl_begin || static_cast<std::size_t>(vpl_end) > v.count)
+        throw std::invalid_argument("VPL range [" + std::to_string(vpl_begin) + ", " +
+                                    std::to_string(vpl_end) + ") is outside [0, " +
+                                    std::to_string(v.count) + "]");
+    if (!(ray_offset >= 0.f && std::isfinite(ray_offset)))
+        throw std::invalid_argument("ray_offset must be finite and >= 0");
+    ShadowRayBatch b;
+    {
+        py::gil_scoped_release release;
+        b = all_pairs(g, m, v, vpl_begin, vpl_end, sp, ray_offset);
+    }
+    const auto p = static_cast<py::ssize_t>(b.point.size());
+    py::dict out;
+    out["point"] = to_numpy(std::move(b.point), {p});
+    out["contribution"] = to_numpy(std::move(b.contribution), {p, 3});
+    out["origin"] = to_numpy(std::move(b.origin), {p, 3});
+    out["direction"] = to_numpy(std::move(b.direction), {p, 3});
+    out["tfar"] = to_numpy(std::move(b.tfar), {p});
+    return out;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_core, mod) {
+    mod.doc() = "coherent_lightcuts core: shading kernels and cut refinement (C++).";
+    mod.def("all_pairs", &all_pairs_py, py::arg("points"), py::arg("materials"), py::arg("vpls"),
+            py::arg("vpl_begin"), py::arg("vpl_end"), py::arg("min_cos_view"),
+            py::arg("min_distance2"), py::arg("ray_offset"),
+            R"doc(Shadow rays and unoccluded contributions of every (point, VPL) pair.
+
+Pairs with zero contribution (light behind the surface or the emitter) are skipped.
+Returns a dict: point (p,) int32, contribution (p, 3) float32, origin (p, 3) float32,
+direction (p, 3) float32, tfar (p,) float32. Point-major order, VPLs ascending.)doc");
+}

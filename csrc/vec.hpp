@@ -1,0 +1,20 @@
+// Minimal 3-vector used by the core. Plain value type, no dependencies.
+#pragma once
+#include <cmath>
+
+namespace clc {
+
+struct Vec3 {
+    float x = 0.f, y = 0.f, z = 0.f;
+};
+
+inline Vec3 load3(const float* p) { return {p[0], p[1], p[2]}; }
+inline Vec3 operator+(Vec3 a, Vec3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+inline Vec3 operator-(Vec3 a, Vec3 b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+inline Vec3 operator*(Vec3 a, float s) { return {a.x * s, a.y * s, a.z * s}; }
+inline Vec3 operator*(Vec3 a, Vec3 b) { return {a.x * b.x, a.y * b.y, a.z * b.z}; }
+inline float dot(Vec3 a, Vec3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline float max_component(Vec3 a) { return std::fmax(a.x, std::fmax(a.y, a.z)); }
+inline float length(Vec3 a) { return std::sqrt(dot(a, a)); }
+
+}  // namespace clc

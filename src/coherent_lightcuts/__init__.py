@@ -1,0 +1,30 @@
+"""coherent_lightcuts: many-light rendering with Lightcuts and Coherent Lightcuts.
+
+>>> import coherent_lightcuts as clc
+>>> scene = clc.load_scene("cornell")
+>>> result = clc.render(scene, method="brute", width=160, height=120)
+>>> result.image.shape, result.stats["shadow_rays"] > 0
+((120, 160, 3), True)
+"""
+
+from __future__ import annotations
+
+try:
+    from . import _core  # noqa: F401  (the compiled module: fail early and clearly)
+except ImportError as e:  # pragma: no cover - depends on the installation
+    raise ImportError(
+        "coherent_lightcuts._core (the C++ module) is missing or failed to load: install the "
+        "package with `pip install .` from the repository root, which compiles it"
+    ) from e
+
+from .errors import RenderError, SceneError
+from .film import write_exr, write_png, write_stats
+from .render import RenderResult, render
+from .scene import Scene, load_scene
+from .vpl import VPLSet
+
+__all__ = [
+    "RenderError", "RenderResult", "Scene", "SceneError", "VPLSet", "load_scene", "render",
+    "write_exr", "write_png", "write_stats",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,95 @@
+"""The command line: ``coherent-lightcuts render|info``.
+
+Errors in the input print one line on stderr and exit with status 2; an interrupted
+render exits with 130 and leaves existing output files untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import RenderError, SceneError
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="coherent-lightcuts",
+                                description="Many-light rendering: brute force, Lightcuts, Coherent Lightcuts.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("render", help="render a scene file or built-in scene to EXR")
+    r.add_argument("scene", help="a scene file (.toml) or a built-in name, e.g. cornell")
+    r.add_argument("--method", choices=["brute", "lightcuts", "coherent"], help="default: the scene's [render] method")
+    r.add_argument("--error", type=float, help="relative error threshold a (0.02 = 2%%)")
+    r.add_argument("--max-cut", type=int, help="maximum cut size (default 1000)")
+    r.add_argument("--block", type=int, help="initial block side in pixels (coherent; default 16)")
+    r.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
+    r.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
+    r.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
+    r.add_argument("--workers", type=int, help="worker processes (default: every core)")
+    r.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+    r.add_argument("--out", required=True, help="output EXR file (linear RGB, float32)")
+    r.add_argument("--png", help="also write an sRGB PNG preview")
+    r.add_argument("--exposure", type=float, help="PNG exposure in stops (default: automatic)")
+    r.add_argument("--stats", help="also write the statistics as JSON")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
+    i.add_argument("scene")
+    i.add_argument("--data-dir")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    return p
+
+
+def _render(args) -> None:
+    from . import film
+    from .render import render
+    from .scene import load_scene
+
+    if not args.out.lower().endswith(".exr"):
+        raise ValueError(f"--out must name an .exr file, got {args.out!r}")
+    scene = load_scene(args.scene, data_dir=args.data_dir)
+    result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
+                    seed=args.seed, width=args.width, height=args.height, workers=args.workers,
+                    progress=not args.quiet)
+    film.write_exr(args.out, result.image)
+    if args.png:
+        film.write_png(args.png, result.image, args.exposure)
+    if args.stats:
+        film.write_stats(args.stats, result.stats)
+    s = result.stats
+    print(f"{args.out}: {s['width']}x{s['height']} {s['method']}, {sum(v for k, v in s['vpls'].items() if k != 'indirect')} VPLs, "
+          f"{s['shadow_rays']:,} shadow rays, {s['time_total_s']:.2f} s")
+
+
+def _info(args) -> None:
+    from .scene import load_scene
+
+    info = load_scene(args.scene, data_dir=args.data_dir).info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return
+    print(f"{info['name']}: {info['polygons']:,} polygons, {info['resolution'][0]}x{info['resolution'][1]}")
+    print("VPLs: " + ", ".join(f"{k} {v:,}" for k, v in info["vpls"].items() if v))
+    print("materials:")
+    for name, m in info["materials"].items():
+        gloss = f", specular {m['specular']}, exponent {m['exponent']:g}" if any(m["specular"]) else ""
+        print(f"  {name}: diffuse {m['diffuse']}{gloss}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        {"render": _render, "info": _info}[args.command](args)
+    except KeyboardInterrupt:
+        print("coherent-lightcuts: interrupted; no output was changed", file=sys.stderr)
+        return 130
+    except (SceneError, ValueError, FileNotFoundError, NotImplementedError, RenderError, OSError) as e:
+        print(f"coherent-lightcuts: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

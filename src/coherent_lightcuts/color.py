@@ -1,0 +1,84 @@
+"""Colour conventions, through colour-science.
+
+All radiometric quantities are linear RGB with Rec. 709 primaries (D65 white). Errors,
+thresholds and heap keys compare luminance Y, a weighted sum of the channels.
+Spectra given in a scene file are converted here:
+
+* a reflectance spectrum becomes the RGB albedo of that surface under D65, so a perfect
+  white reflector maps to (1, 1, 1);
+* an emission spectrum (W m^-2 sr^-1 nm^-1) becomes the RGB radiance whose XYZ is
+  ``∫ s x̄, ∫ s ȳ, ∫ s z̄`` divided by ``∫ ȳ`` (so a flat spectrum of value v maps to an
+  achromatic colour of luminance v), the convention of Mitsuba 3 and pbrt.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+
+_SPACE = "ITU-R BT.709"
+
+
+@functools.cache
+def _colour():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import colour
+    return colour
+
+
+@functools.cache
+def luminance_weights() -> np.ndarray:
+    """(3,) float64: Y = weights · RGB for linear Rec. 709."""
+    colour = _colour()
+    return np.asarray(colour.RGB_COLOURSPACES[_SPACE].matrix_RGB_to_XYZ[1], dtype=np.float64)
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Luminance of (..., 3) linear RGB."""
+    return np.asarray(rgb, dtype=np.float64) @ luminance_weights()
+
+
+def _spectral_distribution(wavelengths_nm, values, name: str):
+    colour = _colour()
+    wl = np.asarray(wavelengths_nm, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    if wl.ndim != 1 or wl.shape != v.shape or len(wl) < 2:
+        raise ValueError(f"{name}: wavelengths_nm and values must be equal-length lists (>= 2)")
+    if np.any(np.diff(wl) <= 0):
+        raise ValueError(f"{name}: wavelengths_nm must increase")
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"{name}: spectral values must be finite and >= 0")
+    # Resample to 1 nm so that irregular tables (e.g. 4 points) integrate sensibly;
+    # outside the table the spectrum is zero, as a measured table says nothing there.
+    grid = np.arange(360.0, 831.0)
+    sampled = np.interp(grid, wl, v, left=0.0, right=0.0)
+    return colour.SpectralDistribution(dict(zip(grid, sampled)), name=name)
+
+
+def reflectance_to_rgb(wavelengths_nm, values, name: str = "reflectance") -> np.ndarray:
+    """(3,) linear Rec. 709 albedo of a reflectance spectrum under D65."""
+    colour = _colour()
+    sd = _spectral_distribution(wavelengths_nm, values, name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
+        xyz = colour.sd_to_XYZ(sd, cmfs, colour.SDS_ILLUMINANTS["D65"]) / 100.0
+        rgb = colour.XYZ_to_RGB(xyz, _SPACE)
+    return np.asarray(rgb, dtype=np.float64)
+
+
+def emission_to_rgb(wavelengths_nm, values, name: str = "emission") -> np.ndarray:
+    """(3,) linear Rec. 709 radiance of an emission spectrum (see module docstring)."""
+    colour = _colour()
+    sd = _spectral_distribution(wavelengths_nm, values, name)
+    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"].copy().align(sd.shape)
+    s = sd.values
+    xyz = np.array([np.trapezoid(s * cmfs.values[:, k], sd.wavelengths) for k in range(3)])
+    xyz /= np.trapezoid(cmfs.values[:, 1], sd.wavelengths)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rgb = colour.XYZ_to_RGB(xyz, _SPACE)
+    return np.asarray(rgb, dtype=np.float64)

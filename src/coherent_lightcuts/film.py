@@ -1,0 +1,95 @@
+"""Image and statistics output: EXR (OpenEXR), PNG previews and JSON (colour-science).
+
+Every file is written to a temporary name beside its target and renamed into place, so an
+interrupted render leaves any existing output intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from . import color
+
+
+@contextmanager
+def _atomic(path: str | os.PathLike, suffix: str):
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{path}: the folder {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _rgb(image) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be (h, w, 3), got {image.shape}")
+    return image
+
+
+def write_exr(path, image) -> None:
+    """Linear RGB radiance as a float32 EXR (ZIP compression)."""
+    import OpenEXR
+
+    pixels = np.ascontiguousarray(_rgb(image), dtype=np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with _atomic(path, ".exr") as tmp:
+        OpenEXR.File(header, {"RGB": pixels}).write(tmp)
+
+
+def read_exr(path) -> np.ndarray:
+    """(h, w, 3) float32 from an RGB EXR."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return np.asarray(f.channels()["RGB"].pixels, dtype=np.float32)
+
+
+def auto_exposure(image) -> float:
+    """Exposure in stops that maps the log-average luminance of the lit pixels to 0.18."""
+    y = color.luminance(_rgb(image))
+    lit = y[y > 0]
+    if lit.size == 0:
+        return 0.0
+    key = np.exp(np.mean(np.log(lit)))
+    return float(np.log2(0.18 / key))
+
+
+def to_srgb(image, exposure: float | None = None) -> np.ndarray:
+    """(h, w, 3) float64 display values in [0, 1]: scale by 2**exposure, clip, sRGB transfer."""
+    image = _rgb(image).astype(np.float64)
+    ev = auto_exposure(image) if exposure is None else exposure
+    scaled = np.clip(np.nan_to_num(image * 2.0**ev), 0.0, 1.0)
+    return np.asarray(color._colour().cctf_encoding(scaled, function="sRGB"), dtype=np.float64)
+
+
+def write_png(path, image, exposure: float | None = None) -> None:
+    """An 8-bit sRGB preview of linear radiance (``exposure`` in stops, None: automatic)."""
+    pixels = to_srgb(image, exposure)
+    with _atomic(path, ".png") as tmp:
+        color._colour().write_image(pixels, tmp, bit_depth="uint8", method="OpenImageIO")
+
+
+def write_stats(path, stats: dict) -> None:
+    """Statistics as indented JSON (NumPy scalars and arrays converted)."""
+    def plain(v):
+        if isinstance(v, np.generic):
+            return v.item()
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        raise TypeError(f"cannot write {type(v).__name__} to JSON")
+
+    with _atomic(path, ".json") as tmp:
+        Path(tmp).write_text(json.dumps(stats, indent=2, sort_keys=True, default=plain) + "\n")

@@ -1,0 +1,56 @@
+"""Triangle meshes of the scene-file primitives, and the placement transform.
+
+Every function returns ``(vertices (v, 3) float64, faces (f, 3) int64)``. Faces wind
+counter-clockwise seen from the side their normal points to (right-hand rule).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def quads(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planar quads from ``corners (n, 4, 3)``; normal = (c1 - c0) x (c2 - c0)."""
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 3)
+    base = 4 * np.arange(len(corners))[:, None]
+    faces = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=1).reshape(-1, 3)
+    return corners.reshape(-1, 3), faces
+
+
+def box(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box with outward normals."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    faces = [
+        [[x0, y0, z0], [x0, y1, z0], [x1, y1, z0], [x1, y0, z0]],  # -z
+        [[x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]],  # +z
+        [[x0, y0, z0], [x1, y0, z0], [x1, y0, z1], [x0, y0, z1]],  # -y
+        [[x0, y1, z0], [x0, y1, z1], [x1, y1, z1], [x1, y1, z0]],  # +y
+        [[x0, y0, z0], [x0, y0, z1], [x0, y1, z1], [x0, y1, z0]],  # -x
+        [[x1, y0, z0], [x1, y1, z0], [x1, y1, z1], [x1, y0, z1]],  # +x
+    ]
+    return quads(np.array(faces))
+
+
+def sphere(center: np.ndarray, radius: float, subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Icosphere with outward normals (trimesh)."""
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(mesh.vertices) + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
+
+
+def rotation_matrix(rotate_deg) -> np.ndarray:
+    """(3, 3) rotation about x, then y, then z (world axes), angles in degrees."""
+    ax, ay, az = np.radians(np.asarray(rotate_deg, dtype=np.float64))
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def transform(vertices: np.ndarray, scale=1.0, rotate_deg=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)):
+    """Scale (scalar or per axis), then rotate, then translate."""
+    scaled = np.asarray(vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
+    return scaled @ rotation_matrix(rotate_deg).T + np.asarray(translate, dtype=np.float64)

@@ -1,0 +1,22 @@
+"""Every numerical tolerance of the package, with the reason for its value.
+
+Distances are relative to the scene's bounding-box diagonal so that a 1 mm and a 10 km
+scene behave alike (embree works in float32: about 6e-8 of the coordinate magnitude).
+"""
+
+#: Shadow-ray origins move this far along the geometric normal, times the scene diagonal,
+#: and shadow rays stop this far short of their VPL. 1e-5 is ~170 float32 ulps of the
+#: largest coordinate: far above embree's intersection error, far below any feature size.
+RAY_OFFSET_RELATIVE = 1e-5
+
+#: Lower clamp of n.v in the specular term k_s D G / (4 n.v); the same clamp is used by the
+#: bounds. Keeps silhouettes finite (at 1e-2, an 89.4 degree view) without changing
+#: anything a pixel can resolve.
+MIN_COS_VIEW = 1e-2
+
+#: Triangles whose area is below this fraction of diagonal^2 are dropped as degenerate:
+#: they have no well-defined normal and can never be hit by a float32 ray.
+DEGENERATE_AREA_RELATIVE = 1e-14
+
+#: Length below which a vector (normal, up, direction) is treated as zero.
+ZERO_LENGTH = 1e-12
