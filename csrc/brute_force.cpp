@@ -1,5 +1,6 @@
 #include "brute_force.hpp"
 
+#include <algorithm>
 #include <cmath>
 
 namespace clc {
@@ -8,6 +9,12 @@ ShadowRayBatch all_pairs(const GatherPoints& points, const Materials& materials,
                          const VPLs& vpls, std::size_t vpl_begin, std::size_t vpl_end,
                          const ShadingParams& sp, float ray_offset) {
     ShadowRayBatch batch;
+    const std::size_t capacity = points.count * (vpl_end - vpl_begin);
+    batch.point.reserve(capacity);
+    batch.contribution.reserve(3 * capacity);
+    batch.origin.reserve(3 * capacity);
+    batch.direction.reserve(3 * capacity);
+    batch.tfar.reserve(capacity);
     for (std::size_t i = 0; i < points.count; ++i) {
         const Vec3 x = load3(points.position + 3 * i);
         const Vec3 n = load3(points.normal + 3 * i);
@@ -39,6 +46,16 @@ ShadowRayBatch all_pairs(const GatherPoints& points, const Materials& materials,
         }
     }
     return batch;
+}
+
+void accumulate_visible(const int32_t* point, const float* contribution, const uint8_t* occluded,
+                        std::size_t pairs, double* radiance, std::size_t n_points) {
+    std::fill(radiance, radiance + 3 * n_points, 0.0);
+    for (std::size_t p = 0; p < pairs; ++p) {
+        if (occluded[p]) continue;
+        double* out = radiance + 3 * static_cast<std::size_t>(point[p]);
+        for (int c = 0; c < 3; ++c) out[c] += contribution[3 * p + c];
+    }
 }
 
 }  // namespace clc

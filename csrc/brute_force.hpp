@@ -22,4 +22,9 @@ ShadowRayBatch all_pairs(const GatherPoints& points, const Materials& materials,
                          const VPLs& vpls, std::size_t vpl_begin, std::size_t vpl_end,
                          const ShadingParams& sp, float ray_offset);
 
+// Sum of the unoccluded pairs' contributions per point, in pair order, in double.
+// `occluded` is one byte per pair (NumPy bool). Writes (n_points, 3) into `radiance`.
+void accumulate_visible(const int32_t* point, const float* contribution, const uint8_t* occluded,
+                        std::size_t pairs, double* radiance, std::size_t n_points);
+
 }  // namespace clc

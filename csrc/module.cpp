@@ -140,6 +140,29 @@ py::dict all_pairs_py(const py::dict& points, const py::dict& mats, const py::di
     return out;
 }
 
+py::array_t<double> accumulate_visible_py(const py::dict& pairs, const py::array& occluded_arr,
+                                          py::ssize_t n_points) {
+    py::ssize_t p = -1;
+    const int32_t* point = field<int32_t>(pairs, "pairs", "point", {-1}, p);
+    const float* contribution = field<float>(pairs, "pairs", "contribution", {-1, 3}, p);
+    py::dict wrap;
+    wrap["occluded"] = occluded_arr;
+    const bool* occluded = field<bool>(wrap, "argument", "occluded", {p}, p);
+    if (n_points < 0) throw std::invalid_argument("n_points must be >= 0");
+    for (py::ssize_t k = 0; k < p; ++k)
+        if (point[k] < 0 || point[k] >= n_points)
+            throw std::invalid_argument("pairs['point'][" + std::to_string(k) + "] = " +
+                                        std::to_string(point[k]) + " is outside [0, n_points)");
+    py::array_t<double> radiance({n_points, static_cast<py::ssize_t>(3)});
+    double* out = radiance.mutable_data();
+    {
+        py::gil_scoped_release release;
+        accumulate_visible(point, contribution, reinterpret_cast<const uint8_t*>(occluded),
+                           static_cast<std::size_t>(p), out, static_cast<std::size_t>(n_points));
+    }
+    return radiance;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -152,4 +175,8 @@ PYBIND11_MODULE(_core, mod) {
 Pairs with zero contribution (light behind the surface or the emitter) are skipped.
 Returns a dict: point (p,) int32, contribution (p, 3) float32, origin (p, 3) float32,
 direction (p, 3) float32, tfar (p,) float32. Point-major order, VPLs ascending.)doc");
+    mod.def("accumulate_visible", &accumulate_visible_py, py::arg("pairs"), py::arg("occluded"),
+            py::arg("n_points"),
+            R"doc(Radiance (n_points, 3) float64: the sum, in pair order, of the contributions of
+the pairs (``all_pairs`` output) whose shadow ray is not occluded ((p,) bool).)doc");
 }

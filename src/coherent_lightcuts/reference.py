@@ -38,10 +38,7 @@ def brute_force(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tra
         t1 = time.perf_counter()
         occluded = tracer.occluded(pairs["origin"], pairs["direction"], pairs["tfar"])
         t2 = time.perf_counter()
-        weight = pairs["contribution"].astype(np.float64) * ~occluded[:, None]
-        size = len(chunk["material"])
-        for c in range(3):
-            radiance[begin:begin + size, c] = np.bincount(pairs["point"], weight[:, c], minlength=size)
+        radiance[begin:begin + step] = _core.accumulate_visible(pairs, occluded, len(chunk["material"]))
         stats["shadow_rays"] += len(occluded)
         stats["time_estimate_s"] += time.perf_counter() - t2 + (t1 - t0)
         stats["time_trace_s"] += t2 - t1
