@@ -7,7 +7,7 @@ set(CMAKE_CXX_STANDARD_REQUIRED ON)
 find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(pybind11 CONFIG REQUIRED)
 
-python_add_library(_core MODULE csrc/module.cpp csrc/brute_force.cpp WITH_SOABI)
+python_add_library(_core MODULE csrc/module.cpp csrc/brute_force.cpp csrc/cut.cpp WITH_SOABI)
 target_link_libraries(_core PRIVATE pybind11::headers)
 target_compile_options(_core PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -O3>)
 install(TARGETS _core DESTINATION coherent_lightcuts)

@@ -7,9 +7,11 @@
 #include <sstream>
 #include <stdexcept>
 #include <string>
+#include <memory>
 #include <vector>
 
 #include "brute_force.hpp"
+#include "cut.hpp"
 
 namespace py = pybind11;
 using namespace clc;
@@ -163,6 +165,135 @@ py::array_t<double> accumulate_visible_py(const py::dict& pairs, const py::array
     return radiance;
 }
 
+Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
+    const std::string name = "trees[" + std::to_string(index) + "]";
+    py::ssize_t m = -1;
+    Tree t{};
+    t.left = field<int32_t>(d, name.c_str(), "left", {-1}, m);
+    t.right = field<int32_t>(d, name.c_str(), "right", {-1}, m);
+    t.rep = field<int32_t>(d, name.c_str(), "rep", {-1}, m);
+    t.intensity = field<float>(d, name.c_str(), "intensity", {-1, 3}, m);
+    t.box_min = field<float>(d, name.c_str(), "box_min", {-1, 3}, m);
+    t.box_max = field<float>(d, name.c_str(), "box_max", {-1, 3}, m);
+    t.cone_axis = field<float>(d, name.c_str(), "cone_axis", {-1, 3}, m);
+    t.cone_cos = field<float>(d, name.c_str(), "cone_cos", {-1}, m);
+    t.count = static_cast<std::size_t>(m);
+    if (m < 1) throw std::invalid_argument(name + " has no nodes");
+    for (py::ssize_t k = 0; k < m; ++k) {
+        const bool leaf = t.left[k] < 0;
+        const bool ok = leaf ? (t.left[k] == -1 && t.right[k] == -1)
+                             : (t.left[k] < k && t.right[k] >= 0 && t.right[k] < k);
+        if (!ok) throw std::invalid_argument(name + ": node " + std::to_string(k) + " has invalid children");
+        if (t.rep[k] < 0 || static_cast<std::size_t>(t.rep[k]) >= v.count)
+            throw std::invalid_argument(name + ": node " + std::to_string(k) + " has representative " +
+                                        std::to_string(t.rep[k]) + " outside the VPLs");
+    }
+    t.kind = static_cast<VPLKind>(v.kind[t.rep[0]]);
+    for (py::ssize_t k = 0; k < m; ++k)
+        if (v.kind[t.rep[k]] != t.kind)
+            throw std::invalid_argument(name + " mixes VPL kinds (node " + std::to_string(k) + ")");
+    return t;
+}
+
+// Owns the arrays it reads (references to the NumPy objects) and the C++ tile state.
+class PyLightcutsTile {
+public:
+    PyLightcutsTile(py::dict points, py::dict mats, py::dict lights, py::list trees, float error,
+                    float floor, int32_t max_cut, float min_cos_view, float min_distance2,
+                    float ray_offset, py::array luminance)
+        : keep_{points, mats, lights, trees} {
+        const GatherPoints g = gather_points(points);
+        const Materials m = materials(mats);
+        const VPLs v = vpls(lights);
+        check_materials_in_range(g, m);
+        std::vector<Tree> ts;
+        for (std::size_t k = 0; k < trees.size(); ++k) ts.push_back(tree(trees[k].cast<py::dict>(), k, v));
+        if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
+        if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
+        if (!(floor >= 0.f && std::isfinite(floor))) throw std::invalid_argument("floor must be finite and >= 0");
+        if (max_cut < 1) throw std::invalid_argument("max_cut must be >= 1");
+        if (!(ray_offset >= 0.f && std::isfinite(ray_offset))) throw std::invalid_argument("ray_offset must be finite and >= 0");
+        py::dict wrap;
+        wrap["luminance"] = luminance;
+        py::ssize_t three = 3;
+        const float* w = field<float>(wrap, "argument", "luminance", {3}, three);
+        CutParams params{error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset,
+                         {w[0], w[1], w[2]}};
+        tile_ = std::make_unique<LightcutsTile>(g, m, v, std::move(ts), params);
+    }
+
+    py::dict begin() {
+        const ShadowRays* r;
+        {
+            py::gil_scoped_release release;
+            r = &tile_->begin();
+        }
+        return rays(*r);
+    }
+
+    py::dict advance(const py::array& occluded) {
+        py::dict wrap;
+        wrap["occluded"] = occluded;
+        py::ssize_t n = static_cast<py::ssize_t>(last_rays_);
+        const bool* occ = field<bool>(wrap, "argument", "occluded", {n}, n);
+        const ShadowRays* r;
+        {
+            py::gil_scoped_release release;
+            r = &tile_->advance(reinterpret_cast<const uint8_t*>(occ), last_rays_);
+        }
+        return rays(*r);
+    }
+
+    std::size_t active() const { return tile_->active(); }
+
+    py::dict result() const {
+        if (tile_->active()) throw std::invalid_argument("result(): the tile still has active points");
+        const auto n = static_cast<py::ssize_t>(keep_[0].cast<py::dict>()["material"].cast<py::array>().shape(0));
+        py::array_t<double> radiance({n, py::ssize_t(3)}), bound({n, py::ssize_t(3)});
+        py::array_t<int32_t> cut(n);
+        py::array_t<float> largest(n), threshold(n);
+        tile_->radiance(radiance.mutable_data());
+        tile_->error_bound(bound.mutable_data());
+        tile_->cut_size(cut.mutable_data());
+        tile_->largest_error(largest.mutable_data());
+        tile_->threshold(threshold.mutable_data());
+        py::dict out;
+        out["radiance"] = radiance;
+        out["error_bound"] = bound;
+        out["cut_size"] = cut;
+        out["largest_error"] = largest;
+        out["threshold"] = threshold;
+        return out;
+    }
+
+    py::dict counters() const {
+        const CutCounters& c = tile_->counters();
+        py::dict out;
+        out["shadow_rays"] = c.shadow_rays;
+        out["bound_evals"] = c.bound_evals;
+        out["refinements"] = c.refinements;
+        out["time_estimate_s"] = c.estimate_s;
+        out["time_error_s"] = c.error_s;
+        out["memory_bytes"] = tile_->memory_bytes();
+        return out;
+    }
+
+private:
+    py::dict rays(const ShadowRays& r) {
+        last_rays_ = r.size();
+        const auto p = static_cast<py::ssize_t>(r.size());
+        py::dict out;
+        out["origin"] = py::array_t<float>({p, py::ssize_t(3)}, r.origin.data());
+        out["direction"] = py::array_t<float>({p, py::ssize_t(3)}, r.direction.data());
+        out["tfar"] = py::array_t<float>({p}, r.tfar.data());
+        return out;
+    }
+
+    std::vector<py::object> keep_;
+    std::unique_ptr<LightcutsTile> tile_;
+    std::size_t last_rays_ = 0;
+};
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -179,4 +310,18 @@ direction (p, 3) float32, tfar (p,) float32. Point-major order, VPLs ascending.)
             py::arg("n_points"),
             R"doc(Radiance (n_points, 3) float64: the sum, in pair order, of the contributions of
 the pairs (``all_pairs`` output) whose shadow ray is not occluded ((p,) bool).)doc");
+    py::class_<PyLightcutsTile>(mod, "LightcutsTile", R"doc(Per-point Lightcuts over a tile of gather points.
+
+Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays));
+then tile.result() and tile.counters(). Rays are dicts of origin (p, 3), direction (p, 3)
+and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.)doc")
+        .def(py::init<py::dict, py::dict, py::dict, py::list, float, float, int32_t, float, float, float, py::array>(),
+             py::arg("points"), py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"),
+             py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"), py::arg("min_distance2"),
+             py::arg("ray_offset"), py::arg("luminance"))
+        .def("begin", &PyLightcutsTile::begin)
+        .def("advance", &PyLightcutsTile::advance, py::arg("occluded"))
+        .def_property_readonly("active", &PyLightcutsTile::active)
+        .def("result", &PyLightcutsTile::result)
+        .def("counters", &PyLightcutsTile::counters);
 }

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import color
+from .cuts import CutSettings, lightcuts
 from .errors import RenderError
 from .gather import GatherPoints, camera_hits
 from .scene import METHODS, Scene
@@ -53,20 +55,43 @@ def default_workers() -> int:
 
 
 # ----------------------------------------------------------------------------- workers
+@dataclass(frozen=True)
+class _Job:
+    """What every tile of one render needs; sent once to each worker process."""
+
+    method: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    materials: dict
+    vpls: VPLSet
+    trees: list
+    cut: CutSettings | None
+    ray_offset: float
+
+
 _WORKER: dict = {}
 
 
-def _init_worker(vertices, faces, materials, vpls, ray_offset) -> None:
-    _WORKER.update(tracer=Tracer(vertices, faces), materials=materials, vpls=vpls, ray_offset=ray_offset)
+def _init_worker(job: _Job, tracer: Tracer | None = None) -> None:
+    _WORKER.update(job=job, tracer=tracer or Tracer(job.vertices, job.faces))
 
 
-def _render_tile(method: str, points: GatherPoints):
+def _render_tile(points: GatherPoints):
+    """(radiance (n, 3), per-point arrays, counters) of one tile, in the worker."""
     from .reference import brute_force
 
-    w = _WORKER
-    if method == "brute":
-        return brute_force(points, w["materials"], w["vpls"], w["tracer"], w["ray_offset"])
-    raise NotImplementedError(f"method {method!r} is not implemented yet")
+    job, tracer = _WORKER["job"], _WORKER["tracer"]
+    t0 = time.perf_counter()
+    if job.method == "brute":
+        radiance, counters = brute_force(points, job.materials, job.vpls, tracer, job.ray_offset)
+        per_point = {"cut_size": np.full(len(points), len(job.vpls), np.int32)}
+        counters["time_estimate_s"] += counters["time_trace_s"]
+    elif job.method == "lightcuts":
+        radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut)
+    else:
+        raise NotImplementedError(f"method {job.method!r} is not implemented yet")
+    counters["time_tile_s"] = time.perf_counter() - t0
+    return radiance, per_point, counters
 
 
 def _tiles(points: GatherPoints, width: int) -> list[np.ndarray]:
@@ -76,50 +101,65 @@ def _tiles(points: GatherPoints, width: int) -> list[np.ndarray]:
     key = (row // TILE) * tiles_per_row + col // TILE
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
-    return np.split(order, bounds)
+    return np.split(order, bounds) if len(order) else []
 
 
 # ----------------------------------------------------------------------------- entry point
 def render(scene: Scene, method: str | None = None, *, error: float | None = None,
            max_cut: int | None = None, block: int | None = None, seed: int | None = None,
            width: int | None = None, height: int | None = None, workers: int | None = None,
+           floor_fraction: float | None = None, adaptation_luminance: float | None = None,
            progress: bool = False) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
-    Unset settings come from the scene's ``[render]`` table. ``workers`` processes
-    (default: every core; 1 renders in this process) share the tiles.
+    Unset settings come from the scene's ``[render]`` table. The threshold of a point of
+    estimate L is ``error·Y(L) + floor_fraction·L_a`` (default floor_fraction = error/10),
+    with L_a the adaptation luminance (default: the log-average luminance of a sparse
+    stochastic pre-pass). ``workers`` processes (default: every core; 1 renders in this
+    process) share the tiles.
     """
     method = method or scene.render.method
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if method != "brute":
-        raise NotImplementedError(f"method {method!r} is not implemented yet; use method='brute'")
-    settings = {"error": error, "max_cut": max_cut, "block": block}
-    for name, value in settings.items():
-        if value is not None and (not np.isfinite(value) or value < (0 if name == "error" else 1)):
-            raise ValueError(f"{name} must be {'>= 0' if name == 'error' else '>= 1'}, got {value!r}")
-    for name, value in (("width", width), ("height", height), ("workers", workers)):
-        if value is not None and (int(value) != value or value < 1):
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if seed is not None and (int(seed) != seed or seed < 0):
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if method == "coherent":
+        raise NotImplementedError("method 'coherent' is not implemented yet; use 'brute' or 'lightcuts'")
+    _check_settings(error=error, max_cut=max_cut, block=block, seed=seed, width=width, height=height,
+                    workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance)
+    seed = scene.render.seed if seed is None else seed
+    error = scene.render.error if error is None else error
+    max_cut = scene.render.max_cut if max_cut is None else max_cut
     scene = scene.with_resolution(width, height)
     cam = scene.camera
     vpls = scene.vpls(seed=seed)
+
     t_start = time.perf_counter()
     geo = scene.geometry
     tracer = Tracer(geo.vertices, geo.faces)
     points, direct = camera_hits(scene, tracer)
     materials = material_arrays(scene)
-    radiance, counters = _run_tiles(method, scene, points, materials, vpls, tracer,
-                                    workers or default_workers(), progress)
+    trees, cut, extra = [], None, {}
+    if method == "lightcuts":
+        from .light_tree import build_light_trees
+
+        t0 = time.perf_counter()
+        trees = build_light_trees(vpls, seed=seed)
+        extra["time_tree_build_s"] = time.perf_counter() - t0
+        if adaptation_luminance is None:
+            adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed)
+        f = error / 10 if floor_fraction is None else floor_fraction
+        cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
+        extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
+    job = _Job(method, geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, trees, cut,
+               scene.ray_offset)
+    radiance, per_point, counters = _run_tiles(job, scene, points, tracer, workers or default_workers(), progress)
     image = direct.astype(np.float64)
     image[points.pixel] += radiance
     image = image.reshape(cam.height, cam.width, 3).astype(np.float32)
     total = time.perf_counter() - t_start
-    cut = np.zeros(cam.width * cam.height, np.int32)
-    cut[points.pixel] = len(vpls)
-    worker_time = counters["time_estimate_s"] + counters["time_trace_s"]
+    maps = _maps(cam, points, per_point)
+    cut_size = per_point.get("cut_size", np.zeros(0))
+    at_max = int(np.sum(cut_size >= max_cut)) if method != "brute" else 0
+    busy = counters["time_tile_s"] + (total - counters["time_tiles_wall_s"])  # core-seconds
     stats = {
         "method": method,
         "width": cam.width,
@@ -128,51 +168,110 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         "polygons": scene.polygons,
         "gather_points": len(points),
         "time_total_s": total,
-        "time_estimate_s": worker_time,
-        "time_error_s": 0.0,
-        "time_rest_s": max(0.0, total * counters["workers"] - worker_time),
+        "time_estimate_s": counters["time_estimate_s"],
+        "time_error_s": counters["time_error_s"],
+        "time_rest_s": max(0.0, busy - counters["time_estimate_s"] - counters["time_error_s"]),
         "time_trace_s": counters["time_trace_s"],
-        "cut_size_mean": float(len(vpls)) if len(points) else 0.0,
+        "cut_size_mean": float(cut_size.mean()) if len(cut_size) else 0.0,
         "shadow_rays": counters["shadow_rays"],
         "shadow_rays_per_s_per_core": counters["shadow_rays"] / max(counters["time_trace_s"], 1e-12),
-        "bound_evals": 0,
-        "max_cut_pixels": 0,
+        "bound_evals": counters["bound_evals"],
+        "max_cut_pixels": at_max,
+        "tile_memory_bytes_max": counters["memory_bytes"],
         "workers": counters["workers"],
-        "seed": scene.render.seed if seed is None else seed,
+        "seed": seed,
+        **extra,
     }
-    return RenderResult(image, stats, {"cut_size": cut.reshape(cam.height, cam.width)})
+    return RenderResult(image, stats, maps)
 
 
-def _run_tiles(method, scene, points, materials, vpls: VPLSet, tracer, workers, progress):
+def _check_settings(**values) -> None:
+    rules = {"error": (0, False), "max_cut": (1, True), "block": (1, True), "seed": (0, True),
+             "width": (1, True), "height": (1, True), "workers": (1, True), "floor_fraction": (0, False),
+             "adaptation_luminance": (0, False)}
+    for name, value in values.items():
+        if value is None:
+            continue
+        lo, integer = rules[name]
+        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+        ok = ok and np.isfinite(value) and value >= lo and (not integer or int(value) == value)
+        if not ok:
+            kind = "an integer" if integer else "a finite number"
+            raise ValueError(f"{name} must be {kind} >= {lo}, got {value!r}")
+
+
+def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
+    """(h, w) maps of the per-point arrays; pixels without a gather point hold 0."""
+    maps = {}
+    for name, values in per_point.items():
+        full = np.zeros((cam.width * cam.height, *values.shape[1:]), values.dtype)
+        full[points.pixel] = values
+        maps[name] = full.reshape(cam.height, cam.width, *values.shape[1:])
+    return maps
+
+
+def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tracer,
+                                  ray_offset: float, seed: int, stride: int = 8, samples: int = 256) -> float:
+    """Log-average luminance of a sparse, unbiased pre-pass (the image's L_a).
+
+    Every ``stride``-th gather point sums ``samples`` VPLs drawn uniformly (seeded), scaled
+    by N/samples; points whose estimate is 0 are left out of the log-average.
+    """
+    from .reference import brute_force
+
+    if len(points) == 0:
+        return 0.0
+    sparse = points.subset(np.arange(0, len(points), stride))
+    rng = np.random.default_rng([seed, 0x1A])
+    k = min(samples, len(vpls))
+    pick = np.sort(rng.choice(len(vpls), size=k, replace=False))
+    subset = VPLSet(vpls.kind[pick], vpls.position[pick], vpls.normal[pick],
+                    np.ascontiguousarray(vpls.intensity[pick] * np.float32(len(vpls) / k)))
+    radiance, _ = brute_force(sparse, materials, subset, tracer, ray_offset)
+    y = color.luminance(radiance)
+    lit = y[y > 0]
+    return float(np.exp(np.mean(np.log(lit)))) if lit.size else 0.0
+
+
+def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
     """Render every tile, in this process (workers == 1) or in a pool of processes."""
     from tqdm.auto import tqdm
 
     tiles = _tiles(points, scene.camera.width)
     radiance = np.zeros((len(points), 3))
-    counters = {"shadow_rays": 0, "time_estimate_s": 0.0, "time_trace_s": 0.0, "workers": 1}
-    with tqdm(total=len(tiles), desc=f"{method} {scene.name}", unit="tile", disable=not progress) as bar:
-        for index, (value, stats) in _tile_results(method, scene, points, materials, vpls, tracer, tiles, workers):
+    per_point: dict = {}
+    counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
+                "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0}
+    t0 = time.perf_counter()
+    with tqdm(total=len(tiles), desc=f"{job.method} {scene.name}", unit="tile", disable=not progress) as bar:
+        for index, (value, arrays, stats) in _tile_results(job, points, tracer, tiles, workers):
             radiance[index] = value
-            for key in ("shadow_rays", "time_estimate_s", "time_trace_s"):
-                counters[key] += stats[key]
+            for name, a in arrays.items():
+                if name not in per_point:
+                    per_point[name] = np.zeros((len(points), *a.shape[1:]), a.dtype)
+                per_point[name][index] = a
+            for key in counters:
+                if key == "memory_bytes":
+                    counters[key] = max(counters[key], int(stats.get(key, 0)))
+                else:
+                    counters[key] += stats.get(key, 0)
             bar.update()
+    counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = 1 if workers == 1 or len(tiles) <= 1 else workers
-    return radiance, counters
+    return radiance, per_point, counters
 
 
-def _tile_results(method, scene, points, materials, vpls, tracer, tiles, workers):
+def _tile_results(job: _Job, points, tracer, tiles, workers):
     """Yields (gather-point indices, tile result) as tiles finish."""
     if workers == 1 or len(tiles) <= 1:
-        _WORKER.update(tracer=tracer, materials=materials, vpls=vpls, ray_offset=scene.ray_offset)
+        _init_worker(job, tracer)
         for index in tiles:
-            yield index, _render_tile(method, points.subset(index))
+            yield index, _render_tile(points.subset(index))
         return
-    geo = scene.geometry
-    init = (geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, scene.ray_offset)
-    executor: Executor = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=init,
+    executor: Executor = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(job,),
                                              mp_context=multiprocessing.get_context("spawn"))
     with executor:
-        futures = {executor.submit(_render_tile, method, points.subset(index)): (k, index)
+        futures = {executor.submit(_render_tile, points.subset(index)): (k, index)
                    for k, index in enumerate(tiles)}
         try:
             for future in as_completed(futures):

@@ -13,7 +13,9 @@ def quads(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Planar quads from ``corners (n, 4, 3)``; normal = (c1 - c0) x (c2 - c0)."""
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 3)
     base = 4 * np.arange(len(corners))[:, None]
-    faces = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=1).reshape(-1, 3)
+    # (0, 1, 2), (2, 3, 0): the split trimesh applies to an OBJ's quads, so that a quad
+    # written inline and the same quad read from a file give identical triangles.
+    faces = np.concatenate([base + [0, 1, 2], base + [2, 3, 0]], axis=1).reshape(-1, 3)
     return corners.reshape(-1, 3), faces
 
 

@@ -1,0 +1,167 @@
+// Conservative upper bounds on the contribution of a cluster of VPLs to a gather point.
+//
+// Everything is built on one primitive, `box_cos_bound`: an upper bound on the cosine of
+// the angle between a unit axis and every vector of an axis-aligned box. It projects the
+// box on an orthonormal basis built around the axis (Duff et al. 2017; never an
+// axis-angle rotation, which is singular for axes along +-z).
+//
+// For a cluster C with box B, cone (axis, cos beta) and intensity I_C, seen from point x:
+//   U = M_ub * G_ub * I_C            (visibility <= 1)           [per channel]
+//   error = max(L_hat, U - L_hat)    (paper eq. 6: 0 <= L, L_hat <= U)
+// Every bound uses the same clamps as the evaluation in shading.hpp (min_cos_view,
+// min_distance2), so that the estimate always lies in [0, U].
+#pragma once
+#include <algorithm>
+#include <cmath>
+
+#include "shading.hpp"
+
+namespace clc {
+
+struct Box {
+    Vec3 lo, hi;
+};
+
+// Orthonormal t, s with (t, s, n) right-handed, for unit n (Duff et al. 2017).
+inline void basis(Vec3 n, Vec3& t, Vec3& s) {
+    const float sign = std::copysign(1.f, n.z);
+    const float a = -1.f / (sign + n.z);
+    const float b = n.x * n.y * a;
+    t = {1.f + sign * n.x * n.x * a, sign * b, -sign * n.x};
+    s = {b, sign + n.y * n.y * a, -n.y};
+}
+
+// Range [lo, hi] of dot(u, v) over the box (extremes of a linear function: at corners).
+inline void project(const Box& b, Vec3 u, float& lo, float& hi) {
+    const float x0 = u.x * b.lo.x, x1 = u.x * b.hi.x;
+    const float y0 = u.y * b.lo.y, y1 = u.y * b.hi.y;
+    const float z0 = u.z * b.lo.z, z1 = u.z * b.hi.z;
+    lo = std::fmin(x0, x1) + std::fmin(y0, y1) + std::fmin(z0, z1);
+    hi = std::fmax(x0, x1) + std::fmax(y0, y1) + std::fmax(z0, z1);
+}
+
+// Upper bound of cos(angle(axis, v)) over every non-zero v in box b; 1 if b holds 0.
+// In the frame (t, s, axis) the box maps into [x] x [y] x [z]; with z_hi >= 0,
+//   cos <= z_hi / sqrt(min x^2 + min y^2 + z_hi^2),
+// and with z_hi < 0 (every vector points away), cos <= z_hi / sqrt(max x^2 + max y^2 + z_hi^2).
+// The projections are widened by a few ulps so float rounding never makes it optimistic.
+inline float box_cos_bound(const Box& b, Vec3 axis) {
+    Vec3 t, s;
+    basis(axis, t, s);
+    float xl, xh, yl, yh, zl, zh;
+    project(b, t, xl, xh);
+    project(b, s, yl, yh);
+    project(b, axis, zl, zh);
+    const float slack = 1e-6f * (std::fabs(xl) + std::fabs(xh) + std::fabs(yl) + std::fabs(yh) +
+                                 std::fabs(zl) + std::fabs(zh));
+    xl -= slack; xh += slack; yl -= slack; yh += slack; zh += slack;
+    if (zh >= 0.f) {
+        const float mx = (xl <= 0.f && xh >= 0.f) ? 0.f : std::fmin(xl * xl, xh * xh);
+        const float my = (yl <= 0.f && yh >= 0.f) ? 0.f : std::fmin(yl * yl, yh * yh);
+        const float den = std::sqrt(mx + my + zh * zh);
+        return den > 0.f ? std::fmin(1.f, zh / den) : 1.f;
+    }
+    const float mx = std::fmax(xl * xl, xh * xh), my = std::fmax(yl * yl, yh * yh);
+    return zh / std::sqrt(mx + my + zh * zh);
+}
+
+inline Box translate(const Box& b, Vec3 d) { return {b.lo + d, b.hi + d}; }
+inline Box negate(const Box& b) { return {b.lo * -1.f, b.hi * -1.f}; }
+
+// Squared distance from x to the box (0 inside).
+inline float box_distance2(const Box& b, Vec3 x) {
+    const float dx = std::fmax(0.f, std::fmax(b.lo.x - x.x, x.x - b.hi.x));
+    const float dy = std::fmax(0.f, std::fmax(b.lo.y - x.y, x.y - b.hi.y));
+    const float dz = std::fmax(0.f, std::fmax(b.lo.z - x.z, x.z - b.hi.z));
+    return dx * dx + dy * dy + dz * dz;
+}
+
+// Box of the unit vectors v/|v| for v in `b` (b must not hold 0): component-wise
+// extremes of v_i/|v| with |v| in [dmin, dmax], clamped to [-1, 1].
+inline Box normalized_box(const Box& b, float dmin, float dmax) {
+    auto range = [&](float lo, float hi, float& out_lo, float& out_hi) {
+        out_lo = lo >= 0.f ? lo / dmax : lo / dmin;
+        out_hi = hi <= 0.f ? hi / dmax : hi / dmin;
+        out_lo = std::fmax(-1.f, out_lo);
+        out_hi = std::fmin(1.f, out_hi);
+    };
+    Box u;
+    range(b.lo.x, b.hi.x, u.lo.x, u.hi.x);
+    range(b.lo.y, b.hi.y, u.lo.y, u.hi.y);
+    range(b.lo.z, b.hi.z, u.lo.z, u.hi.z);
+    return u;
+}
+
+inline float box_max_distance(const Box& b, Vec3 x) {
+    const float dx = std::fmax(std::fabs(b.lo.x - x.x), std::fabs(b.hi.x - x.x));
+    const float dy = std::fmax(std::fabs(b.lo.y - x.y), std::fabs(b.hi.y - x.y));
+    const float dz = std::fmax(std::fabs(b.lo.z - x.z), std::fabs(b.hi.z - x.z));
+    return std::sqrt(dx * dx + dy * dy + dz * dz);
+}
+
+// A cluster as the bounds see it.
+struct ClusterBounds {
+    VPLKind kind;
+    Box box;            // positions, or unit directions toward the light (directional)
+    Vec3 cone_axis;     // oriented only
+    float cone_cos;     // cos of the cone half-angle; <= 0: no useful cone
+};
+
+// Upper bound of the geometric term G over the cluster, seen from x, and the box of
+// directions from x toward the cluster (unnormalised for positional kinds).
+//   omni:        G <= 1 / max(d_min^2, clamp^2)
+//   oriented:    G <= cos_ub / max(d_min^2, clamp^2), the cone trick: with theta_min the
+//                smallest angle between the cone axis and x - y (y in the box),
+//                cos_ub = 1 if theta_min <= beta, else cos(theta_min - beta)
+//   directional: G = 1
+inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
+    if (c.kind == kDirectional) return 1.f;
+    const float d2 = std::fmax(box_distance2(c.box, x), sp.min_distance2);
+    if (!(d2 > 0.f)) return INFINITY;
+    float g = 1.f / d2;
+    if (c.kind == kOriented && c.cone_cos > 0.f) {
+        // vectors from the light to the point: x - y, y in box  ->  box (x - hi, x - lo)
+        const Box away{x - c.box.hi, x - c.box.lo};
+        const float cos_theta = box_cos_bound(away, c.cone_axis);
+        const float cos_beta = c.cone_cos;
+        if (cos_theta < cos_beta) {  // theta_min > beta
+            const float sin_theta = std::sqrt(std::fmax(0.f, 1.f - cos_theta * cos_theta));
+            const float sin_beta = std::sqrt(std::fmax(0.f, 1.f - cos_beta * cos_beta));
+            // cos(theta - beta); theta in (beta, pi]
+            g *= std::fmax(0.f, std::fmin(1.f, cos_theta * cos_beta + sin_theta * sin_beta));
+        }
+    }
+    return g;
+}
+
+// Upper bound of the material term M = f_r * cos_i (RGB) over every direction toward
+// the cluster, at a point with shading normal n and view direction wo:
+//   diffuse:  rho_d / pi * cos_ub(n, W)
+//   glossy:   k_s * D_ub / (4 max(n.v, min_cos_view)), F <= 1, G <= 1, with
+//             D_ub = (e + 2) / (2 pi) * cos_ub(n, H)^e and H = box of (w + wo), w in the
+//             box of unit directions toward the cluster (Walter's half-angle bound).
+// Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
+inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
+                           const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
+    const Box toward = c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
+    const float cos_ub = box_cos_bound(toward, n);
+    if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
+    Vec3 result = load3(m.diffuse + 3 * id) * (cos_ub / kPi);
+    const Vec3 ks = load3(m.specular + 3 * id);
+    if (max_component(ks) > 0.f) {
+        Box unit = c.box;
+        if (c.kind != kDirectional) {
+            const float dmin = std::sqrt(box_distance2(c.box, x));
+            if (!(dmin > 0.f)) return {INFINITY, INFINITY, INFINITY};
+            unit = normalized_box(toward, dmin, box_max_distance(c.box, x));
+        }
+        const float cos_h = box_cos_bound(translate(unit, wo), n);
+        const float e = m.exponent[id];
+        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(std::fmax(0.f, cos_h), e);
+        const float nv = std::fmax(sp.min_cos_view, dot(n, wo));
+        result = result + ks * (d_ub / (4.f * nv));
+    }
+    return result;
+}
+
+}  // namespace clc

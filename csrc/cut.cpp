@@ -1,0 +1,207 @@
+#include "cut.hpp"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
+namespace clc {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double seconds_since(Clock::time_point t0) {
+    return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+}  // namespace
+
+LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls,
+                             std::vector<Tree> trees, CutParams params)
+    : points_(points), materials_(materials), vpls_(vpls), trees_(std::move(trees)),
+      params_(params), state_(points.count) {}
+
+float LightcutsTile::luminance(const double* c) const {
+    return static_cast<float>(c[0] * params_.luminance.x + c[1] * params_.luminance.y +
+                              c[2] * params_.luminance.z);
+}
+
+// M * G of the node's representative VPL at the point (RGB, per unit intensity).
+Vec3 LightcutsTile::contribution_mg(std::size_t i, const Tree& t, int32_t node) const {
+    const int32_t j = t.rep[node];
+    const Vec3 x = load3(points_.position + 3 * i);
+    const LightSample s = sample_vpl(vpls_, j, x, params_.shading);
+    if (!(s.geometric > 0.f)) return {0.f, 0.f, 0.f};
+    const Vec3 m = material_term(materials_, points_.material[i], load3(points_.normal + 3 * i), s.wi,
+                                 load3(points_.wo + 3 * i), params_.shading);
+    return m * s.geometric;
+}
+
+// A cluster joins the point's cut: queue its shadow ray if its estimate can be non-zero.
+void LightcutsTile::add_pending(std::size_t i, int32_t tree, int32_t node, Vec3 mg, bool reuse) {
+    const Tree& t = trees_[tree];
+    int64_t ray = -1;
+    if (!reuse && max_component(mg * load3(t.intensity + 3 * node)) > 0.f) {
+        const int32_t j = t.rep[node];
+        const Vec3 x = load3(points_.position + 3 * i);
+        const Vec3 origin = x + load3(points_.geo_normal + 3 * i) * params_.ray_offset;
+        const Vec3 p = load3(vpls_.position + 3 * j);
+        Vec3 dir = p;
+        float tfar = INFINITY;
+        if (vpls_.kind[j] != kDirectional) {  // as in brute_force.cpp: stop short of the VPL
+            const Vec3 d = p - origin;
+            const float len = length(d);
+            dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
+            tfar = std::fmax(0.f, len - params_.ray_offset);
+        }
+        ray = static_cast<int64_t>(rays_.size());
+        rays_.origin.insert(rays_.origin.end(), {origin.x, origin.y, origin.z});
+        rays_.direction.insert(rays_.direction.end(), {dir.x, dir.y, dir.z});
+        rays_.tfar.push_back(tfar);
+    } else if (!reuse) {
+        mg = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
+    }
+    state_[i].pending.push_back({tree, node, mg, ray, reuse});
+}
+
+const ShadowRays& LightcutsTile::begin() {
+    const auto t0 = Clock::now();
+    rays_.clear();
+    active_ = points_.count;
+    for (std::size_t i = 0; i < points_.count; ++i)
+        for (std::size_t k = 0; k < trees_.size(); ++k) {
+            const int32_t root = static_cast<int32_t>(trees_[k].count) - 1;
+            add_pending(i, static_cast<int32_t>(k), root, contribution_mg(i, trees_[k], root), false);
+        }
+    counters_.shadow_rays += static_cast<int64_t>(rays_.size());
+    counters_.estimate_s += seconds_since(t0);
+    return rays_;
+}
+
+// Estimate phase: visibility answers turn pending clusters into estimates.
+void LightcutsTile::consume(std::size_t i, const uint8_t* occluded) {
+    PointState& st = state_[i];
+    for (Pending& p : st.pending) {
+        if (p.ray >= 0 && occluded[p.ray]) p.mg = {0.f, 0.f, 0.f};
+        const Vec3 est = p.mg * load3(trees_[p.tree].intensity + 3 * p.node);
+        st.L[0] += est.x;
+        st.L[1] += est.y;
+        st.L[2] += est.z;
+        st.cut += 1;
+    }
+}
+
+// Error phase: bound each new cluster; leaves are exact and leave the heap.
+void LightcutsTile::bound(std::size_t i) {
+    PointState& st = state_[i];
+    const Vec3 x = load3(points_.position + 3 * i);
+    const Vec3 n = load3(points_.normal + 3 * i);
+    const Vec3 wo = load3(points_.wo + 3 * i);
+    for (const Pending& p : st.pending) {
+        const Tree& t = trees_[p.tree];
+        if (t.is_leaf(p.node)) continue;
+        const ClusterBounds c = t.bounds(p.node);
+        const Vec3 intensity = load3(t.intensity + 3 * p.node);
+        const Vec3 m = material_bound(materials_, points_.material[i], n, wo, c, x, params_.shading);
+        const float g = geometric_bound(c, x, params_.shading);
+        // Per channel, 0 wherever the material or the intensity is 0 (even if G is infinite).
+        const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
+        const Vec3 upper{times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+        const float est = luminance(p.mg * intensity);
+        const float key = std::fmax(est, luminance(upper) - est);  // paper eq. 6
+        st.heap.push_back({key, p.tree, p.node, p.mg, upper});
+        std::push_heap(st.heap.begin(), st.heap.end(),
+                       [](const Entry& a, const Entry& b) { return a.key < b.key; });
+        ++counters_.bound_evals;
+    }
+    st.pending.clear();
+}
+
+// Pick the next refinement, or finish the point.
+void LightcutsTile::select(std::size_t i) {
+    PointState& st = state_[i];
+    const auto cmp = [](const Entry& a, const Entry& b) { return a.key < b.key; };
+    const float threshold = params_.error * std::fmax(0.f, luminance(st.L)) + params_.floor;
+    if (st.heap.empty() || st.cut >= params_.max_cut || !(st.heap.front().key > threshold)) {
+        st.active = false;
+        --active_;
+        return;
+    }
+    std::pop_heap(st.heap.begin(), st.heap.end(), cmp);
+    const Entry parent = st.heap.back();
+    st.heap.pop_back();
+    const Tree& t = trees_[parent.tree];
+    const Vec3 est = parent.mgv * load3(t.intensity + 3 * parent.node);
+    st.L[0] -= est.x;
+    st.L[1] -= est.y;
+    st.L[2] -= est.z;
+    st.cut -= 1;
+    ++counters_.refinements;
+    for (const int32_t child : {t.left[parent.node], t.right[parent.node]}) {
+        if (t.rep[child] == t.rep[parent.node])
+            add_pending(i, parent.tree, child, parent.mgv, true);
+        else
+            add_pending(i, parent.tree, child, contribution_mg(i, t, child), false);
+    }
+}
+
+const ShadowRays& LightcutsTile::advance(const uint8_t* occluded, std::size_t count) {
+    (void)count;  // checked by the binding: count == rays_.size()
+    auto t0 = Clock::now();
+    for (std::size_t i = 0; i < points_.count; ++i)
+        if (state_[i].active) consume(i, occluded);
+    counters_.estimate_s += seconds_since(t0);
+
+    t0 = Clock::now();
+    for (std::size_t i = 0; i < points_.count; ++i)
+        if (state_[i].active) bound(i);
+    counters_.error_s += seconds_since(t0);
+
+    t0 = Clock::now();
+    rays_.clear();
+    for (std::size_t i = 0; i < points_.count; ++i)
+        if (state_[i].active) select(i);
+    counters_.shadow_rays += static_cast<int64_t>(rays_.size());
+    counters_.estimate_s += seconds_since(t0);
+    return rays_;
+}
+
+void LightcutsTile::radiance(double* out) const {
+    for (std::size_t i = 0; i < state_.size(); ++i)
+        for (int c = 0; c < 3; ++c) out[3 * i + c] = std::fmax(0.0, state_[i].L[c]);
+}
+
+void LightcutsTile::error_bound(double* out) const {
+    for (std::size_t i = 0; i < state_.size(); ++i) {
+        double e[3] = {0, 0, 0};
+        for (const Entry& h : state_[i].heap) {
+            const Vec3 est = h.mgv * load3(trees_[h.tree].intensity + 3 * h.node);
+            e[0] += std::fmax(est.x, h.upper.x - est.x);
+            e[1] += std::fmax(est.y, h.upper.y - est.y);
+            e[2] += std::fmax(est.z, h.upper.z - est.z);
+        }
+        for (int c = 0; c < 3; ++c) out[3 * i + c] = e[c];
+    }
+}
+
+void LightcutsTile::cut_size(int32_t* out) const {
+    for (std::size_t i = 0; i < state_.size(); ++i) out[i] = state_[i].cut;
+}
+
+void LightcutsTile::largest_error(float* out) const {
+    for (std::size_t i = 0; i < state_.size(); ++i)
+        out[i] = state_[i].heap.empty() ? 0.f : state_[i].heap.front().key;
+}
+
+void LightcutsTile::threshold(float* out) const {
+    for (std::size_t i = 0; i < state_.size(); ++i)
+        out[i] = params_.error * std::fmax(0.f, luminance(state_[i].L)) + params_.floor;
+}
+
+std::size_t LightcutsTile::memory_bytes() const {
+    std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState);
+    for (const PointState& s : state_)
+        bytes += s.heap.capacity() * sizeof(Entry) + s.pending.capacity() * sizeof(Pending);
+    return bytes + (rays_.origin.capacity() + rays_.direction.capacity() + rays_.tfar.capacity()) * sizeof(float);
+}
+
+}  // namespace clc

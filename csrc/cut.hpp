@@ -1,0 +1,116 @@
+// Per-point cut refinement (Lightcuts, Walter et al. 2005), in waves of shadow rays.
+//
+// Every gather point of a tile starts with the cut of the tree roots. A wave advances
+// every active point by one refinement: the cluster with the largest error bound
+// (paper eq. 6) is replaced by its two children. The child that shares the parent's
+// representative reuses its M*G*V; the other needs one shadow ray. The rays of a wave
+// go to the tracer together; `advance` consumes their answers. A point is done when its
+// largest error is at most T = error * Y(L) + floor, or its cut has max_cut clusters.
+#pragma once
+#include <cstdint>
+#include <vector>
+
+#include "bounds.hpp"
+
+namespace clc {
+
+// One light tree (see light_tree.py): m nodes, leaves first, root = m - 1.
+struct Tree {
+    VPLKind kind;
+    const int32_t* left;       // (m,) -1 at leaves
+    const int32_t* right;      // (m,)
+    const int32_t* rep;        // (m,) representative VPL (global index)
+    const float* intensity;    // (m, 3)
+    const float* box_min;      // (m, 3)
+    const float* box_max;      // (m, 3)
+    const float* cone_axis;    // (m, 3)
+    const float* cone_cos;     // (m,)
+    std::size_t count;
+
+    bool is_leaf(int32_t n) const { return left[n] < 0; }
+    ClusterBounds bounds(int32_t n) const {
+        return {kind, {load3(box_min + 3 * n), load3(box_max + 3 * n)}, load3(cone_axis + 3 * n), cone_cos[n]};
+    }
+};
+
+struct CutParams {
+    float error;            // relative threshold a
+    float floor;            // absolute threshold floor f * L_a (luminance)
+    int32_t max_cut;        // maximum number of clusters in a cut
+    ShadingParams shading;
+    float ray_offset;       // metres
+    Vec3 luminance;         // weights of Y = w . RGB
+};
+
+struct ShadowRays {
+    std::vector<float> origin, direction, tfar;
+    std::size_t size() const { return tfar.size(); }
+    void clear() { origin.clear(); direction.clear(); tfar.clear(); }
+};
+
+struct CutCounters {
+    int64_t shadow_rays = 0, bound_evals = 0, refinements = 0;
+    double estimate_s = 0, error_s = 0, rest_s = 0;
+};
+
+class LightcutsTile {
+public:
+    LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, std::vector<Tree> trees,
+                  CutParams params);
+
+    // The rays of the initial cuts (tree roots).
+    const ShadowRays& begin();
+    // Consumes the answers to the last wave (one bool a ray) and returns the next wave.
+    const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
+    std::size_t active() const { return active_; }
+
+    // Results, valid once active() == 0; each (n,) or (n, 3), written into the buffers.
+    void radiance(double* out) const;             // (n, 3)
+    void error_bound(double* out) const;          // (n, 3): sum over the cut of max(L^, U - L^)
+    void cut_size(int32_t* out) const;            // (n,)
+    void largest_error(float* out) const;         // (n,) luminance error of the worst cluster left
+    void threshold(float* out) const;             // (n,) T at the final estimate
+    const CutCounters& counters() const { return counters_; }
+    std::size_t memory_bytes() const;
+
+private:
+    struct Entry {            // a cluster on a cut that may still be refined
+        float key;            // luminance error bound (heap key)
+        int32_t tree, node;
+        Vec3 mgv;             // M * G * V at the representative, per unit intensity
+        Vec3 upper;           // U = M_ub * G_ub * I (RGB)
+    };
+    struct Pending {          // a cluster that joined the cut in the last wave
+        int32_t tree, node;
+        Vec3 mg;              // M * G at its representative (unoccluded)
+        int64_t ray;          // index of its shadow ray in the wave, -1 for none
+        bool reuse;           // shares the parent's representative: mg already includes V
+    };
+    struct PointState {
+        std::vector<Entry> heap;
+        std::vector<Pending> pending;
+        double L[3] = {0, 0, 0};
+        int32_t cut = 0;
+        bool active = true;
+    };
+
+    Vec3 contribution_mg(std::size_t point, const Tree& t, int32_t node) const;
+    void add_pending(std::size_t point, int32_t tree, int32_t node, Vec3 mg, bool reuse);
+    void consume(std::size_t point, const uint8_t* occluded);  // estimate phase
+    void bound(std::size_t point);                              // error phase
+    void select(std::size_t point);                             // next refinement
+    float luminance(Vec3 c) const { return dot(c, params_.luminance); }
+    float luminance(const double* c) const;
+
+    GatherPoints points_;
+    Materials materials_;
+    VPLs vpls_;
+    std::vector<Tree> trees_;
+    CutParams params_;
+    std::vector<PointState> state_;
+    ShadowRays rays_;
+    std::size_t active_ = 0;
+    CutCounters counters_;
+};
+
+}  // namespace clc

@@ -1,0 +1,66 @@
+"""Lightcuts per gather point: the Python side of the core's wave loop.
+
+The core (``csrc/cut.cpp``) refines every active point of a tile by one cluster per wave
+and returns that wave's shadow rays; this module traces them through embree in one call
+and hands the answers back, until every point meets its threshold
+
+    T(L) = error · Y(L) + floor,   floor = f · L_a   (DESIGN.md §5),
+
+or its cut holds ``max_cut`` clusters. No Python runs per point or per ray.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from . import _core, color, tolerances
+from .gather import GatherPoints
+from .visibility import Tracer
+from .vpl import VPLSet
+
+if TYPE_CHECKING:
+    from .light_tree import LightTree
+
+
+@dataclass(frozen=True)
+class CutSettings:
+    """error: relative threshold a; floor: absolute luminance floor f·L_a; max_cut ≥ 1."""
+
+    error: float
+    floor: float
+    max_cut: int
+    ray_offset: float
+    min_distance: float = 0.0
+
+
+def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
+              tracer: Tracer, settings: CutSettings) -> tuple[np.ndarray, dict, dict]:
+    """Radiance (n, 3) float64 of each point, per-point arrays, and counters.
+
+    Per-point arrays: ``cut_size`` (n,) int32, ``error_bound`` (n, 3) float64 (Σ over the
+    final cut of max(L̂, U − L̂) per channel: |L − L_exact| ≤ it), ``largest_error`` (n,)
+    and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
+    reached max_cut).
+    """
+    tile = _core.LightcutsTile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
+                               settings.error, settings.floor, settings.max_cut, tolerances.MIN_COS_VIEW,
+                               settings.min_distance**2, settings.ray_offset,
+                               color.luminance_weights().astype(np.float32))
+    trace_s, waves = 0.0, 0
+    rays = tile.begin()
+    while tile.active:
+        t0 = time.perf_counter()
+        occluded = tracer.occluded(rays["origin"], rays["direction"], rays["tfar"])
+        trace_s += time.perf_counter() - t0
+        waves += 1
+        rays = tile.advance(occluded)
+    result = tile.result()
+    counters = tile.counters()
+    counters["time_trace_s"] = trace_s
+    counters["time_estimate_s"] += trace_s
+    counters["waves"] = waves
+    return result.pop("radiance"), result, counters
