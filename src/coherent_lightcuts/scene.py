@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import color, shapes, tolerances
-from .data import builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
+from .data import ENV_VAR, builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
 from .errors import SceneError
 
 METHODS = ("brute", "lightcuts", "coherent")
@@ -54,7 +54,7 @@ class _Table:
         kinds = (int,) if integer else (int, float)
         if isinstance(value, bool) or not isinstance(value, kinds):
             raise self.error(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
-        if not np.isfinite(value):
+        if isinstance(value, float) and not np.isfinite(value):  # ints are finite (and may exceed int64)
             raise self.error(key, f"must be finite, got {value!r}")
         if lo is not None and value < lo:
             raise self.error(key, f"must be >= {lo}, got {value!r}")
@@ -67,7 +67,7 @@ class _Table:
         return None if value is None else self._array(key, value, shape)
 
     def _array(self, key: str, value, shape) -> np.ndarray:
-        if isinstance(value, (str, bool, dict)):
+        if not isinstance(value, list) or not _all_numbers(value):
             raise self.error(key, f"must be a list of numbers of shape {shape}, got {value!r}")
         try:
             array = np.asarray(value, dtype=np.float64)
@@ -114,6 +114,13 @@ class _Table:
         unknown = sorted(set(self.raw) - self.used)
         if unknown:
             raise self.error(unknown[0], "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""))
+
+
+def _all_numbers(value) -> bool:
+    """Is ``value`` a number or a (nested) list of numbers? (bool is not a number here.)"""
+    if isinstance(value, list):
+        return all(_all_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 # --------------------------------------------------------------------------- scene parts
@@ -369,12 +376,12 @@ class _SceneBuilder:
     def build(self, raw: dict) -> Scene:
         top = _Table(raw, "scene", self.path)
         camera = self._camera(top.table("camera", None) or _missing(top, "camera"))
-        for name, mat in (top.get("materials", {}) or {}).items():
+        for name, mat in _Table(top.get("materials", {}), "materials", self.path).raw.items():
             self._add_material(_Table(mat, f"materials.{name}", self.path), name)
-        for i, mesh in enumerate(top.get("meshes", []) or []):
+        for i, mesh in enumerate(_array_of_tables(top, "meshes")):
             self._mesh(_Table(mesh, f"meshes[{i}]", self.path))
         lights = {"point": [], "area": [], "directional": [], "envmap": []}
-        for i, light in enumerate(top.get("lights", []) or []):
+        for i, light in enumerate(_array_of_tables(top, "lights")):
             self._light(_Table(light, f"lights[{i}]", self.path), lights)
         render = self._render(top.table("render", {}))
         top.finish()
@@ -488,6 +495,9 @@ class _SceneBuilder:
         else:
             file = (self.path.parent / name).resolve()
         if not file.exists():
+            if name.startswith("data:") and not self.data.is_dir():
+                raise t.error("file", f"{name!r} not found: the data directory {self.data} does not exist "
+                              f"(check --data-dir or ${ENV_VAR})")
             where = "the data directory " + str(self.data) if name.startswith("data:") else str(self.path.parent)
             raise t.error("file", f"{name!r} not found (looked for {file}, in {where})")
         return file
@@ -508,10 +518,11 @@ class _SceneBuilder:
                 scale = tr.number("scale", 1.0)
             if np.any(np.asarray(scale) == 0):
                 raise tr.error("scale", "must be non-zero")
-            vertices = shapes.transform(vertices, scale, tr.vector("rotate_deg", [0.0, 0.0, 0.0]),
-                                        tr.vector("translate", [0.0, 0.0, 0.0]))
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow: caught as non-finite below
+                vertices = shapes.transform(vertices, scale, tr.vector("rotate_deg", [0.0, 0.0, 0.0]),
+                                            tr.vector("translate", [0.0, 0.0, 0.0]))
             tr.finish()
-            if np.prod(np.broadcast_to(scale, 3)) < 0:  # mirrored: keep normals outward
+            if np.prod(np.sign(np.broadcast_to(scale, 3))) < 0:  # mirrored: keep normals outward
                 faces = faces[:, ::-1]
         if not np.all(np.isfinite(vertices)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))[0])
@@ -520,17 +531,32 @@ class _SceneBuilder:
 
     def _mesh(self, t: _Table) -> None:
         vertices, faces, mtl = self._placed(t)
-        name = t.get("material")
+        name = _material_name(t)
         smooth = t.get("smooth", False)
         if not isinstance(smooth, bool):
             raise t.error("smooth", f"must be true or false, got {smooth!r}")
+        diffuse_only = t.get("diffuse_only", False)
+        if not isinstance(diffuse_only, bool):
+            raise t.error("diffuse_only", f"must be true or false, got {diffuse_only!r}")
+
+        def shaded(mat: Material) -> int:
+            """Index of ``mat`` as this mesh shades it: with ``diffuse_only``, a glossy
+            material becomes a copy without its specular lobe, named "NAME (diffuse)"."""
+            if diffuse_only and mat.glossy:
+                mat = replace(mat, name=f"{mat.name} (diffuse)", specular=np.zeros(3))
+            return self._register(mat)
+
         if name is not None:
             if name not in self.material_index:
                 raise t.error("material", f"{name!r} is not defined (defined: {', '.join(self.material_index) or 'none'})")
-            ids = np.full(len(faces), self.material_index[name], dtype=np.int32)
+            ids = np.full(len(faces), shaded(self.materials[self.material_index[name]]), dtype=np.int32)
         elif mtl is not None:
             table, face_names = mtl
-            ids = np.array([self._register(table[n]) for n in face_names], dtype=np.int32)
+            index: dict[str, int] = {}
+            for n in face_names:  # register in order of first use
+                if n not in index:
+                    index[n] = shaded(table[n])
+            ids = np.array([index[n] for n in face_names], dtype=np.int32)
         else:
             raise t.error("material", "is required (the mesh has no MTL materials)")
         t.finish()
@@ -551,7 +577,7 @@ class _SceneBuilder:
             radiance = t.colour("radiance", required=True, emission=True)
             vpls = t.number("vpls", 1000, integer=True, lo=1)
             vertices, faces, _ = self._placed(t)
-            name = t.get("material")
+            name = _material_name(t)
             if name is not None and name not in self.material_index:
                 raise t.error("material", f"{name!r} is not defined")
             mat = self.material_index[name] if name else self._register(Material("emitter", np.zeros(3)))
@@ -609,6 +635,20 @@ def _missing(t: _Table, key: str):
     raise t.error(key, "is required")
 
 
+def _material_name(t: _Table) -> str | None:
+    name = t.get("material")
+    if name is not None and not isinstance(name, str):
+        raise t.error("material", f"must be a material name (a string), got {name!r}")
+    return name
+
+
+def _array_of_tables(t: _Table, key: str) -> list:
+    value = t.get(key, [])
+    if not isinstance(value, list):
+        raise t.error(key, f"must be an array of tables ([[{key}]]), got {type(value).__name__}")
+    return value
+
+
 # --------------------------------------------------------------------------- files
 def _load_mesh_file(file: Path, member: str | None, t: _Table):
     """Vertices, faces and (for OBJ) the MTL materials of each face, through trimesh."""
@@ -619,7 +659,7 @@ def _load_mesh_file(file: Path, member: str | None, t: _Table):
         if file.suffix.lower() == ".zip":
             if member is None:
                 raise t.error("member", f"is required to pick a file inside {file.name}")
-            archive = trimesh.util.decompress(open(file, "rb"), "zip")
+            archive = trimesh.util.decompress(file.read_bytes(), "zip")  # read eagerly: no open handle left
             if member not in archive:
                 raise t.error("member", f"{member!r} is not in {file} (has: {', '.join(sorted(archive))})")
             data, kind = archive[member].read(), Path(member).suffix.lower().lstrip(".")
@@ -634,20 +674,33 @@ def _load_mesh_file(file: Path, member: str | None, t: _Table):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if kind == "obj":
-                return _load_obj(data, resolver, trimesh_obj)
-            mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
+                vertices, faces, mtl = _load_obj(data, resolver, trimesh_obj)
+            else:
+                mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
+                vertices, faces, mtl = mesh.vertices, mesh.faces, None
+            vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+            faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     except SceneError:
         raise
     except Exception as e:  # trimesh raises many types for corrupt files
         raise t.error("file", f"could not read {file}{':' + member if member else ''}: {type(e).__name__}: {e}") from None
-    if len(mesh.faces) == 0:
+    if len(faces) == 0:
         raise t.error("file", f"{file} has no triangles")
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), None
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise t.error("file", f"{file}: face indices must lie in [0, {len(vertices)}) (the vertex count), "
+                      f"got [{faces.min()}, {faces.max()}]")
+    return vertices, faces, mtl
 
 
 def _load_obj(data: bytes, resolver, trimesh_obj):
     """OBJ through trimesh, keeping each face's MTL material with its raw float values."""
-    kwargs = trimesh_obj.load_obj(io.BytesIO(data), resolver=resolver, group_material=True, maintain_order=True)
+    from trimesh.geometry import triangulate_quads
+
+    try:  # OBJ is ASCII; decode here (trimesh's fallback needs charset_normalizer, not a dependency)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    kwargs = trimesh_obj.load_obj(io.StringIO(text), resolver=resolver, group_material=True, maintain_order=True)
     raw_materials = {}
     for name in _mtllibs(data):
         try:
@@ -655,12 +708,15 @@ def _load_obj(data: bytes, resolver, trimesh_obj):
         except Exception:  # noqa: BLE001 - a missing MTL leaves the faces without materials
             pass
     vertices, faces, face_names, offset = [], [], [], 0
-    for g in kwargs["geometry"].values():
+    for g in kwargs.get("geometry", {}).values():  # a file of vertices only has no "geometry"
         vis = g.get("visual")
         mat_name = getattr(getattr(vis, "material", None), "name", None)
+        # load_obj keeps an all-quad group's faces as (n, 4): split them (diagonal 0-2) as
+        # trimesh.Trimesh would.
+        tris = triangulate_quads(g["faces"])
         vertices.append(np.asarray(g["vertices"], dtype=np.float64))
-        faces.append(np.asarray(g["faces"], dtype=np.int64) + offset)
-        face_names += [mat_name] * len(g["faces"])
+        faces.append(np.asarray(tris, dtype=np.int64).reshape(-1, 3) + offset)
+        face_names += [mat_name] * len(tris)
         offset += len(g["vertices"])
     if not faces:
         raise ValueError("no triangles")
@@ -706,7 +762,17 @@ def read_radiance_image(file: Path, t: _Table | None = None) -> np.ndarray:
                 else:
                     raise fail(f"{file} has no R, G, B channels (has {', '.join(channels)})")
         elif suffix in (".hdr", ".rgbe", ".pic"):
-            image = color._colour().read_image(str(file), method="OpenImageIO")
+            import OpenImageIO as oiio
+
+            reader = oiio.ImageInput.open(str(file))
+            if reader is None:
+                raise fail(f"could not read {file}: {oiio.geterror().strip() or 'not a Radiance HDR image'}")
+            try:
+                image = reader.read_image(format=oiio.FLOAT)
+                if image is None:
+                    raise fail(f"could not read {file}: {reader.geterror().strip() or 'truncated image'}")
+            finally:
+                reader.close()
         else:
             raise fail(f"{file}: unsupported image format {suffix!r} (use .exr or .hdr)")
     except SceneError:
