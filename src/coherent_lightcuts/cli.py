@@ -9,12 +9,23 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .errors import RenderError, SceneError
 
 
+PROG = "coherent-lightcuts"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr, like every other error (status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{PROG}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="coherent-lightcuts",
+    p = _Parser(prog=PROG,
                                 description="Many-light rendering: brute force, Lightcuts, Coherent Lightcuts.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -49,6 +60,9 @@ def _render(args) -> None:
 
     if not args.out.lower().endswith(".exr"):
         raise ValueError(f"--out must name an .exr file, got {args.out!r}")
+    for option, path in (("--out", args.out), ("--png", args.png), ("--stats", args.stats)):
+        if path is not None and not Path(path).parent.is_dir():  # fail before a long render
+            raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
     scene = load_scene(args.scene, data_dir=args.data_dir)
     result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
@@ -83,10 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         {"render": _render, "info": _info}[args.command](args)
     except KeyboardInterrupt:
-        print("coherent-lightcuts: interrupted; no output was changed", file=sys.stderr)
+        print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130
     except (SceneError, ValueError, FileNotFoundError, NotImplementedError, RenderError, OSError) as e:
-        print(f"coherent-lightcuts: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     return 0
 

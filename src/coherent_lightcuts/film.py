@@ -60,7 +60,7 @@ def read_exr(path) -> np.ndarray:
 def auto_exposure(image) -> float:
     """Exposure in stops that maps the log-average luminance of the lit pixels to 0.18."""
     y = color.luminance(_rgb(image))
-    lit = y[y > 0]
+    lit = y[np.isfinite(y) & (y > 0)]  # an inf or NaN pixel must not set the exposure
     if lit.size == 0:
         return 0.0
     key = np.exp(np.mean(np.log(lit)))
@@ -77,9 +77,20 @@ def to_srgb(image, exposure: float | None = None) -> np.ndarray:
 
 def write_png(path, image, exposure: float | None = None) -> None:
     """An 8-bit sRGB preview of linear radiance (``exposure`` in stops, None: automatic)."""
-    pixels = to_srgb(image, exposure)
+    import OpenImageIO as oiio
+
+    # Quantise here, rounding: colour.write_image truncates (1.0 would come out as 254).
+    pixels = np.round(to_srgb(image, exposure) * 255).astype(np.uint8)
+    h, w = pixels.shape[:2]
     with _atomic(path, ".png") as tmp:
-        color._colour().write_image(pixels, tmp, bit_depth="uint8", method="OpenImageIO")
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, oiio.ImageSpec(w, h, 3, oiio.UINT8)):
+            raise OSError(f"{path}: cannot write a PNG: {oiio.geterror().strip()}")
+        try:
+            if not out.write_image(pixels):
+                raise OSError(f"{path}: cannot write a PNG: {out.geterror().strip()}")
+        finally:
+            out.close()
 
 
 def write_stats(path, stats: dict) -> None:

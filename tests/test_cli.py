@@ -1,0 +1,310 @@
+"""The command line: outputs match the Python API; every bad input is one line on stderr and
+exit status 2; a failed render leaves existing output files intact."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import coherent_lightcuts
+from coherent_lightcuts import cli, film
+from coherent_lightcuts.render import render
+from coherent_lightcuts.scene import load_scene
+
+PREFIX = "coherent-lightcuts: error:"
+
+SCENE = """
+[camera]
+position = [0, 0, 3]
+look_at = [0, 0, 0]
+fov_deg = 50
+width = 40
+height = 30
+
+[materials.white]
+diffuse = 0.8
+
+[materials.red]
+diffuse = [0.6, 0.1, 0.1]
+specular = 0.3
+exponent = 20
+
+[[meshes]]
+shape = "quad"
+corners = [[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]]
+material = "white"
+
+[[meshes]]
+shape = "box"
+min = [-0.4, -0.4, 0]
+max = [0.2, 0.2, 0.5]
+material = "red"
+
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-0.5, -0.5, 1.5], [-0.5, 0.5, 1.5], [0.5, 0.5, 1.5], [0.5, -0.5, 1.5]]
+radiance = 2.0
+vpls = 64
+
+[[lights]]
+type = "point"
+position = [1, 1, 1]
+intensity = 0.5
+
+[[lights]]
+type = "directional"
+direction = [1, 1, 2]
+irradiance = [0.2, 0.2, 0.3]
+"""
+
+DESIGN_KEYS = {"method", "width", "height", "vpls", "polygons", "time_total_s", "time_estimate_s",
+               "time_error_s", "time_rest_s", "cut_size_mean", "shadow_rays", "bound_evals", "max_cut_pixels"}
+
+
+def run_cli(*args, cwd) -> subprocess.CompletedProcess:
+    """The CLI in a fresh interpreter, with this process's environment and package."""
+    package_parent = str(Path(coherent_lightcuts.__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
+    return subprocess.run([sys.executable, "-m", "coherent_lightcuts.cli", *map(str, args)],
+                          cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture
+def scene_file(tmp_path) -> Path:
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE)
+    return path
+
+
+def read_png(path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+# ----------------------------------------------------------------------------- render
+def test_render_writes_exr_png_and_stats_matching_the_api(tmp_path, scene_file):
+    out, png, stats = tmp_path / "out.exr", tmp_path / "out.png", tmp_path / "stats.json"
+    result = run_cli("render", scene_file, "--out", out, "--png", png, "--stats", stats,
+                     "--workers", 1, "--seed", 3, "--quiet", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == ""  # --quiet: no progress bar
+
+    expected = render(load_scene(scene_file), method="brute", width=40, height=30, workers=1, seed=3)
+    image = film.read_exr(out)
+    assert image.shape == (30, 40, 3)
+    assert image.max() > 0
+    np.testing.assert_array_equal(image, expected.image)
+
+    pixels = read_png(png)
+    assert pixels.shape == (30, 40, 3)
+    film.write_png(tmp_path / "api.png", expected.image)
+    np.testing.assert_array_equal(pixels, read_png(tmp_path / "api.png"))
+
+    s = json.loads(stats.read_text())
+    assert DESIGN_KEYS <= set(s), DESIGN_KEYS - set(s)
+    assert (s["method"], s["width"], s["height"], s["polygons"]) == ("brute", 40, 30, 16)
+    assert s["vpls"]["omni"] == 1 and s["vpls"]["oriented"] == 64 and s["vpls"]["directional"] == 1
+    for key in ("time_total_s", "time_estimate_s", "time_error_s", "time_rest_s"):
+        assert isinstance(s[key], float) and s[key] >= 0, key
+    assert s["shadow_rays"] == expected.stats["shadow_rays"] > 0
+    assert s["cut_size_mean"] == expected.stats["cut_size_mean"]
+    assert isinstance(s["bound_evals"], int) and isinstance(s["max_cut_pixels"], int)
+
+    assert str(out) in result.stdout and "40x30" in result.stdout  # the summary line
+
+
+def test_render_size_options_override_the_scene(tmp_path, scene_file):
+    out = tmp_path / "small.exr"
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "20", "--height", "10",
+                     "--workers", "1", "--quiet"]) == 0
+    assert film.read_exr(out).shape == (10, 20, 3)
+
+
+def test_render_uppercase_exr_suffix(tmp_path, scene_file, capsys):
+    out = tmp_path / "OUT.EXR"
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "8", "--height", "6",
+                     "--workers", "1", "--quiet"]) == 0
+    assert film.read_exr(out).shape == (6, 8, 3)
+
+
+# ----------------------------------------------------------------------------- info
+def test_info_prints_polygons_vpls_and_materials(scene_file, capsys):
+    assert cli.main(["info", str(scene_file)]) == 0
+    out = capsys.readouterr().out
+    assert "16 polygons" in out and "40x30" in out
+    assert "omni 1" in out and "oriented 64" in out and "directional 1" in out
+    lines = {line.split(":")[0].strip(): line for line in out.splitlines()}
+    assert "diffuse [0.8, 0.8, 0.8]" in lines["white"]
+    assert "diffuse [0.6, 0.1, 0.1]" in lines["red"] and "specular [0.3, 0.3, 0.3]" in lines["red"]
+    assert "exponent 20" in lines["red"]
+    assert "emitter" in lines  # the area light's surface
+
+
+def test_info_json(scene_file, capsys):
+    assert cli.main(["info", str(scene_file), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["polygons"] == 16
+    assert info["vpls"]["omni"] == 1 and info["vpls"]["oriented"] == 64 and info["vpls"]["directional"] == 1
+    assert set(info["materials"]) == {"white", "red", "emitter"}
+    assert info["materials"]["red"]["exponent"] == 20
+
+
+# ----------------------------------------------------------------------------- bad input
+BAD_SCENE = SCENE.replace("fov_deg = 50", "fov_deg = 50\nzoom = 2")
+CORRUPT_MESH = SCENE.replace('shape = "box"\nmin = [-0.4, -0.4, 0]\nmax = [0.2, 0.2, 0.5]', 'file = "m.ply"')
+CORRUPT_ENVMAP = SCENE + '\n[[lights]]\ntype = "envmap"\nfile = "sky.hdr"\n'
+DATA_PATH = SCENE.replace('shape = "box"\nmin = [-0.4, -0.4, 0]\nmax = [0.2, 0.2, 0.5]', 'file = "data:m.ply"')
+
+
+@pytest.fixture
+def bad_inputs(tmp_path, scene_file):
+    """Files the bad-input cases refer to."""
+    (tmp_path / "bad.toml").write_text(BAD_SCENE)
+    (tmp_path / "broken.toml").write_text(SCENE[: len(SCENE) // 3])
+    (tmp_path / "corrupt_mesh.toml").write_text(CORRUPT_MESH)
+    (tmp_path / "m.ply").write_bytes(np.random.default_rng(0).bytes(3000))
+    (tmp_path / "corrupt_envmap.toml").write_text(CORRUPT_ENVMAP)
+    (tmp_path / "sky.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 8 +X 16\n" +
+                                       np.random.default_rng(1).bytes(40))
+    (tmp_path / "data_path.toml").write_text(DATA_PATH)
+    return tmp_path
+
+
+GOOD, OUT = "scene.toml", "out.exr"
+BAD_CASES = {
+    "unknown key": (["render", "bad.toml", "--out", OUT], ["bad.toml", "camera.zoom"]),
+    "malformed TOML": (["render", "broken.toml", "--out", OUT], ["broken.toml", "TOML"]),
+    "missing scene file": (["render", "nope.toml", "--out", OUT], ["nope.toml", "not found"]),
+    "missing built-in": (["render", "no-such-scene", "--out", OUT], ["no-such-scene", "built-in"]),
+    "corrupt mesh": (["render", "corrupt_mesh.toml", "--out", OUT], ["corrupt_mesh.toml", "m.ply"]),
+    "corrupt envmap": (["render", "corrupt_envmap.toml", "--out", OUT], ["corrupt_envmap.toml", "sky.hdr"]),
+    "missing data dir": (["render", "data_path.toml", "--out", OUT, "--data-dir", "no-such-dir"],
+                         ["data_path.toml", "data:m.ply", "no-such-dir"]),
+    "--out not .exr": (["render", GOOD, "--out", "out.png"], ["--out", ".exr", "out.png"]),
+    "--out folder missing": (["render", GOOD, "--out", "no/such/out.exr"], ["--out", "no/such"]),
+    "--png folder missing": (["render", GOOD, "--out", OUT, "--png", "no/such/a.png"], ["--png", "no/such"]),
+    "--stats folder missing": (["render", GOOD, "--out", OUT, "--stats", "no/such/s.json"], ["--stats", "no/such"]),
+    "--width 0": (["render", GOOD, "--out", OUT, "--width", "0"], ["width", "0"]),
+    "--height -3": (["render", GOOD, "--out", OUT, "--height", "-3"], ["height", "-3"]),
+    "--width abc": (["render", GOOD, "--out", OUT, "--width", "abc"], ["--width", "abc"]),
+    "--workers 0": (["render", GOOD, "--out", OUT, "--workers", "0"], ["workers", "0"]),
+    "--seed -1": (["render", GOOD, "--out", OUT, "--seed", "-1"], ["seed", "-1"]),
+    "--error -1": (["render", GOOD, "--out", OUT, "--error", "-1"], ["error", "-1"]),
+    "unknown method": (["render", GOOD, "--out", OUT, "--method", "fast"], ["--method", "fast"]),
+    "no --out": (["render", GOOD], ["--out"]),
+    "unknown option": (["render", GOOD, "--out", OUT, "--colour", "red"], ["--colour"]),
+    "no command": ([], ["command"]),
+    "unknown command": (["draw", GOOD], ["draw"]),
+    "info: bad scene": (["info", "bad.toml"], ["bad.toml", "camera.zoom"]),
+    "info: missing scene": (["info", "nope.toml"], ["nope.toml"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_CASES))
+def test_bad_input_is_one_line_and_status_2(bad_inputs, case):
+    args, culprits = BAD_CASES[case]
+    before = sorted(p.name for p in bad_inputs.iterdir())
+    result = run_cli(*args, cwd=bad_inputs)
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert "Traceback" not in result.stderr + result.stdout
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(PREFIX), lines[0]
+    for culprit in culprits:
+        assert culprit in lines[0], f"{culprit!r} not in {lines[0]!r}"
+    assert sorted(p.name for p in bad_inputs.iterdir()) == before  # no output, no temporary files
+
+
+def test_usage_errors_in_process_exit_2(scene_file, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["render", str(scene_file), "--out", "x.exr", "--method", "fast"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(PREFIX) and "fast" in err
+
+
+def test_help_still_works(scene_file, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["render", "--help"])
+    assert info.value.code == 0
+    assert "--out" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- existing output
+def test_existing_output_is_left_intact_when_the_scene_is_broken(bad_inputs):
+    out = bad_inputs / "keep.exr"
+    out.write_bytes(b"the previous render")
+    result = run_cli("render", "bad.toml", "--out", out, cwd=bad_inputs)
+    assert result.returncode == 2
+    assert out.read_bytes() == b"the previous render"
+
+
+def test_existing_output_is_left_intact_when_a_later_output_cannot_be_written(tmp_path, scene_file, capsys):
+    """--png into a missing folder is refused before rendering: --out is not half-updated."""
+    out = tmp_path / "keep.exr"
+    out.write_bytes(b"the previous render")
+    code = cli.main(["render", str(scene_file), "--out", str(out), "--png", str(tmp_path / "no" / "a.png"),
+                     "--width", "8", "--height", "6", "--workers", "1", "--quiet"])
+    assert code == 2
+    assert out.read_bytes() == b"the previous render"
+    assert capsys.readouterr().err.startswith(PREFIX)
+
+
+def _fail_midway(monkeypatch):
+    import OpenEXR
+
+    def write(self, path, *args, **kwargs):
+        Path(path).write_bytes(b"half an EXR")  # something was written before the failure
+        raise OSError("disk full")
+
+    monkeypatch.setattr(OpenEXR.File, "write", write)
+
+
+def test_film_write_is_atomic(tmp_path, monkeypatch):
+    out = tmp_path / "keep.exr"
+    film.write_exr(out, np.full((2, 3, 3), 0.5, np.float32))
+    old = out.read_bytes()
+    _fail_midway(monkeypatch)
+    with pytest.raises(OSError, match="disk full"):
+        film.write_exr(out, np.zeros((4, 4, 3), np.float32))
+    assert out.read_bytes() == old
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.exr"]  # the temporary file is gone
+    with pytest.raises(OSError, match="disk full"):
+        film.write_exr(tmp_path / "new.exr", np.zeros((4, 4, 3), np.float32))
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.exr"]  # a new target is not created either
+
+
+def test_cli_write_failure_is_one_line_and_keeps_the_old_file(tmp_path, scene_file, monkeypatch, capsys):
+    out = tmp_path / "keep.exr"
+    out.write_bytes(b"the previous render")
+    _fail_midway(monkeypatch)
+    code = cli.main(["render", str(scene_file), "--out", str(out), "--width", "8", "--height", "6",
+                     "--workers", "1", "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(PREFIX) and "disk full" in err
+    assert out.read_bytes() == b"the previous render"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.exr", "scene.toml"]
+
+
+def test_interrupted_render_exits_130_and_keeps_the_old_file(tmp_path, scene_file, monkeypatch, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sys.modules["coherent_lightcuts.render"], "render", interrupted)
+    out = tmp_path / "keep.exr"
+    out.write_bytes(b"the previous render")
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted" in err
+    assert out.read_bytes() == b"the previous render"

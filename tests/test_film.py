@@ -1,0 +1,159 @@
+"""Image and statistics output: EXR round trips, PNG previews and their exposure, JSON."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import film
+
+
+def srgb_encode(x):
+    """The sRGB transfer function (IEC 61966-2-1), written out independently of colour-science."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def read_png(path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.mode == "RGB"
+        return np.asarray(im)
+
+
+# ----------------------------------------------------------------------------- EXR
+def test_exr_round_trip_is_exact_for_float32(tmp_path):
+    rng = np.random.default_rng(0)
+    image = (rng.random((7, 5, 3)) * 10.0 ** rng.integers(-6, 6, (7, 5, 3))).astype(np.float32)
+    image[0, 0] = [0.0, 1e-30, 3.4e38]  # zero, a subnormal-ish value, near the float32 maximum
+    image[1, 1] = [-1.5, 0.0, 7.0]
+    film.write_exr(tmp_path / "a.exr", image)
+    back = film.read_exr(tmp_path / "a.exr")
+    assert back.dtype == np.float32 and back.shape == (7, 5, 3)  # not transposed
+    np.testing.assert_array_equal(back, image)
+
+
+def test_exr_of_float64_stores_its_float32_rounding(tmp_path):
+    image = np.random.default_rng(1).random((3, 4, 3))
+    film.write_exr(tmp_path / "a.exr", image)
+    np.testing.assert_array_equal(film.read_exr(tmp_path / "a.exr"), image.astype(np.float32))
+
+
+def test_exr_accepts_str_and_non_contiguous(tmp_path):
+    image = np.random.default_rng(2).random((6, 8, 3)).astype(np.float32)
+    view = image[::2, ::2]
+    film.write_exr(str(tmp_path / "a.exr"), view)
+    np.testing.assert_array_equal(film.read_exr(str(tmp_path / "a.exr")), view)
+
+
+def test_exr_overwrites_an_existing_file(tmp_path):
+    path = tmp_path / "a.exr"
+    film.write_exr(path, np.zeros((2, 2, 3)))
+    film.write_exr(path, np.ones((3, 2, 3)))
+    np.testing.assert_array_equal(film.read_exr(path), np.ones((3, 2, 3)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr"]
+
+
+@pytest.mark.parametrize("shape", [(4, 5, 4), (4, 5), (4, 5, 1), (4, 5, 3, 1), (12,)])
+@pytest.mark.parametrize("writer", [film.write_exr, film.write_png])
+def test_writers_reject_non_rgb_images(tmp_path, shape, writer):
+    path = tmp_path / "a.out"
+    with pytest.raises(ValueError, match=r"\(h, w, 3\)") as info:
+        writer(path, np.zeros(shape, np.float32))
+    assert str(shape) in str(info.value)
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
+
+
+@pytest.mark.parametrize("writer, args", [(film.write_exr, (np.zeros((2, 2, 3)),)),
+                                          (film.write_png, (np.zeros((2, 2, 3)),)),
+                                          (film.write_stats, ({"a": 1},))])
+def test_writing_into_a_missing_folder_names_it(tmp_path, writer, args):
+    folder = tmp_path / "no" / "such"
+    with pytest.raises(FileNotFoundError) as info:
+        writer(folder / "out.file", *args)
+    assert str(folder) in str(info.value)
+    assert not (tmp_path / "no").exists()
+
+
+# ----------------------------------------------------------------------------- PNG and exposure
+def test_png_of_an_all_black_image(tmp_path):
+    image = np.zeros((6, 9, 3), np.float32)
+    assert film.auto_exposure(image) == 0.0
+    film.write_png(tmp_path / "a.png", image)
+    pixels = read_png(tmp_path / "a.png")
+    assert pixels.shape == (6, 9, 3) and pixels.dtype == np.uint8
+    assert np.all(pixels == 0)
+
+
+@pytest.mark.parametrize("value", [0.18, 5.0, 1e-4])
+def test_constant_image_maps_to_mid_grey_with_auto_exposure(tmp_path, value):
+    image = np.full((4, 6, 3), value, np.float32)
+    np.testing.assert_allclose(film.auto_exposure(image), np.log2(0.18 / value), atol=1e-5)
+    display = film.to_srgb(image)
+    np.testing.assert_allclose(display, srgb_encode(0.18), atol=1e-4)
+    assert abs(display[0, 0, 0] - 0.4614) < 2e-3
+    film.write_png(tmp_path / "a.png", image)
+    pixels = read_png(tmp_path / "a.png")
+    assert pixels.shape == (4, 6, 3)
+    assert np.all(pixels == 118)  # 0.4614 * 255 = 117.65, rounded (not truncated)
+
+
+def test_auto_exposure_uses_the_log_average_of_lit_pixels():
+    image = np.zeros((2, 2, 3))
+    image[0, 0], image[0, 1] = 0.1, 0.4  # geometric mean 0.2; black pixels do not count
+    np.testing.assert_allclose(film.auto_exposure(image), np.log2(0.18 / 0.2))
+
+
+def test_explicit_exposure(tmp_path):
+    image = np.full((2, 2, 3), 0.18)
+    np.testing.assert_allclose(film.to_srgb(image, exposure=1.0), srgb_encode(0.36), atol=1e-6)
+    np.testing.assert_allclose(film.to_srgb(image, exposure=0.0), srgb_encode(0.18), atol=1e-6)
+    np.testing.assert_allclose(film.to_srgb(image, exposure=10.0), 1.0)  # clipped
+
+
+def test_png_with_non_finite_pixels(tmp_path):
+    image = np.full((3, 3, 3), 0.18, np.float32)
+    image[0, 0], image[0, 1], image[0, 2] = np.inf, np.nan, -1.0
+    np.testing.assert_allclose(film.auto_exposure(image), 0.0, atol=1e-6)  # set by the finite pixels
+    display = film.to_srgb(image)
+    assert np.all(np.isfinite(display)) and display.min() >= 0 and display.max() <= 1
+    np.testing.assert_allclose(display[1:], srgb_encode(0.18), atol=1e-4)
+    film.write_png(tmp_path / "a.png", image)
+    assert read_png(tmp_path / "a.png").shape == (3, 3, 3)
+
+
+def test_png_is_oriented_row_0_at_the_top(tmp_path):
+    image = np.zeros((4, 5, 3), np.float32)
+    image[0, :, 0] = 1.0  # top row red
+    image[:, -1, 2] = 1.0  # right column blue
+    film.write_png(tmp_path / "a.png", image, exposure=0.0)
+    pixels = read_png(tmp_path / "a.png")
+    assert np.all(pixels[0, :-1] == [255, 0, 0]) and np.all(pixels[1:, -1] == [0, 0, 255])
+    assert np.all(pixels[1:, :-1] == 0)
+
+
+# ----------------------------------------------------------------------------- statistics
+def test_write_stats_converts_numpy_values(tmp_path):
+    stats = {
+        "float32": np.float32(1.5), "float64": np.float64(2.25), "int64": np.int64(3), "uint8": np.uint8(7),
+        "bool": np.bool_(True), "array": np.arange(3, dtype=np.int32), "matrix": np.eye(2),
+        "nested": {"vpls": {"omni": np.int64(2)}, "list": [np.float32(0.5), 1]}, "plain": "brute",
+    }
+    film.write_stats(tmp_path / "s.json", stats)
+    back = json.loads((tmp_path / "s.json").read_text())
+    assert back == {"float32": 1.5, "float64": 2.25, "int64": 3, "uint8": 7, "bool": True, "array": [0, 1, 2],
+                    "matrix": [[1.0, 0.0], [0.0, 1.0]], "nested": {"vpls": {"omni": 2}, "list": [0.5, 1]},
+                    "plain": "brute"}
+    assert type(back["int64"]) is int and type(back["bool"]) is bool
+
+
+def test_write_stats_rejects_other_objects_and_keeps_the_old_file(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text("old")
+    with pytest.raises(TypeError, match="set"):
+        film.write_stats(path, {"a": {1, 2}})
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json"]

@@ -1,0 +1,808 @@
+"""Scene files: every bad input is a SceneError naming the file and the key; good files load
+with the right triangles, normals and transforms (scenes/README.md is the specification)."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import data as data_module
+from coherent_lightcuts import scene as scene_module
+from coherent_lightcuts.errors import SceneError
+from coherent_lightcuts.scene import load_scene
+
+# ----------------------------------------------------------------------------- a good scene
+CAMERA = """[camera]
+position = [0, 0, 3]
+look_at = [0, 0, 0]
+width = 40
+height = 30
+"""
+MATERIALS = """[materials.white]
+diffuse = 0.8
+"""
+MESH = """[[meshes]]
+shape = "quad"
+corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+material = "white"
+"""
+LIGHT = """[[lights]]
+type = "point"
+position = [0, 0, 1]
+intensity = 1.0
+"""
+AREA_LIGHT = """[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-0.5, -0.5, 1], [-0.5, 0.5, 1], [0.5, 0.5, 1], [0.5, -0.5, 1]]
+radiance = 1.0
+vpls = 16
+"""
+
+
+def scene_text(top="", camera=CAMERA, materials=MATERIALS, meshes=MESH, lights=LIGHT, render=""):
+    """A scene file; every part can be replaced. Top-level keys must precede the tables."""
+    return "\n".join([top, camera, materials, meshes, lights, render])
+
+
+def mesh_file(name: str, extra: str = "") -> str:
+    """A [[meshes]] table reading ``name`` (no material: an OBJ's MTL may supply them)."""
+    return f'[[meshes]]\nfile = "{name}"\n{extra}\n'
+
+
+def write(folder: Path, text: str, name: str = "scene.toml") -> Path:
+    path = folder / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def load(tmp_path: Path, text: str, data_dir=None):
+    return load_scene(write(tmp_path, text), data_dir=data_dir)
+
+
+def scene_error(tmp_path: Path, text: str, *culprits: str, data_dir=None) -> str:
+    """Load ``text`` and check the SceneError names the scene file and every culprit."""
+    path = write(tmp_path, text)
+    with pytest.raises(SceneError) as info:
+        load_scene(path, data_dir=data_dir)
+    message = str(info.value)
+    assert str(path) in message, message
+    for culprit in culprits:
+        assert culprit in message, f"{culprit!r} not in {message!r}"
+    return message
+
+
+def ascii_ply(vertices, faces) -> str:
+    head = (f"ply\nformat ascii 1.0\nelement vertex {len(vertices)}\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    return head + "".join(" ".join(str(c) for c in v) + "\n" for v in vertices) + \
+        "".join(f"3 {a} {b} {c}\n" for a, b, c in faces)
+
+
+QUAD_V = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+QUAD_F = [[0, 1, 2], [0, 2, 3]]
+
+
+def test_the_base_scene_loads(tmp_path):
+    """The mutations below start from this file: it must be good."""
+    scene = load(tmp_path, scene_text())
+    assert scene.polygons == 2
+    assert len(scene.point_lights) == 1
+    assert scene.camera.width == 40 and scene.camera.height == 30
+    assert scene.name == "scene"
+
+
+# ----------------------------------------------------------------------------- TOML itself
+def test_malformed_toml(tmp_path):
+    scene_error(tmp_path, "[camera\nposition = [0, 0, 3]\n", "not valid TOML", "line 1")
+
+
+def test_truncated_file_is_invalid_toml(tmp_path):
+    full = scene_text()
+    cut = full[: len(full) // 2]
+    scene_error(tmp_path, cut, "not valid TOML")
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.25, 0.4, 0.5, 0.6, 0.75, 0.9])
+def test_truncated_file_anywhere_is_a_scene_error(tmp_path, fraction):
+    """Wherever a valid file is cut, loading it fails cleanly, naming the file."""
+    full = scene_text(materials=MATERIALS + "specular = 0.1\nexponent = 20\n", lights=LIGHT + AREA_LIGHT,
+                      render="[render]\nseed = 1\nerror = 0.01\n")
+    scene_error(tmp_path, full[: int(len(full) * fraction)])
+
+
+def test_file_that_is_not_utf8(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_bytes(scene_text().encode() + b"\n# \xff\xfe\n")
+    with pytest.raises(SceneError, match="not valid TOML") as info:
+        load_scene(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_scene_file(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(SceneError, match="not found") as info:
+        load_scene(path)
+    assert str(path) in str(info.value)
+
+
+def test_scene_path_that_is_a_folder(tmp_path):
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    with pytest.raises(SceneError, match="not found") as info:
+        load_scene(folder)
+    assert str(folder) in str(info.value)
+
+
+# ----------------------------------------------------------------------------- unknown keys
+@pytest.mark.parametrize("parts, where", [
+    ({"top": "bogus = 1"}, "scene.bogus"),
+    ({"camera": CAMERA + "zoom = 2\n"}, "camera.zoom"),
+    ({"materials": MATERIALS + "shiny = 1\n"}, "materials.white.shiny"),
+    ({"meshes": MESH + "colour = 1\n"}, "meshes[0].colour"),
+    ({"lights": LIGHT + "power = 3\n"}, "lights[0].power"),
+    ({"lights": LIGHT + AREA_LIGHT + "power = 3\n"}, "lights[1].power"),
+    ({"render": "[render]\nmethod = 'brute'\nspeed = 1\n"}, "render.speed"),
+    ({"meshes": MESH + "transform = { scale = 2, shear = 1 }\n"}, "meshes[0].transform.shear"),
+    ({"lights": AREA_LIGHT + "transform = { rotate = [0, 0, 0] }\n"}, "lights[0].transform.rotate"),
+    ({"materials": "[materials.white]\ndiffuse = { wavelengths_nm = [400, 700], values = [0.5, 0.5], unit = 1 }\n"},
+     "materials.white.diffuse.unit"),
+])
+def test_unknown_key(tmp_path, parts, where):
+    scene_error(tmp_path, scene_text(**parts), where, "unknown key")
+
+
+def test_unknown_key_in_a_fallback(tmp_path, monkeypatch):
+    monkeypatch.delenv(data_module.ENV_VAR, raising=False)
+    monkeypatch.chdir(tmp_path)  # no data directory: the fallback is used
+    meshes = mesh_file("data:nope.ply", 'material = "white"\n'
+                       'fallback = { shape = "box", min = [0, 0, 0], max = [1, 1, 1], junk = 1 }')
+    scene_error(tmp_path, scene_text(meshes=meshes), "meshes[0].fallback.junk", "unknown key")
+
+
+def test_several_unknown_keys_are_all_named(tmp_path):
+    scene_error(tmp_path, scene_text(camera=CAMERA + "zoom = 2\nfocus = 1\n"), "camera.focus", "also: zoom")
+
+
+def test_member_outside_a_zip(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply(QUAD_V, QUAD_F))
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.ply", 'material = "white"\nmember = "x.ply"')),
+                "meshes[0].member")
+
+
+# ----------------------------------------------------------------------------- wrong types
+@pytest.mark.parametrize("parts, culprit", [
+    ({"camera": CAMERA.replace("width = 40", 'width = "40"')}, "camera.width"),
+    ({"camera": CAMERA.replace("width = 40", "width = 40.5")}, "camera.width"),
+    ({"camera": CAMERA.replace("width = 40", "width = true")}, "camera.width"),
+    ({"camera": CAMERA.replace("width = 40", "width = 99999999999999999999")}, "camera.width"),
+    ({"camera": CAMERA + "fov_deg = true\n"}, "camera.fov_deg"),
+    ({"camera": CAMERA + 'fov_deg = "40"\n'}, "camera.fov_deg"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = [0, 3]")}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = [0, 0, 3, 1]")}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = [[0, 0, 3]]")}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", 'position = ["0", "0", "3"]')}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = [true, false, true]")}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", 'position = "0 0 3"')}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = 3")}, "camera.position"),
+    ({"camera": CAMERA.replace("position = [0, 0, 3]", "position = { x = 0 }")}, "camera.position"),
+    ({"materials": "[materials.white]\ndiffuse = [0.8, 0.8]\n"}, "materials.white.diffuse"),
+    ({"materials": "[materials.white]\ndiffuse = 'white'\n"}, "materials.white.diffuse"),
+    ({"materials": "[materials.white]\ndiffuse = true\n"}, "materials.white.diffuse"),
+    ({"materials": MATERIALS + "exponent = '20'\n"}, "materials.white.exponent"),
+    ({"lights": LIGHT.replace("intensity = 1.0", 'intensity = "bright"')}, "lights[0].intensity"),
+    ({"lights": LIGHT.replace("intensity = 1.0", 'intensity = ["1", "1", "1"]')}, "lights[0].intensity"),
+    ({"lights": LIGHT.replace("position = [0, 0, 1]", "position = [0, 1]")}, "lights[0].position"),
+    ({"lights": AREA_LIGHT.replace("vpls = 16", "vpls = 16.5")}, "lights[0].vpls"),
+    ({"meshes": MESH.replace('material = "white"', 'material = ["white"]')}, "meshes[0].material"),
+    ({"lights": AREA_LIGHT + "material = 3\n"}, "lights[0].material"),
+    ({"meshes": MESH + 'smooth = "yes"\n'}, "meshes[0].smooth"),
+    ({"meshes": MESH + "transform = 'big'\n"}, "meshes[0].transform"),
+    ({"meshes": MESH + "transform = { scale = '2' }\n"}, "meshes[0].transform.scale"),
+    ({"meshes": MESH + "transform = { scale = [1, 2] }\n"}, "meshes[0].transform.scale"),
+    ({"meshes": MESH + "transform = { translate = [1, 2] }\n"}, "meshes[0].transform.translate"),
+    ({"meshes": MESH.replace("[-1, 1, 0]]", "[-1, 1]]")}, "meshes[0].corners"),
+    ({"meshes": MESH.replace("corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]",
+                             "corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0]]")}, "meshes[0].corners"),
+    ({"meshes": mesh_file("3", "").replace('"3"', "3")}, "meshes[0].file"),
+    ({"render": "[render]\nerror = 'x'\n"}, "render.error"),
+    ({"render": "[render]\nseed = 1.5\n"}, "render.seed"),
+    ({"render": "[render]\nmethod = 1\n"}, "render.method"),
+])
+def test_wrong_type(tmp_path, parts, culprit):
+    scene_error(tmp_path, scene_text(**parts), culprit)
+
+
+@pytest.mark.parametrize("parts, culprit", [
+    ({"top": "materials = 3", "materials": ""}, "materials"),
+    ({"top": "materials = [1]", "materials": ""}, "materials"),
+    ({"top": "meshes = 3", "meshes": ""}, "meshes"),
+    ({"meshes": MESH.replace("[[meshes]]", "[meshes]")}, "[[meshes]]"),
+    ({"top": "lights = 3", "lights": ""}, "lights"),
+    ({"lights": LIGHT.replace("[[lights]]", "[lights]")}, "[[lights]]"),
+    ({"top": "camera = 3", "camera": ""}, "camera"),
+    ({"top": "render = 3"}, "render"),
+    ({"materials": "[materials]\nwhite = 3\n"}, "materials.white"),
+])
+def test_table_of_the_wrong_kind(tmp_path, parts, culprit):
+    scene_error(tmp_path, scene_text(**parts), culprit)
+
+
+# ----------------------------------------------------------------------------- missing keys
+@pytest.mark.parametrize("parts, culprit", [
+    ({"camera": CAMERA.replace("position = [0, 0, 3]\n", "")}, "camera.position"),
+    ({"camera": CAMERA.replace("look_at = [0, 0, 0]\n", "")}, "camera.look_at"),
+    ({"camera": ""}, "camera"),
+    ({"lights": LIGHT.replace('type = "point"\n', "")}, "lights[0].type"),
+    ({"lights": LIGHT.replace("intensity = 1.0\n", "")}, "lights[0].intensity"),
+    ({"lights": AREA_LIGHT.replace("radiance = 1.0\n", "")}, "lights[0].radiance"),
+    ({"lights": '[[lights]]\ntype = "envmap"\n'}, "lights[0].file"),
+    ({"lights": '[[lights]]\ntype = "directional"\nirradiance = 1\n'}, "lights[0].direction"),
+    ({"meshes": MESH.replace("corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]\n", "")}, "meshes[0].corners"),
+    ({"meshes": '[[meshes]]\nshape = "box"\nmin = [0, 0, 0]\nmaterial = "white"\n'}, "meshes[0].max"),
+    ({"meshes": '[[meshes]]\nshape = "sphere"\ncenter = [0, 0, 0]\nmaterial = "white"\n'}, "meshes[0].radius"),
+    ({"meshes": '[[meshes]]\nmaterial = "white"\n'}, "meshes[0]: needs exactly one of `file` or `shape`"),
+    ({"meshes": MESH.replace('material = "white"\n', "")}, "meshes[0].material"),
+])
+def test_missing_required_key(tmp_path, parts, culprit):
+    scene_error(tmp_path, scene_text(**parts), culprit)
+
+
+def test_file_and_shape_together(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply(QUAD_V, QUAD_F))
+    scene_error(tmp_path, scene_text(meshes=MESH + 'file = "m.ply"\n'), "meshes[0]", "exactly one of")
+
+
+def test_unknown_shape(tmp_path):
+    scene_error(tmp_path, scene_text(meshes=MESH.replace('"quad"', '"cone"')), "meshes[0].shape", "'cone'")
+
+
+# ----------------------------------------------------------------------------- external files
+def test_missing_mesh_file_relative_path(tmp_path):
+    message = scene_error(tmp_path, scene_text(meshes=mesh_file("meshes/nope.ply", 'material = "white"')),
+                          "meshes[0].file", "not found")
+    assert str(tmp_path / "meshes" / "nope.ply") in message  # where it looked
+
+
+def test_missing_mesh_file_relative_to_the_scene_not_the_cwd(tmp_path, monkeypatch):
+    """A relative path is resolved beside the scene file, whatever the current directory."""
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "m.ply").write_text(ascii_ply(QUAD_V, QUAD_F))
+    monkeypatch.chdir(tmp_path)
+    scene = load_scene(write(tmp_path / "sub", scene_text(meshes=mesh_file("m.ply", 'material = "white"'))))
+    assert scene.polygons == 2
+
+
+def test_missing_mesh_file_in_explicit_data_dir(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    message = scene_error(tmp_path, scene_text(meshes=mesh_file("data:meshes/nope.ply", 'material = "white"')),
+                          "meshes[0].file", "'data:meshes/nope.ply'", "not found", data_dir=data)
+    assert str(data / "meshes" / "nope.ply") in message
+    assert "data directory" in message
+
+
+def test_data_path_with_a_missing_data_dir_from_the_environment(tmp_path, monkeypatch):
+    missing = tmp_path / "no-such-data"
+    monkeypatch.setenv(data_module.ENV_VAR, str(missing))
+    scene_error(tmp_path, scene_text(meshes=mesh_file("data:meshes/nope.ply", 'material = "white"')),
+                "meshes[0].file", "'data:meshes/nope.ply'", str(missing), "does not exist",
+                "--data-dir", data_module.ENV_VAR)
+
+
+def test_data_path_with_no_data_directory_at_all(tmp_path, monkeypatch):
+    monkeypatch.delenv(data_module.ENV_VAR, raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert data_module.data_dir() is None  # tmp_path has no shared/scenes-data above it
+    scene_error(tmp_path, scene_text(meshes=mesh_file("data:meshes/m.ply", 'material = "white"')),
+                "meshes[0].file", "'data:meshes/m.ply'", "needs the data directory", "--data-dir",
+                data_module.ENV_VAR)
+
+
+def test_data_path_with_no_data_directory_uses_the_fallback(tmp_path, monkeypatch):
+    monkeypatch.delenv(data_module.ENV_VAR, raising=False)
+    monkeypatch.chdir(tmp_path)
+    text = scene_text(meshes=mesh_file("data:meshes/m.ply", 'material = "white"\n'
+                                       'fallback = { shape = "box", min = [0, 0, 0], max = [1, 1, 1] }'))
+    assert load(tmp_path, text).polygons == 12
+
+
+def test_data_path_is_read_from_the_data_directory(tmp_path, monkeypatch):
+    data = tmp_path / "data"
+    (data / "meshes").mkdir(parents=True)
+    (data / "meshes" / "m.ply").write_text(ascii_ply(QUAD_V, QUAD_F))
+    text = scene_text(meshes=mesh_file("data:meshes/m.ply", 'material = "white"'))
+    assert load(tmp_path, text, data_dir=data).polygons == 2
+    monkeypatch.setenv(data_module.ENV_VAR, str(data))
+    assert load(tmp_path, text).polygons == 2
+
+
+def _random_bytes(n=4096, seed=7) -> bytes:
+    return np.random.default_rng(seed).bytes(n)
+
+
+@pytest.mark.parametrize("name, content", [
+    ("m.ply", _random_bytes()),
+    ("m.obj", _random_bytes()),
+    ("m.stl", _random_bytes()),
+    ("m.off", _random_bytes()),
+    ("m.ply.gz", _random_bytes()),  # not gzip at all
+    ("m.ply.gz", gzip.compress(_random_bytes())),  # gzip of garbage
+    ("m.obj", b""),
+    ("m.ply", b"ply\nformat ascii 1.0\nelement vertex 3\n"),  # header cut short
+    ("m.zip", _random_bytes()),
+])
+def test_corrupt_mesh_file(tmp_path, name, content):
+    (tmp_path / name).write_bytes(content)
+    extra = 'material = "white"' + ('\nmember = "m.ply"' if name.endswith(".zip") else "")
+    scene_error(tmp_path, scene_text(meshes=mesh_file(name, extra)), "meshes[0].file", name)
+
+
+def test_text_file_with_no_triangles(tmp_path):
+    (tmp_path / "m.obj").write_text("# nothing here\nv 0 0 0\n")
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.obj", 'material = "white"')),
+                "meshes[0].file", "m.obj", "no triangles")
+
+
+def test_ply_with_face_indices_outside_the_vertices(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply(QUAD_V, [[0, 1, 2], [0, 2, 9]]))
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.ply", 'material = "white"')),
+                "meshes[0].file", "m.ply", "face indices")
+
+
+def test_obj_with_face_indices_outside_the_vertices(tmp_path):
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.obj", 'material = "white"')), "meshes[0].file", "m.obj")
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf"])
+def test_ply_with_non_finite_vertex(tmp_path, bad):
+    vertices = [row[:] for row in QUAD_V]
+    vertices[2][1] = bad
+    (tmp_path / "m.ply").write_text(ascii_ply(vertices, QUAD_F))
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.ply", 'material = "white"')),
+                "meshes[0].file", "vertex 2", "not finite")
+
+
+def test_obj_with_nan_vertex(tmp_path):
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 nan 0\nf 1 2 3\n")
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.obj", 'material = "white"')),
+                "meshes[0].file", "vertex 2", "not finite")
+
+
+@pytest.mark.parametrize("transform, culprit", [
+    ("{ scale = nan }", "transform.scale"),
+    ("{ scale = [1, inf, 1] }", "transform.scale"),
+    ("{ translate = [0, 0, nan] }", "transform.translate"),
+    ("{ rotate_deg = [inf, 0, 0] }", "transform.rotate_deg"),
+    ("{ scale = 0 }", "transform.scale"),
+    ("{ scale = [1, 0, 1] }", "transform.scale"),
+])
+def test_bad_transform_value(tmp_path, transform, culprit):
+    scene_error(tmp_path, scene_text(meshes=MESH + f"transform = {transform}\n"), f"meshes[0].{culprit}")
+
+
+def test_huge_transform_overflowing_to_inf(tmp_path):
+    """Finite parameters, infinite vertices: caught after the transform."""
+    scene_error(tmp_path, scene_text(meshes=MESH + "transform = { scale = 1e308, translate = [1e308, 0, 0] }\n"),
+                "meshes[0].shape", "not finite")
+
+
+def test_all_degenerate_mesh(tmp_path):
+    collinear = MESH.replace("corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]",
+                             "corners = [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]")
+    scene_error(tmp_path, scene_text(meshes=collinear), "degenerate")
+
+
+def test_all_degenerate_mesh_file(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply([[0, 0, 0], [1, 1, 1], [2, 2, 2], [0, 0, 0]], QUAD_F))
+    scene_error(tmp_path, scene_text(meshes=mesh_file("m.ply", 'material = "white"')), "degenerate")
+
+
+def test_degenerate_triangles_are_dropped_beside_good_ones(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply(QUAD_V + [[5, 5, 5]], QUAD_F + [[4, 4, 4], [0, 1, 1]]))
+    assert load(tmp_path, scene_text(meshes=mesh_file("m.ply", 'material = "white"'))).polygons == 2
+
+
+def test_area_light_with_zero_area(tmp_path):
+    flat = AREA_LIGHT.replace("corners = [[-0.5, -0.5, 1], [-0.5, 0.5, 1], [0.5, 0.5, 1], [0.5, -0.5, 1]]",
+                              "corners = [[0, 0, 1], [1, 0, 1], [2, 0, 1], [3, 0, 1]]")
+    scene_error(tmp_path, scene_text(lights=flat), "lights[0].shape", "zero area")
+
+
+def test_no_geometry(tmp_path):
+    scene_error(tmp_path, scene_text(meshes=""), "no geometry")
+
+
+# ----------------------------------------------------------------------------- lights
+@pytest.mark.parametrize("lights", ["", "lights = []"])
+def test_zero_lights(tmp_path, lights):
+    if lights:
+        scene_error(tmp_path, scene_text(top=lights, lights=""), "no lights")
+    else:
+        scene_error(tmp_path, scene_text(lights=""), "no lights")
+
+
+def test_unknown_light_type(tmp_path):
+    scene_error(tmp_path, scene_text(lights=LIGHT.replace('"point"', '"spot"')), "lights[0].type", "'spot'")
+
+
+@pytest.mark.parametrize("lights, culprit", [
+    (AREA_LIGHT.replace("radiance = 1.0", "radiance = [1, -1, 1]"), "lights[0].radiance"),
+    (AREA_LIGHT.replace("radiance = 1.0", "radiance = -2"), "lights[0].radiance"),
+    (LIGHT.replace("intensity = 1.0", "intensity = -1.0"), "lights[0].intensity"),
+    ('[[lights]]\ntype = "directional"\ndirection = [0, 0, 1]\nirradiance = [0, 0, -0.1]\n', "lights[0].irradiance"),
+])
+def test_negative_emission(tmp_path, lights, culprit):
+    scene_error(tmp_path, scene_text(lights=lights), culprit, ">= 0")
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan", "[1, nan, 1]", "[1, 1, inf]"])
+def test_non_finite_intensity(tmp_path, value):
+    scene_error(tmp_path, scene_text(lights=LIGHT.replace("intensity = 1.0", f"intensity = {value}")),
+                "lights[0].intensity", "finite")
+
+
+@pytest.mark.parametrize("key, value", [("radiance", "inf"), ("vpls", "0"), ("vpls", "-5")])
+def test_bad_area_light_value(tmp_path, key, value):
+    lines = [line for line in AREA_LIGHT.splitlines() if not line.startswith(key)]
+    scene_error(tmp_path, scene_text(lights="\n".join(lines) + f"\n{key} = {value}\n"), f"lights[0].{key}")
+
+
+def test_zero_direction(tmp_path):
+    light = '[[lights]]\ntype = "directional"\ndirection = [0, 0, 0]\nirradiance = 1\n'
+    scene_error(tmp_path, scene_text(lights=light), "lights[0].direction", "non-zero")
+
+
+def _envmap(file: str, extra: str = "") -> str:
+    return f'[[lights]]\ntype = "envmap"\nfile = "{file}"\n{extra}\n'
+
+
+def test_unsupported_envmap_format(tmp_path):
+    from coherent_lightcuts import film
+
+    film.write_png(tmp_path / "sky.png", np.full((4, 8, 3), 0.5, np.float32))
+    scene_error(tmp_path, scene_text(lights=_envmap("sky.png")), "lights[0].file", "sky.png", ".png", "unsupported")
+
+
+def test_missing_envmap(tmp_path):
+    message = scene_error(tmp_path, scene_text(lights=_envmap("sky.exr")), "lights[0].file", "sky.exr", "not found")
+    assert str(tmp_path / "sky.exr") in message
+
+
+@pytest.mark.parametrize("name", ["sky.exr", "sky.hdr"])
+def test_corrupt_envmap(tmp_path, name):
+    (tmp_path / name).write_bytes(_random_bytes(2000))
+    scene_error(tmp_path, scene_text(lights=_envmap(name)), "lights[0].file", name, "could not read")
+
+
+def test_envmap_with_negative_radiance(tmp_path):
+    from coherent_lightcuts import film
+
+    image = np.full((4, 8, 3), 0.5, np.float32)
+    image[1, 2, 0] = -1
+    film.write_exr(tmp_path / "sky.exr", image)
+    scene_error(tmp_path, scene_text(lights=_envmap("sky.exr")), "lights[0].file", "sky.exr", ">= 0")
+
+
+@pytest.mark.parametrize("extra, culprit", [
+    ('layout = "z-up"', "lights[0].layout"),
+    ("scale = -1", "lights[0].scale"),
+    ("scale = inf", "lights[0].scale"),
+    ("vpls = 0", "lights[0].vpls"),
+    ("rotate_deg = [0, 90]", "lights[0].rotate_deg"),
+])
+def test_bad_envmap_key(tmp_path, extra, culprit):
+    from coherent_lightcuts import film
+
+    film.write_exr(tmp_path / "sky.exr", np.full((4, 8, 3), 0.5, np.float32))
+    scene_error(tmp_path, scene_text(lights=_envmap("sky.exr", extra)), culprit)
+
+
+def test_good_envmap_loads(tmp_path):
+    from coherent_lightcuts import film
+
+    film.write_exr(tmp_path / "sky.exr", np.full((4, 8, 3), 0.5, np.float32))
+    scene = load(tmp_path, scene_text(lights=_envmap("sky.exr", "scale = 2\nvpls = 8")))
+    (env,) = scene.envmaps
+    assert env.radiance.shape == (4, 8, 3)
+    np.testing.assert_array_equal(env.radiance, 1.0)
+    assert env.vpls == 8
+
+
+# ----------------------------------------------------------------------------- materials, camera, render
+def test_material_not_defined(tmp_path):
+    scene_error(tmp_path, scene_text(meshes=MESH.replace('"white"', '"black"')),
+                "meshes[0].material", "'black'", "not defined", "white")
+
+
+def test_area_light_material_not_defined(tmp_path):
+    scene_error(tmp_path, scene_text(lights=AREA_LIGHT + 'material = "black"\n'),
+                "lights[0].material", "'black'", "not defined")
+
+
+@pytest.mark.parametrize("materials, culprit", [
+    ("[materials.white]\ndiffuse = 1.5\n", "materials.white.diffuse"),
+    ("[materials.white]\ndiffuse = -0.1\n", "materials.white.diffuse"),
+    ("[materials.white]\nspecular = [0, 0, 2]\n", "materials.white.specular"),
+    ("[materials.white]\nexponent = -1\n", "materials.white.exponent"),
+    ("[materials.white]\nexponent = nan\n", "materials.white.exponent"),
+    ("[materials.white]\ndiffuse = { wavelengths_nm = [400, 700] }\n", "materials.white.diffuse.values"),
+    ("[materials.white]\ndiffuse = { wavelengths_nm = [400, 500], values = [0.5] }\n", "materials.white.diffuse"),
+])
+def test_bad_material(tmp_path, materials, culprit):
+    scene_error(tmp_path, scene_text(materials=materials), culprit)
+
+
+def test_camera_look_at_equals_position(tmp_path):
+    scene_error(tmp_path, scene_text(camera=CAMERA.replace("look_at = [0, 0, 0]", "look_at = [0, 0, 3]")),
+                "camera.look_at", "position")
+
+
+@pytest.mark.parametrize("up", ["[0, 0, 1]", "[0, 0, -5]", "[0, 0, 0]"])
+def test_camera_up_parallel_to_view(tmp_path, up):
+    scene_error(tmp_path, scene_text(camera=CAMERA + f"up = {up}\n"), "camera.up", "parallel")
+
+
+@pytest.mark.parametrize("key, value", [("width", "0"), ("width", "-1"), ("height", "0"),
+                                        ("fov_deg", "0"), ("fov_deg", "180")])
+def test_bad_camera_value(tmp_path, key, value):
+    lines = [line for line in CAMERA.splitlines() if not line.startswith(key)]
+    scene_error(tmp_path, scene_text(camera="\n".join(lines) + f"\n{key} = {value}\n"), f"camera.{key}")
+
+
+def test_unknown_render_method(tmp_path):
+    scene_error(tmp_path, scene_text(render="[render]\nmethod = 'fast'\n"), "render.method", "'fast'", "brute")
+
+
+@pytest.mark.parametrize("key, value", [("error", "-0.1"), ("error", "nan"), ("max_cut", "0"), ("block", "0"),
+                                        ("seed", "-1"), ("indirect_vpls", "-1")])
+def test_bad_render_value(tmp_path, key, value):
+    scene_error(tmp_path, scene_text(render=f"[render]\n{key} = {value}\n"), f"render.{key}")
+
+
+def test_render_settings_are_read(tmp_path):
+    scene = load(tmp_path, scene_text(render="[render]\nerror = 0.05\nmax_cut = 50\nblock = 8\nseed = 3\n"))
+    s = scene.render
+    assert (s.method, s.error, s.max_cut, s.block, s.seed, s.indirect_vpls) == ("brute", 0.05, 50, 8, 3, 0)
+
+
+# ----------------------------------------------------------------------------- good files: primitives
+def _only(tmp_path, meshes: str):
+    return load(tmp_path, scene_text(meshes=meshes)).geometry
+
+
+def _outward(geometry, centre) -> np.ndarray:
+    """Per face: normal · (centroid − centre)."""
+    centroids = geometry.vertices[geometry.faces].mean(axis=1)
+    return np.einsum("ij,ij->i", geometry.face_normals, centroids - np.asarray(centre, float))
+
+
+def test_quad(tmp_path):
+    g = _only(tmp_path, MESH)
+    assert len(g.faces) == 2
+    np.testing.assert_allclose(g.face_normals, [[0, 0, 1]] * 2, atol=1e-12)  # right-hand rule
+
+
+def test_quad_reversed_corners_flip_the_normal(tmp_path):
+    g = _only(tmp_path, MESH.replace("[[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]",
+                                     "[[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]"))
+    np.testing.assert_allclose(g.face_normals, [[0, 0, -1]] * 2, atol=1e-12)
+
+
+def test_quads(tmp_path):
+    corners = ("[[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]],"
+               " [[0, 0, 0], [0, 0, 1], [0, 1, 1], [0, 1, 0]],"
+               " [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]]]")
+    g = _only(tmp_path, f'[[meshes]]\nshape = "quads"\ncorners = {corners}\nmaterial = "white"\n')
+    assert len(g.faces) == 3 * 2
+    np.testing.assert_allclose(g.face_normals, [[0, 0, 1]] * 2 + [[-1, 0, 0]] * 2 + [[0, -1, 0]] * 2, atol=1e-12)
+
+
+def test_box(tmp_path):
+    g = _only(tmp_path, '[[meshes]]\nshape = "box"\nmin = [0, 0, 0]\nmax = [1, 2, 3]\nmaterial = "white"\n')
+    assert len(g.faces) == 12
+    assert np.all(_outward(g, [0.5, 1, 1.5]) > 0)
+    n = g.face_normals
+    assert np.allclose(np.abs(n).max(axis=1), 1) and np.allclose(np.linalg.norm(n, axis=1), 1)
+    # each of the six axis directions appears on two triangles
+    directions, counts = np.unique(np.round(n).astype(int), axis=0, return_counts=True)
+    assert len(directions) == 6 and np.all(counts == 2)
+    np.testing.assert_allclose(g.vertices.min(axis=0), [0, 0, 0])
+    np.testing.assert_allclose(g.vertices.max(axis=0), [1, 2, 3])
+
+
+def test_box_with_max_not_above_min(tmp_path):
+    scene_error(tmp_path, scene_text(meshes='[[meshes]]\nshape = "box"\nmin = [0, 0, 0]\nmax = [1, 0, 1]\n'
+                                            'material = "white"\n'), "meshes[0].max")
+
+
+def test_sphere(tmp_path):
+    g = _only(tmp_path, '[[meshes]]\nshape = "sphere"\ncenter = [1, 2, 3]\nradius = 0.5\nsubdivisions = 2\n'
+                        'material = "white"\n')
+    assert len(g.faces) == 320
+    np.testing.assert_allclose(np.linalg.norm(g.vertices - [1, 2, 3], axis=1), 0.5, rtol=1e-12)
+    assert np.all(_outward(g, [1, 2, 3]) > 0)
+
+
+def test_sphere_default_subdivisions(tmp_path):
+    g = _only(tmp_path, '[[meshes]]\nshape = "sphere"\ncenter = [0, 0, 0]\nradius = 1\nmaterial = "white"\n')
+    assert len(g.faces) == 1280  # README: default 3
+
+
+@pytest.mark.parametrize("extra, culprit", [("radius = 0", "meshes[0].radius"), ("radius = -1", "meshes[0].radius"),
+                                            ("radius = 1\nsubdivisions = 10", "meshes[0].subdivisions")])
+def test_bad_sphere(tmp_path, extra, culprit):
+    scene_error(tmp_path, scene_text(meshes=f'[[meshes]]\nshape = "sphere"\ncenter = [0, 0, 0]\n{extra}\n'
+                                            'material = "white"\n'), culprit)
+
+
+# ----------------------------------------------------------------------------- transforms
+TRANSFORM_QUAD = """[[meshes]]
+shape = "quad"
+corners = [[1, 2, 3], [2, 2, 3], [2, 3, 3], [1, 3, 3]]
+material = "white"
+"""
+
+
+def test_transform_order_scale_rotate_xyz_translate(tmp_path):
+    """(1, 2, 3) scaled by (2, 3, 4) is (2, 6, 12); 90° about x: (2, −12, 6); about y: (6, −12, −2);
+    about z: (12, 6, −2); translated by (10, 20, 30): (22, 26, 28). Any other order differs."""
+    g = _only(tmp_path, TRANSFORM_QUAD + "transform = { scale = [2, 3, 4], rotate_deg = [90, 90, 90], "
+                                         "translate = [10, 20, 30] }\n")
+    np.testing.assert_allclose(g.vertices[0], [22, 26, 28], atol=1e-12)
+    np.testing.assert_allclose(g.vertices[2], [22, 29, 26], atol=1e-12)  # (2, 3, 3) the same way
+
+
+def test_transform_single_rotations_follow_the_right_hand_rule(tmp_path):
+    for rotate, expected in (("[90, 0, 0]", [1, -3, 2]), ("[0, 90, 0]", [3, 2, -1]), ("[0, 0, 90]", [-2, 1, 3])):
+        g = _only(tmp_path, TRANSFORM_QUAD + f"transform = {{ rotate_deg = {rotate} }}\n")
+        np.testing.assert_allclose(g.vertices[0], expected, atol=1e-12, err_msg=rotate)
+
+
+def test_transform_scalar_scale(tmp_path):
+    g = _only(tmp_path, TRANSFORM_QUAD + "transform = { scale = 2 }\n")
+    np.testing.assert_allclose(g.vertices[0], [2, 4, 6])
+
+
+@pytest.mark.parametrize("scale", ["-1", "[-1, 1, 1]", "[1, -2, 1]", "[-1, -1, -1]", "[-1, -1, 1]"])
+def test_mirrored_box_keeps_outward_normals(tmp_path, scale):
+    g = _only(tmp_path, '[[meshes]]\nshape = "box"\nmin = [0, 0, 0]\nmax = [1, 2, 3]\nmaterial = "white"\n'
+                        f"transform = {{ scale = {scale}, translate = [5, 0, 0] }}\n")
+    centre = g.vertices.mean(axis=0)
+    assert np.all(_outward(g, centre) > 0), scale
+
+
+def test_area_light_transform_and_one_sided_normal(tmp_path):
+    scene = load(tmp_path, scene_text(lights=AREA_LIGHT + "transform = { translate = [0, 0, 1] }\n"))
+    (light,) = scene.area_lights
+    np.testing.assert_allclose(light.triangles[..., 2], 2.0)
+    emitting = scene.geometry.face_emission.any(axis=1)
+    np.testing.assert_allclose(scene.geometry.face_normals[emitting], [[0, 0, -1]] * 2, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- mesh files
+MTL = """newmtl red
+Kd 0.8 0.1 0.1
+Ks 0.2 0.2 0.2
+Ns 50
+newmtl glossy
+Kd 0.1 0.2 0.3
+Ks 0.5 0.4 0.3
+Ns 200
+"""
+OBJ = """mtllib two.mtl
+v 0 0 0
+v 1 0 0
+v 1 1 0
+v 0 1 0
+v 0 0 1
+v 1 0 1
+v 1 1 1
+v 0 1 1
+usemtl red
+f 1 2 3
+f 1 3 4
+usemtl glossy
+f 5 6 7
+f 5 7 8
+"""
+
+
+def test_obj_with_mtl_gives_per_face_materials(tmp_path):
+    (tmp_path / "two.obj").write_text(OBJ)
+    (tmp_path / "two.mtl").write_text(MTL)
+    scene = load(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj")))
+    g = scene.geometry
+    assert len(g.faces) == 4
+    by_name = {m.name: m for m in scene.materials}
+    np.testing.assert_allclose(by_name["red"].diffuse, [0.8, 0.1, 0.1])
+    np.testing.assert_allclose(by_name["red"].specular, [0.2, 0.2, 0.2])
+    assert by_name["red"].exponent == 50
+    np.testing.assert_allclose(by_name["glossy"].diffuse, [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(by_name["glossy"].specular, [0.5, 0.4, 0.3])
+    assert by_name["glossy"].exponent == 200
+    z = g.vertices[g.faces].mean(axis=1)[:, 2]
+    names = np.array([scene.materials[i].name for i in g.face_material])
+    assert list(names[z < 0.5]) == ["red", "red"]
+    assert list(names[z > 0.5]) == ["glossy", "glossy"]
+
+
+def test_obj_material_key_overrides_the_mtl(tmp_path):
+    (tmp_path / "two.obj").write_text(OBJ)
+    (tmp_path / "two.mtl").write_text(MTL)
+    scene = load(tmp_path, scene_text(meshes=mesh_file("two.obj", 'material = "white"')))
+    assert {scene.materials[i].name for i in scene.geometry.face_material} == {"white"}
+
+
+def test_obj_without_its_mtl_needs_a_material(tmp_path):
+    (tmp_path / "two.obj").write_text(OBJ)  # two.mtl is missing
+    scene_error(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj")), "meshes[0].material", "MTL")
+
+
+def test_gzipped_ply_loads(tmp_path):
+    vertices = [[0, 0, 0], [2, 0, 0], [2, 3, 0], [0, 3, 0]]
+    (tmp_path / "m.ply").write_text(ascii_ply(vertices, QUAD_F))
+    (tmp_path / "m.ply.gz").write_bytes(gzip.compress(ascii_ply(vertices, QUAD_F).encode()))
+    plain = _only(tmp_path, mesh_file("m.ply", 'material = "white"'))
+    packed = _only(tmp_path, mesh_file("m.ply.gz", 'material = "white"'))
+    assert len(packed.faces) == 2
+    np.testing.assert_array_equal(packed.vertices, plain.vertices)
+    np.testing.assert_array_equal(packed.faces, plain.faces)
+    np.testing.assert_allclose(packed.vertices, vertices)
+
+
+def test_binary_stl_loads(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=[1, 1, 1]).export(tmp_path / "box.stl")
+    assert _only(tmp_path, mesh_file("box.stl", 'material = "white"')).faces.shape == (12, 3)
+
+
+# ----------------------------------------------------------------------------- built-in scenes
+def test_unknown_builtin_scene_lists_the_builtin_names(tmp_path, monkeypatch):
+    folder = tmp_path / "builtin"
+    folder.mkdir()
+    write(folder, scene_text(), "alpha.toml")
+    write(folder, scene_text(), "beta.toml")
+    monkeypatch.setattr(scene_module, "builtin_scenes_dir", lambda: folder)
+    monkeypatch.setattr(data_module, "builtin_scenes_dir", lambda: folder)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SceneError) as info:
+        load_scene("gamma")
+    message = str(info.value)
+    assert "gamma" in message and "built-in" in message and "alpha, beta" in message
+    assert load_scene("alpha").name == "alpha"
+
+
+def test_unknown_builtin_scene_lists_the_shipped_names(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SceneError) as info:
+        load_scene("no-such-scene-xyz")
+    message = str(info.value)
+    assert "no-such-scene-xyz" in message and "built-in" in message
+    for name in data_module.builtin_scene_names():
+        assert name in message
+
+
+def test_zip_member_loads(tmp_path):
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "pack.zip", "w") as z:
+        z.writestr("inner/m.ply", ascii_ply(QUAD_V, QUAD_F))
+    g = _only(tmp_path, mesh_file("pack.zip", 'material = "white"\nmember = "inner/m.ply"'))
+    np.testing.assert_allclose(g.vertices, QUAD_V)
+
+
+@pytest.mark.parametrize("member, culprits", [(None, ["meshes[0].member", "is required"]),
+                                              ("nope.ply", ["meshes[0].member", "'nope.ply'", "inner/m.ply"])])
+def test_zip_member_missing(tmp_path, member, culprits):
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "pack.zip", "w") as z:
+        z.writestr("inner/m.ply", ascii_ply(QUAD_V, QUAD_F))
+    extra = 'material = "white"' + (f'\nmember = "{member}"' if member else "")
+    scene_error(tmp_path, scene_text(meshes=mesh_file("pack.zip", extra)), *culprits)
