@@ -84,11 +84,6 @@ def scene_file(tmp_path) -> Path:
     return path
 
 
-def read_png(path) -> np.ndarray:
-    from PIL import Image
-
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"))
 
 
 # ----------------------------------------------------------------------------- render
@@ -105,10 +100,10 @@ def test_render_writes_exr_png_and_stats_matching_the_api(tmp_path, scene_file):
     assert image.max() > 0
     np.testing.assert_array_equal(image, expected.image)
 
-    pixels = read_png(png)
+    pixels = film.read_png(png)
     assert pixels.shape == (30, 40, 3)
     film.write_png(tmp_path / "api.png", expected.image)
-    np.testing.assert_array_equal(pixels, read_png(tmp_path / "api.png"))
+    np.testing.assert_array_equal(pixels, film.read_png(tmp_path / "api.png"))
 
     s = json.loads(stats.read_text())
     assert DESIGN_KEYS <= set(s), DESIGN_KEYS - set(s)

@@ -16,12 +16,6 @@ def srgb_encode(x):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
 
 
-def read_png(path) -> np.ndarray:
-    from PIL import Image
-
-    with Image.open(path) as im:
-        assert im.mode == "RGB"
-        return np.asarray(im)
 
 
 # ----------------------------------------------------------------------------- EXR
@@ -83,7 +77,7 @@ def test_png_of_an_all_black_image(tmp_path):
     image = np.zeros((6, 9, 3), np.float32)
     assert film.auto_exposure(image) == 0.0
     film.write_png(tmp_path / "a.png", image)
-    pixels = read_png(tmp_path / "a.png")
+    pixels = film.read_png(tmp_path / "a.png")
     assert pixels.shape == (6, 9, 3) and pixels.dtype == np.uint8
     assert np.all(pixels == 0)
 
@@ -96,7 +90,7 @@ def test_constant_image_maps_to_mid_grey_with_auto_exposure(tmp_path, value):
     np.testing.assert_allclose(display, srgb_encode(0.18), atol=1e-4)
     assert abs(display[0, 0, 0] - 0.4614) < 2e-3
     film.write_png(tmp_path / "a.png", image)
-    pixels = read_png(tmp_path / "a.png")
+    pixels = film.read_png(tmp_path / "a.png")
     assert pixels.shape == (4, 6, 3)
     assert np.all(pixels == 118)  # 0.4614 * 255 = 117.65, rounded (not truncated)
 
@@ -122,7 +116,7 @@ def test_png_with_non_finite_pixels(tmp_path):
     assert np.all(np.isfinite(display)) and display.min() >= 0 and display.max() <= 1
     np.testing.assert_allclose(display[1:], srgb_encode(0.18), atol=1e-4)
     film.write_png(tmp_path / "a.png", image)
-    assert read_png(tmp_path / "a.png").shape == (3, 3, 3)
+    assert film.read_png(tmp_path / "a.png").shape == (3, 3, 3)
 
 
 def test_png_is_oriented_row_0_at_the_top(tmp_path):
@@ -130,7 +124,7 @@ def test_png_is_oriented_row_0_at_the_top(tmp_path):
     image[0, :, 0] = 1.0  # top row red
     image[:, -1, 2] = 1.0  # right column blue
     film.write_png(tmp_path / "a.png", image, exposure=0.0)
-    pixels = read_png(tmp_path / "a.png")
+    pixels = film.read_png(tmp_path / "a.png")
     assert np.all(pixels[0, :-1] == [255, 0, 0]) and np.all(pixels[1:, -1] == [0, 0, 255])
     assert np.all(pixels[1:, :-1] == 0)
 

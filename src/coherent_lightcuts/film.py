@@ -93,6 +93,22 @@ def write_png(path, image, exposure: float | None = None) -> None:
             out.close()
 
 
+def read_png(path) -> np.ndarray:
+    """(h, w, 3) uint8 pixels of an 8-bit RGB image (e.g. a preview written by write_png)."""
+    import OpenImageIO as oiio
+
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        raise OSError(f"{path}: cannot read: {oiio.geterror().strip()}")
+    try:
+        pixels = image.read_image(format=oiio.UINT8)
+    finally:
+        image.close()
+    if pixels is None or pixels.ndim != 3 or pixels.shape[2] < 3:
+        raise OSError(f"{path}: not an RGB image")
+    return np.ascontiguousarray(pixels[..., :3])
+
+
 def write_stats(path, stats: dict) -> None:
     """Statistics as indented JSON (NumPy scalars and arrays converted)."""
     def plain(v):
