@@ -36,8 +36,8 @@ inline void project(const Box& b, Vec3 u, float& lo, float& hi) {
     const float x0 = u.x * b.lo.x, x1 = u.x * b.hi.x;
     const float y0 = u.y * b.lo.y, y1 = u.y * b.hi.y;
     const float z0 = u.z * b.lo.z, z1 = u.z * b.hi.z;
-    lo = std::fmin(x0, x1) + std::fmin(y0, y1) + std::fmin(z0, z1);
-    hi = std::fmax(x0, x1) + std::fmax(y0, y1) + std::fmax(z0, z1);
+    lo = fmin(x0, x1) + fmin(y0, y1) + fmin(z0, z1);
+    hi = fmax(x0, x1) + fmax(y0, y1) + fmax(z0, z1);
 }
 
 // Upper bound of cos(angle(axis, v)) over every non-zero v in box b; 1 if b holds 0.
@@ -45,7 +45,23 @@ inline void project(const Box& b, Vec3 u, float& lo, float& hi) {
 //   cos <= z_hi / sqrt(min x^2 + min y^2 + z_hi^2),
 // and with z_hi < 0 (every vector points away), cos <= z_hi / sqrt(max x^2 + max y^2 + z_hi^2).
 // The projections are widened by a few ulps so float rounding never makes it optimistic.
-inline float box_cos_bound(const Box& b, Vec3 axis) {
+inline float box_cos_bound(const Box& box, Vec3 axis) {
+    // The formula is scale-invariant. Bring very small or very large boxes to unit scale, by
+    // a power of two (exact), so that the squares below neither underflow (|v| < ~1e-19:
+    // the bound came out -inf, or below the true cosine) nor overflow (|v| > ~1e19: it came
+    // out 0). Boxes of ordinary size skip this.
+    Box b = box;
+    const float m = fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)),
+                              fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
+                         fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
+    if (m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m)) {
+        int ex;
+        std::frexp(m, &ex);
+        auto scale = [ex](Vec3 v) {
+            return Vec3{std::ldexp(v.x, -ex), std::ldexp(v.y, -ex), std::ldexp(v.z, -ex)};
+        };
+        b = {scale(b.lo), scale(b.hi)};
+    }
     Vec3 t, s;
     basis(axis, t, s);
     float xl, xh, yl, yh, zl, zh;
@@ -56,12 +72,12 @@ inline float box_cos_bound(const Box& b, Vec3 axis) {
                                  std::fabs(zl) + std::fabs(zh));
     xl -= slack; xh += slack; yl -= slack; yh += slack; zh += slack;
     if (zh >= 0.f) {
-        const float mx = (xl <= 0.f && xh >= 0.f) ? 0.f : std::fmin(xl * xl, xh * xh);
-        const float my = (yl <= 0.f && yh >= 0.f) ? 0.f : std::fmin(yl * yl, yh * yh);
+        const float mx = (xl <= 0.f && xh >= 0.f) ? 0.f : fmin(xl * xl, xh * xh);
+        const float my = (yl <= 0.f && yh >= 0.f) ? 0.f : fmin(yl * yl, yh * yh);
         const float den = std::sqrt(mx + my + zh * zh);
-        return den > 0.f ? std::fmin(1.f, zh / den) : 1.f;
+        return den > 0.f ? fmin(1.f, zh / den) : 1.f;
     }
-    const float mx = std::fmax(xl * xl, xh * xh), my = std::fmax(yl * yl, yh * yh);
+    const float mx = fmax(xl * xl, xh * xh), my = fmax(yl * yl, yh * yh);
     return zh / std::sqrt(mx + my + zh * zh);
 }
 
@@ -70,9 +86,9 @@ inline Box negate(const Box& b) { return {b.lo * -1.f, b.hi * -1.f}; }
 
 // Squared distance from x to the box (0 inside).
 inline float box_distance2(const Box& b, Vec3 x) {
-    const float dx = std::fmax(0.f, std::fmax(b.lo.x - x.x, x.x - b.hi.x));
-    const float dy = std::fmax(0.f, std::fmax(b.lo.y - x.y, x.y - b.hi.y));
-    const float dz = std::fmax(0.f, std::fmax(b.lo.z - x.z, x.z - b.hi.z));
+    const float dx = fmax(0.f, fmax(b.lo.x - x.x, x.x - b.hi.x));
+    const float dy = fmax(0.f, fmax(b.lo.y - x.y, x.y - b.hi.y));
+    const float dz = fmax(0.f, fmax(b.lo.z - x.z, x.z - b.hi.z));
     return dx * dx + dy * dy + dz * dz;
 }
 
@@ -82,8 +98,8 @@ inline Box normalized_box(const Box& b, float dmin, float dmax) {
     auto range = [&](float lo, float hi, float& out_lo, float& out_hi) {
         out_lo = lo >= 0.f ? lo / dmax : lo / dmin;
         out_hi = hi <= 0.f ? hi / dmax : hi / dmin;
-        out_lo = std::fmax(-1.f, out_lo);
-        out_hi = std::fmin(1.f, out_hi);
+        out_lo = fmax(-1.f, out_lo);
+        out_hi = fmin(1.f, out_hi);
     };
     Box u;
     range(b.lo.x, b.hi.x, u.lo.x, u.hi.x);
@@ -93,11 +109,15 @@ inline Box normalized_box(const Box& b, float dmin, float dmax) {
 }
 
 inline float box_max_distance(const Box& b, Vec3 x) {
-    const float dx = std::fmax(std::fabs(b.lo.x - x.x), std::fabs(b.hi.x - x.x));
-    const float dy = std::fmax(std::fabs(b.lo.y - x.y), std::fabs(b.hi.y - x.y));
-    const float dz = std::fmax(std::fabs(b.lo.z - x.z), std::fabs(b.hi.z - x.z));
+    const float dx = fmax(std::fabs(b.lo.x - x.x), std::fabs(b.hi.x - x.x));
+    const float dy = fmax(std::fabs(b.lo.y - x.y), std::fabs(b.hi.y - x.y));
+    const float dz = fmax(std::fabs(b.lo.z - x.z), std::fabs(b.hi.z - x.z));
     return std::sqrt(dx * dx + dy * dy + dz * dz);
 }
+
+// Absolute widening of boxes of unit vectors (8 float32 ulps of 1, ~1e-6): covers the
+// rounding of a normalisation (<= ~3 ulps), here and in the evaluation, with room to spare.
+constexpr float kUnitSlack = 8.f * 1.1920929e-7f;
 
 // A cluster as the bounds see it.
 struct ClusterBounds {
@@ -116,22 +136,24 @@ struct ClusterBounds {
 //   directional: G = 1
 inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
     if (c.kind == kDirectional) return 1.f;
-    const float d2 = std::fmax(box_distance2(c.box, x), sp.min_distance2);
+    const float d2 = fmax(box_distance2(c.box, x), sp.min_distance2);
     if (!(d2 > 0.f)) return INFINITY;
-    float g = 1.f / d2;
+    // The cosine factor divides (rather than multiplies 1 / d2): 1 / d2 overflows to inf
+    // for d2 < ~3e-39, and inf * 0 would make the bound NaN for a point just behind a cone.
+    float g = 1.f;
     if (c.kind == kOriented && c.cone_cos > 0.f) {
         // vectors from the light to the point: x - y, y in box  ->  box (x - hi, x - lo)
         const Box away{x - c.box.hi, x - c.box.lo};
         const float cos_theta = box_cos_bound(away, c.cone_axis);
         const float cos_beta = c.cone_cos;
         if (cos_theta < cos_beta) {  // theta_min > beta
-            const float sin_theta = std::sqrt(std::fmax(0.f, 1.f - cos_theta * cos_theta));
-            const float sin_beta = std::sqrt(std::fmax(0.f, 1.f - cos_beta * cos_beta));
+            const float sin_theta = std::sqrt(fmax(0.f, 1.f - cos_theta * cos_theta));
+            const float sin_beta = std::sqrt(fmax(0.f, 1.f - cos_beta * cos_beta));
             // cos(theta - beta); theta in (beta, pi]
-            g *= std::fmax(0.f, std::fmin(1.f, cos_theta * cos_beta + sin_theta * sin_beta));
+            g = fmax(0.f, fmin(1.f, cos_theta * cos_beta + sin_theta * sin_beta));
         }
     }
-    return g;
+    return g / d2;
 }
 
 // Upper bound of the material term M = f_r * cos_i (RGB) over every direction toward
@@ -139,7 +161,8 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
 //   diffuse:  rho_d / pi * cos_ub(n, W)
 //   glossy:   k_s * D_ub / (4 max(n.v, min_cos_view)), F <= 1, G <= 1, with
 //             D_ub = (e + 2) / (2 pi) * cos_ub(n, H)^e and H = box of (w + wo), w in the
-//             box of unit directions toward the cluster (Walter's half-angle bound).
+//             box of unit directions toward the cluster (Walter's half-angle bound),
+//             widened by kUnitSlack.
 // Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
 inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
                            const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
@@ -155,10 +178,18 @@ inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
             if (!(dmin > 0.f)) return {INFINITY, INFINITY, INFINITY};
             unit = normalized_box(toward, dmin, box_max_distance(c.box, x));
         }
-        const float cos_h = box_cos_bound(translate(unit, wo), n);
+        // H = unit + wo, widened by an absolute kUnitSlack: `unit` carries the rounding of
+        // the normalisation (a few ulps of 1) and so does the evaluation's w, while
+        // box_cos_bound's slack is relative to |H|. Where w + wo nearly cancels (grazing light
+        // from straight behind a grazing view) |H| << 1 and that rounding decides the
+        // direction of h; without the widening the bound fell far below the exact value.
+        Box h = translate(unit, wo);
+        h.lo = h.lo - Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
+        h.hi = h.hi + Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
+        const float cos_h = box_cos_bound(h, n);
         const float e = m.exponent[id];
-        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(std::fmax(0.f, cos_h), e);
-        const float nv = std::fmax(sp.min_cos_view, dot(n, wo));
+        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(fmax(0.f, cos_h), e);
+        const float nv = fmax(sp.min_cos_view, dot(n, wo));
         result = result + ks * (d_ub / (4.f * nv));
     }
     return result;

@@ -36,7 +36,7 @@ ShadowRayBatch all_pairs(const GatherPoints& points, const Materials& materials,
                 const float len = length(d);
                 if (!(len > 0.f)) continue;
                 dir = d * (1.f / len);
-                tfar = std::fmax(0.f, len - ray_offset);
+                tfar = fmax(0.f, len - ray_offset);
             }
             batch.point.push_back(static_cast<int32_t>(i));
             batch.contribution.insert(batch.contribution.end(), {c.x, c.y, c.z});

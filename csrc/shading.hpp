@@ -70,9 +70,10 @@ inline LightSample sample_vpl(const VPLs& vpls, std::size_t j, Vec3 x, const Sha
     const float dist = std::sqrt(dist2);
     if (!(dist > 0.f)) return {{0.f, 0.f, 0.f}, 0.f, 0.f};  // coincident: no direction
     const Vec3 wi = d * (1.f / dist);
-    float g = 1.f / std::fmax(dist2, sp.min_distance2);
-    if (vpls.kind[j] == kOriented) g *= std::fmax(0.f, -dot(load3(vpls.normal + 3 * j), wi));
-    return {wi, dist, g};
+    // The cosine divides rather than multiplies 1/d^2, which overflows to inf below
+    // d ~ 5e-20 m: inf * 0 would be NaN for a point just behind an oriented VPL.
+    const float cosine = vpls.kind[j] == kOriented ? fmax(0.f, -dot(load3(vpls.normal + 3 * j), wi)) : 1.f;
+    return {wi, dist, cosine / fmax(dist2, sp.min_distance2)};
 }
 
 // Material term M = f_r * cos_i (RGB) for unit directions wi (to light) and wo (to viewer).
@@ -88,12 +89,14 @@ inline Vec3 material_term(const Materials& m, int32_t id, Vec3 n, Vec3 wi, Vec3 
         const float hlen = length(hv);
         if (hlen > 0.f) {
             const Vec3 h = hv * (1.f / hlen);
-            const float nh = std::fmax(0.f, dot(n, h));
-            const float vh = std::fmax(1e-20f, dot(wo, h));
-            const float nv = std::fmax(sp.min_cos_view, dot(n, wo));
+            // Clamped to [0, 1]: normals are unit only to ~1e-7, and (n.h)^e at e = 1e4
+            // would otherwise exceed any bound built on cosines <= 1.
+            const float nh = fmin(1.f, fmax(0.f, dot(n, h)));
+            const float vh = fmax(1e-20f, dot(wo, h));
+            const float nv = fmax(sp.min_cos_view, dot(n, wo));
             const float e = m.exponent[id];
             const float distribution = (e + 2.f) / (2.f * kPi) * std::pow(nh, e);
-            const float masking = std::fmin(1.f, std::fmin(2.f * nh * nv / vh, 2.f * nh * cos_i / vh));
+            const float masking = fmin(1.f, fmin(2.f * nh * nv / vh, 2.f * nh * cos_i / vh));
             result = result + ks * (distribution * masking / (4.f * nv));
         }
     }

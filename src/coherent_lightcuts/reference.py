@@ -70,7 +70,7 @@ def unoccluded_contributions(points: GatherPoints, materials: dict, vpls: VPLSet
     e = materials["exponent"].astype(np.float64)[mat][:, None]
     h = wi + wo
     h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
-    nh = np.maximum(0.0, np.einsum("ijk,ijk->ij", n, h))
+    nh = np.clip(np.einsum("ijk,ijk->ij", n, h), 0.0, 1.0)
     vh = np.maximum(1e-20, np.einsum("ijk,ijk->ij", wo, h))
     nv = np.maximum(tolerances.MIN_COS_VIEW, np.einsum("ijk,ijk->ij", n, wo))
     distribution = (e + 2) / (2 * np.pi) * nh**e

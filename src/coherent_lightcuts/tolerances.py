@@ -20,3 +20,9 @@ DEGENERATE_AREA_RELATIVE = 1e-14
 
 #: Length below which a vector (normal, up, direction) is treated as zero.
 ZERO_LENGTH = 1e-12
+
+#: Angle (radians) added to the half-angle of every merged normal cone of a light tree
+#: before its cosine is stored (rounded down to float32). It covers the float32 rounding
+#: of the stored axis (~1e-7 rad) and of the VPL normals, so the stored cone contains
+#: every normal below it; it widens no cone measurably (cos changes by < 1e-6).
+CONE_MARGIN = 1e-6
