@@ -16,9 +16,53 @@ double seconds_since(Clock::time_point t0) {
 }  // namespace
 
 LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls,
-                             std::vector<Tree> trees, CutParams params)
+                             std::vector<Tree> trees, CutParams params, bool roots)
     : points_(points), materials_(materials), vpls_(vpls), trees_(std::move(trees)),
-      params_(params), state_(points.count) {}
+      params_(params), state_(points.count), roots_(roots) {}
+
+float LightcutsTile::threshold_at(const double L[3]) const {
+    return params_.error * fmax(0.f, luminance(L)) + params_.floor;
+}
+
+void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut,
+                         bool active) {
+    PointState& st = state_[i];
+    st.heap = std::move(heap);
+    std::make_heap(st.heap.begin(), st.heap.end());
+    st.pending.clear();
+    for (int c = 0; c < 3; ++c) st.L[c] = L[c];
+    st.cut = cut;
+    if (active && !st.active) ++active_;
+    if (!active && st.active) --active_;
+    st.active = active;
+}
+
+// The per-point error bound of a cluster with estimate mgv * I at point i.
+CutEntry LightcutsTile::entry(std::size_t i, int32_t tree, int32_t node, Vec3 mgv) {
+    const Tree& t = trees_[tree];
+    const Vec3 x = load3(points_.position + 3 * i);
+    const ClusterBounds c = t.bounds(node);
+    const Vec3 intensity = load3(t.intensity + 3 * node);
+    const Vec3 m = material_bound(materials_, points_.material[i], load3(points_.normal + 3 * i),
+                                  load3(points_.wo + 3 * i), c, x, params_.shading);
+    const float g = geometric_bound(c, x, params_.shading);
+    // Per channel, 0 wherever the material or the intensity is 0 (even if G is infinite).
+    const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
+    const Vec3 upper{times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+    const float est = luminance(mgv * intensity);
+    ++counters_.bound_evals;
+    return {fmax(est, luminance(upper) - est), tree, node, mgv, upper};  // paper eq. 6
+}
+
+void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree,
+                              std::vector<int32_t>& node) const {
+    for (std::size_t i = 0; i < state_.size(); ++i)
+        for (const CutEntry& e : state_[i].heap) {
+            point.push_back(static_cast<int32_t>(i));
+            tree.push_back(e.tree);
+            node.push_back(e.node);
+        }
+}
 
 float LightcutsTile::luminance(const double* c) const {
     return static_cast<float>(c[0] * params_.luminance.x + c[1] * params_.luminance.y +
@@ -41,38 +85,49 @@ void LightcutsTile::add_pending(std::size_t i, int32_t tree, int32_t node, Vec3 
     const Tree& t = trees_[tree];
     int64_t ray = -1;
     if (!reuse && max_component(mg * load3(t.intensity + 3 * node)) > 0.f) {
-        const int32_t j = t.rep[node];
-        const Vec3 x = load3(points_.position + 3 * i);
-        const Vec3 origin = x + load3(points_.geo_normal + 3 * i) * params_.ray_offset;
-        const Vec3 p = load3(vpls_.position + 3 * j);
-        Vec3 dir = p;
-        float tfar = INFINITY;
-        if (vpls_.kind[j] != kDirectional) {  // as in brute_force.cpp: stop short of the VPL
-            const Vec3 d = p - origin;
-            const float len = length(d);
-            dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
-            tfar = std::fmax(0.f, len - params_.ray_offset);
-        }
         ray = static_cast<int64_t>(rays_.size());
-        rays_.origin.insert(rays_.origin.end(), {origin.x, origin.y, origin.z});
-        rays_.direction.insert(rays_.direction.end(), {dir.x, dir.y, dir.z});
-        rays_.tfar.push_back(tfar);
+        append_shadow_ray(rays_, points_, vpls_, i, t.rep[node], params_.ray_offset);
     } else if (!reuse) {
         mg = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
     }
     state_[i].pending.push_back({tree, node, mg, ray, reuse});
 }
 
+void append_shadow_ray(ShadowRays& rays, const GatherPoints& points, const VPLs& vpls, std::size_t i,
+                       int32_t j, float ray_offset) {
+    const Vec3 x = load3(points.position + 3 * i);
+    const Vec3 origin = x + load3(points.geo_normal + 3 * i) * ray_offset;
+    const Vec3 p = load3(vpls.position + 3 * j);
+    Vec3 dir = p;
+    float tfar = INFINITY;
+    if (vpls.kind[j] != kDirectional) {  // as in brute_force.cpp
+        const Vec3 d = p - origin;
+        const float len = length(d);
+        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
+        tfar = fmax(0.f, len - ray_offset);
+    }
+    rays.origin.insert(rays.origin.end(), {origin.x, origin.y, origin.z});
+    rays.direction.insert(rays.direction.end(), {dir.x, dir.y, dir.z});
+    rays.tfar.push_back(tfar);
+}
+
+void LightcutsTile::start(std::size_t i) {
+    PointState& st = state_[i];
+    if (!st.active) ++active_;
+    st.active = true;
+    const std::size_t before = rays_.size();
+    for (std::size_t k = 0; k < trees_.size(); ++k) {
+        const int32_t root = static_cast<int32_t>(trees_[k].count) - 1;
+        add_pending(i, static_cast<int32_t>(k), root, contribution_mg(i, trees_[k], root), false);
+    }
+    counters_.shadow_rays += static_cast<int64_t>(rays_.size() - before);
+}
+
 const ShadowRays& LightcutsTile::begin() {
     const auto t0 = Clock::now();
     rays_.clear();
-    active_ = points_.count;
-    for (std::size_t i = 0; i < points_.count; ++i)
-        for (std::size_t k = 0; k < trees_.size(); ++k) {
-            const int32_t root = static_cast<int32_t>(trees_[k].count) - 1;
-            add_pending(i, static_cast<int32_t>(k), root, contribution_mg(i, trees_[k], root), false);
-        }
-    counters_.shadow_rays += static_cast<int64_t>(rays_.size());
+    if (roots_)
+        for (std::size_t i = 0; i < points_.count; ++i) start(i);
     counters_.estimate_s += seconds_since(t0);
     return rays_;
 }
@@ -93,25 +148,10 @@ void LightcutsTile::consume(std::size_t i, const uint8_t* occluded) {
 // Error phase: bound each new cluster; leaves are exact and leave the heap.
 void LightcutsTile::bound(std::size_t i) {
     PointState& st = state_[i];
-    const Vec3 x = load3(points_.position + 3 * i);
-    const Vec3 n = load3(points_.normal + 3 * i);
-    const Vec3 wo = load3(points_.wo + 3 * i);
     for (const Pending& p : st.pending) {
-        const Tree& t = trees_[p.tree];
-        if (t.is_leaf(p.node)) continue;
-        const ClusterBounds c = t.bounds(p.node);
-        const Vec3 intensity = load3(t.intensity + 3 * p.node);
-        const Vec3 m = material_bound(materials_, points_.material[i], n, wo, c, x, params_.shading);
-        const float g = geometric_bound(c, x, params_.shading);
-        // Per channel, 0 wherever the material or the intensity is 0 (even if G is infinite).
-        const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
-        const Vec3 upper{times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
-        const float est = luminance(p.mg * intensity);
-        const float key = std::fmax(est, luminance(upper) - est);  // paper eq. 6
-        st.heap.push_back({key, p.tree, p.node, p.mg, upper});
-        std::push_heap(st.heap.begin(), st.heap.end(),
-                       [](const Entry& a, const Entry& b) { return a.key < b.key; });
-        ++counters_.bound_evals;
+        if (trees_[p.tree].is_leaf(p.node)) continue;
+        st.heap.push_back(entry(i, p.tree, p.node, p.mg));
+        std::push_heap(st.heap.begin(), st.heap.end());
     }
     st.pending.clear();
 }
@@ -119,15 +159,14 @@ void LightcutsTile::bound(std::size_t i) {
 // Pick the next refinement, or finish the point.
 void LightcutsTile::select(std::size_t i) {
     PointState& st = state_[i];
-    const auto cmp = [](const Entry& a, const Entry& b) { return a.key < b.key; };
-    const float threshold = params_.error * std::fmax(0.f, luminance(st.L)) + params_.floor;
+    const float threshold = threshold_at(st.L);
     if (st.heap.empty() || st.cut >= params_.max_cut || !(st.heap.front().key > threshold)) {
         st.active = false;
         --active_;
         return;
     }
-    std::pop_heap(st.heap.begin(), st.heap.end(), cmp);
-    const Entry parent = st.heap.back();
+    std::pop_heap(st.heap.begin(), st.heap.end());
+    const CutEntry parent = st.heap.back();
     st.heap.pop_back();
     const Tree& t = trees_[parent.tree];
     const Vec3 est = parent.mgv * load3(t.intensity + 3 * parent.node);
@@ -167,17 +206,17 @@ const ShadowRays& LightcutsTile::advance(const uint8_t* occluded, std::size_t co
 
 void LightcutsTile::radiance(double* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i)
-        for (int c = 0; c < 3; ++c) out[3 * i + c] = std::fmax(0.0, state_[i].L[c]);
+        for (int c = 0; c < 3; ++c) out[3 * i + c] = std::max(0.0, state_[i].L[c]);
 }
 
 void LightcutsTile::error_bound(double* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) {
         double e[3] = {0, 0, 0};
-        for (const Entry& h : state_[i].heap) {
+        for (const CutEntry& h : state_[i].heap) {
             const Vec3 est = h.mgv * load3(trees_[h.tree].intensity + 3 * h.node);
-            e[0] += std::fmax(est.x, h.upper.x - est.x);
-            e[1] += std::fmax(est.y, h.upper.y - est.y);
-            e[2] += std::fmax(est.z, h.upper.z - est.z);
+            e[0] += fmax(est.x, h.upper.x - est.x);
+            e[1] += fmax(est.y, h.upper.y - est.y);
+            e[2] += fmax(est.z, h.upper.z - est.z);
         }
         for (int c = 0; c < 3; ++c) out[3 * i + c] = e[c];
     }
@@ -194,13 +233,13 @@ void LightcutsTile::largest_error(float* out) const {
 
 void LightcutsTile::threshold(float* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i)
-        out[i] = params_.error * std::fmax(0.f, luminance(state_[i].L)) + params_.floor;
+        out[i] = threshold_at(state_[i].L);
 }
 
 std::size_t LightcutsTile::memory_bytes() const {
     std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState);
     for (const PointState& s : state_)
-        bytes += s.heap.capacity() * sizeof(Entry) + s.pending.capacity() * sizeof(Pending);
+        bytes += s.heap.capacity() * sizeof(CutEntry) + s.pending.capacity() * sizeof(Pending);
     return bytes + (rays_.origin.capacity() + rays_.direction.capacity() + rays_.tfar.capacity()) * sizeof(float);
 }
 

@@ -48,18 +48,42 @@ struct ShadowRays {
     void clear() { origin.clear(); direction.clear(); tfar.clear(); }
 };
 
+// Appends the shadow ray from gather point i toward VPL j: from the point offset along
+// its geometric normal, stopping `ray_offset` short of a positional VPL (which lies on a
+// surface that would otherwise occlude its own light), unbounded toward a directional one.
+void append_shadow_ray(ShadowRays& rays, const GatherPoints& points, const VPLs& vpls, std::size_t i,
+                       int32_t j, float ray_offset);
+
 struct CutCounters {
     int64_t shadow_rays = 0, bound_evals = 0, refinements = 0;
     double estimate_s = 0, error_s = 0, rest_s = 0;
 };
 
+// A cluster on a cut that may still be refined (leaves are exact and leave the heap).
+struct CutEntry {
+    float key;            // luminance error bound max(L^, Y(U) - L^) (heap key)
+    int32_t tree, node;
+    Vec3 mgv;             // M * G * V at the representative, per unit intensity
+    Vec3 upper;           // U = M_ub * G_ub * I (RGB)
+};
+
+inline bool operator<(const CutEntry& a, const CutEntry& b) { return a.key < b.key; }
+
 class LightcutsTile {
 public:
+    // `roots`: start every point from the cut of the tree roots; otherwise points are idle
+    // until `seed` hands them a cut (Coherent Lightcuts' blocks of < 10 points).
     LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, std::vector<Tree> trees,
-                  CutParams params);
+                  CutParams params, bool roots = true);
+
+    // Starts point i from the cut of the tree roots (its rays join the current wave).
+    void start(std::size_t i);
+    // Gives point i a cut to continue from (or to keep, if !active); `heap` in any order.
+    void seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut, bool active);
 
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
+    const ShadowRays& rays() const { return rays_; }
     // Consumes the answers to the last wave (one bool a ray) and returns the next wave.
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
     std::size_t active() const { return active_; }
@@ -70,16 +94,18 @@ public:
     void cut_size(int32_t* out) const;            // (n,)
     void largest_error(float* out) const;         // (n,) luminance error of the worst cluster left
     void threshold(float* out) const;             // (n,) T at the final estimate
+    // The clusters left on every cut that are not leaves: (point, tree, node) triples.
+    void remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node) const;
+    // The error bound of a cluster at point i (per-point bounds), and its estimate.
+    CutEntry entry(std::size_t i, int32_t tree, int32_t node, Vec3 mgv);
+    Vec3 contribution_mg(std::size_t point, const Tree& t, int32_t node) const;
+    float threshold_at(const double L[3]) const;
+    const std::vector<Tree>& trees() const { return trees_; }
+    CutCounters& counters_mut() { return counters_; }
     const CutCounters& counters() const { return counters_; }
     std::size_t memory_bytes() const;
 
 private:
-    struct Entry {            // a cluster on a cut that may still be refined
-        float key;            // luminance error bound (heap key)
-        int32_t tree, node;
-        Vec3 mgv;             // M * G * V at the representative, per unit intensity
-        Vec3 upper;           // U = M_ub * G_ub * I (RGB)
-    };
     struct Pending {          // a cluster that joined the cut in the last wave
         int32_t tree, node;
         Vec3 mg;              // M * G at its representative (unoccluded)
@@ -87,14 +113,13 @@ private:
         bool reuse;           // shares the parent's representative: mg already includes V
     };
     struct PointState {
-        std::vector<Entry> heap;
+        std::vector<CutEntry> heap;
         std::vector<Pending> pending;
         double L[3] = {0, 0, 0};
         int32_t cut = 0;
-        bool active = true;
+        bool active = false;
     };
 
-    Vec3 contribution_mg(std::size_t point, const Tree& t, int32_t node) const;
     void add_pending(std::size_t point, int32_t tree, int32_t node, Vec3 mg, bool reuse);
     void consume(std::size_t point, const uint8_t* occluded);  // estimate phase
     void bound(std::size_t point);                              // error phase
@@ -111,6 +136,7 @@ private:
     ShadowRays rays_;
     std::size_t active_ = 0;
     CutCounters counters_;
+    bool roots_;
 };
 
 }  // namespace clc

@@ -7,10 +7,12 @@
 #include <sstream>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <memory>
 #include <vector>
 
 #include "brute_force.hpp"
+#include "block.hpp"
 #include "cut.hpp"
 
 namespace py = pybind11;
@@ -195,38 +197,90 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
     return t;
 }
 
-// Owns the arrays it reads (references to the NumPy objects) and the C++ tile state.
-class PyLightcutsTile {
-public:
-    PyLightcutsTile(py::dict points, py::dict mats, py::dict lights, py::list trees, float error,
-                    float floor, int32_t max_cut, float min_cos_view, float min_distance2,
-                    float ray_offset, py::array luminance)
-        : keep_{points, mats, lights, trees} {
-        const GatherPoints g = gather_points(points);
-        const Materials m = materials(mats);
-        const VPLs v = vpls(lights);
-        check_materials_in_range(g, m);
-        std::vector<Tree> ts;
-        for (std::size_t k = 0; k < trees.size(); ++k) ts.push_back(tree(trees[k].cast<py::dict>(), k, v));
-        if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
-        if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
-        if (!(floor >= 0.f && std::isfinite(floor))) throw std::invalid_argument("floor must be finite and >= 0");
-        if (max_cut < 1) throw std::invalid_argument("max_cut must be >= 1");
-        if (!(ray_offset >= 0.f && std::isfinite(ray_offset))) throw std::invalid_argument("ray_offset must be finite and >= 0");
-        py::dict wrap;
-        wrap["luminance"] = luminance;
-        py::ssize_t three = 3;
-        const float* w = field<float>(wrap, "argument", "luminance", {3}, three);
-        CutParams params{error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset,
-                         {w[0], w[1], w[2]}};
-        tile_ = std::make_unique<LightcutsTile>(g, m, v, std::move(ts), params);
+// Bounds of every (point, cluster) pair, for tests against their NumPy twins.
+py::dict bound_terms_py(const py::dict& points, const py::dict& mats, const py::dict& clusters,
+                        float min_cos_view, float min_distance2) {
+    const GatherPoints g = gather_points(points);
+    const Materials m = materials(mats);
+    check_materials_in_range(g, m);
+    py::ssize_t c = -1;
+    const uint8_t* kind = field<uint8_t>(clusters, "clusters", "kind", {-1}, c);
+    const float* lo = field<float>(clusters, "clusters", "box_min", {-1, 3}, c);
+    const float* hi = field<float>(clusters, "clusters", "box_max", {-1, 3}, c);
+    const float* axis = field<float>(clusters, "clusters", "cone_axis", {-1, 3}, c);
+    const float* cone = field<float>(clusters, "clusters", "cone_cos", {-1}, c);
+    for (py::ssize_t k = 0; k < c; ++k)
+        if (kind[k] > kDirectional) throw std::invalid_argument("clusters['kind'] must be 0, 1 or 2");
+    const ShadingParams sp = shading_params(min_cos_view, min_distance2);
+    const auto n = static_cast<py::ssize_t>(g.count);
+    py::array_t<float> material({n, c, py::ssize_t(3)}), geometric({n, c});
+    float* mo = material.mutable_data();
+    float* go = geometric.mutable_data();
+    {
+        py::gil_scoped_release release;
+        for (py::ssize_t i = 0; i < n; ++i)
+            for (py::ssize_t k = 0; k < c; ++k) {
+                const ClusterBounds cb{static_cast<VPLKind>(kind[k]), {load3(lo + 3 * k), load3(hi + 3 * k)},
+                                       load3(axis + 3 * k), cone[k]};
+                const Vec3 x = load3(g.position + 3 * i);
+                const Vec3 mb = material_bound(m, g.material[i], load3(g.normal + 3 * i), load3(g.wo + 3 * i), cb, x, sp);
+                float* out = mo + 3 * (i * c + k);
+                out[0] = mb.x; out[1] = mb.y; out[2] = mb.z;
+                go[i * c + k] = geometric_bound(cb, x, sp);
+            }
     }
+    py::dict out;
+    out["material"] = material;
+    out["geometric"] = geometric;
+    return out;
+}
+
+py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& box_max, const py::array& axis) {
+    py::dict d;
+    d["box_min"] = box_min;
+    d["box_max"] = box_max;
+    d["axis"] = axis;
+    py::ssize_t c = -1;
+    const float* lo = field<float>(d, "argument", "box_min", {-1, 3}, c);
+    const float* hi = field<float>(d, "argument", "box_max", {-1, 3}, c);
+    const float* ax = field<float>(d, "argument", "axis", {-1, 3}, c);
+    py::array_t<float> out(c);
+    float* o = out.mutable_data();
+    for (py::ssize_t k = 0; k < c; ++k)
+        o[k] = box_cos_bound({load3(lo + 3 * k), load3(hi + 3 * k)}, load3(ax + 3 * k));
+    return out;
+}
+
+CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_view, float min_distance2,
+                     float ray_offset, const py::array& luminance) {
+    if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
+    if (!(floor >= 0.f && std::isfinite(floor))) throw std::invalid_argument("floor must be finite and >= 0");
+    if (max_cut < 1) throw std::invalid_argument("max_cut must be >= 1");
+    if (!(ray_offset >= 0.f && std::isfinite(ray_offset)))
+        throw std::invalid_argument("ray_offset must be finite and >= 0");
+    py::dict wrap;
+    wrap["luminance"] = luminance;
+    py::ssize_t three = 3;
+    const float* w = field<float>(wrap, "argument", "luminance", {3}, three);
+    return {error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset, {w[0], w[1], w[2]}};
+}
+
+const LightcutsTile& per_point(const LightcutsTile& t) { return t; }
+const LightcutsTile& per_point(const CoherentTile& t) { return t.cuts(); }
+
+// The Python face of a tile engine (LightcutsTile or CoherentTile): owns references to the
+// NumPy arrays the engine reads, runs its waves with the GIL released, and returns results.
+template <typename Engine>
+class PyTile {
+public:
+    PyTile(std::vector<py::object> keep, std::unique_ptr<Engine> engine, py::ssize_t n)
+        : keep_(std::move(keep)), engine_(std::move(engine)), n_(n) {}
 
     py::dict begin() {
         const ShadowRays* r;
         {
             py::gil_scoped_release release;
-            r = &tile_->begin();
+            r = &engine_->begin();
         }
         return rays(*r);
     }
@@ -239,24 +293,24 @@ public:
         const ShadowRays* r;
         {
             py::gil_scoped_release release;
-            r = &tile_->advance(reinterpret_cast<const uint8_t*>(occ), last_rays_);
+            r = &engine_->advance(reinterpret_cast<const uint8_t*>(occ), last_rays_);
         }
         return rays(*r);
     }
 
-    std::size_t active() const { return tile_->active(); }
+    std::size_t active() const { return engine_->active(); }
 
     py::dict result() const {
-        if (tile_->active()) throw std::invalid_argument("result(): the tile still has active points");
-        const auto n = static_cast<py::ssize_t>(keep_[0].cast<py::dict>()["material"].cast<py::array>().shape(0));
-        py::array_t<double> radiance({n, py::ssize_t(3)}), bound({n, py::ssize_t(3)});
-        py::array_t<int32_t> cut(n);
-        py::array_t<float> largest(n), threshold(n);
-        tile_->radiance(radiance.mutable_data());
-        tile_->error_bound(bound.mutable_data());
-        tile_->cut_size(cut.mutable_data());
-        tile_->largest_error(largest.mutable_data());
-        tile_->threshold(threshold.mutable_data());
+        if (engine_->active()) throw std::invalid_argument("result(): the tile still has active points");
+        const LightcutsTile& t = per_point(*engine_);
+        py::array_t<double> radiance({n_, py::ssize_t(3)}), bound({n_, py::ssize_t(3)});
+        py::array_t<int32_t> cut(n_);
+        py::array_t<float> largest(n_), threshold(n_);
+        t.radiance(radiance.mutable_data());
+        t.error_bound(bound.mutable_data());
+        t.cut_size(cut.mutable_data());
+        t.largest_error(largest.mutable_data());
+        t.threshold(threshold.mutable_data());
         py::dict out;
         out["radiance"] = radiance;
         out["error_bound"] = bound;
@@ -266,15 +320,46 @@ public:
         return out;
     }
 
+    // The clusters left on the final cuts that are not leaves, as (point, tree, node).
+    py::dict remaining() const {
+        std::vector<int32_t> point, tree, node;
+        per_point(*engine_).remaining(point, tree, node);
+        const auto k = static_cast<py::ssize_t>(point.size());
+        py::dict out;
+        out["point"] = to_numpy(std::move(point), {k});
+        out["tree"] = to_numpy(std::move(tree), {k});
+        out["node"] = to_numpy(std::move(node), {k});
+        return out;
+    }
+
     py::dict counters() const {
-        const CutCounters& c = tile_->counters();
+        const CutCounters& c = per_point(*engine_).counters();
         py::dict out;
         out["shadow_rays"] = c.shadow_rays;
         out["bound_evals"] = c.bound_evals;
         out["refinements"] = c.refinements;
         out["time_estimate_s"] = c.estimate_s;
         out["time_error_s"] = c.error_s;
-        out["memory_bytes"] = tile_->memory_bytes();
+        out["memory_bytes"] = per_point(*engine_).memory_bytes();
+        if constexpr (std::is_same_v<Engine, CoherentTile>) {
+            const BlockStats& b = engine_->block_stats();
+            out["cubemaps_built"] = b.cubemaps_built;
+            out["blocks_refined"] = b.blocks_refined;
+            out["blocks_split"] = b.blocks_split;
+            out["points_handed_off"] = b.points_handed_off;
+            out["block_memory_bytes"] = b.block_memory_max;
+        }
+        return out;
+    }
+
+    // (n, levels) cut size of each point when it left its last block of side >= level.
+    py::dict built_before_split() const {
+        const auto& levels = engine_->levels();
+        std::vector<int32_t> built = engine_->built_before_split();
+        const auto l = static_cast<py::ssize_t>(levels.size());
+        py::dict out;
+        out["levels"] = to_numpy(std::vector<int32_t>(levels), {l});
+        out["built"] = to_numpy(std::move(built), {n_, l});
         return out;
     }
 
@@ -290,9 +375,54 @@ private:
     }
 
     std::vector<py::object> keep_;
-    std::unique_ptr<LightcutsTile> tile_;
+    std::unique_ptr<Engine> engine_;
+    py::ssize_t n_;
     std::size_t last_rays_ = 0;
 };
+
+std::vector<Tree> trees_of(const py::list& trees, const VPLs& v) {
+    std::vector<Tree> ts;
+    for (std::size_t k = 0; k < trees.size(); ++k) ts.push_back(tree(trees[k].cast<py::dict>(), k, v));
+    if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
+    return ts;
+}
+
+PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights, py::list trees,
+                                          float error, float floor, int32_t max_cut, float min_cos_view,
+                                          float min_distance2, float ray_offset, py::array luminance) {
+    const GatherPoints g = gather_points(points);
+    const Materials m = materials(mats);
+    const VPLs v = vpls(lights);
+    check_materials_in_range(g, m);
+    auto engine = std::make_unique<LightcutsTile>(
+        g, m, v, trees_of(trees, v),
+        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
+    return PyTile<LightcutsTile>({points, mats, lights, trees}, std::move(engine), static_cast<py::ssize_t>(g.count));
+}
+
+PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y, py::dict mats,
+                                        py::dict lights, py::list trees, float error, float floor, int32_t max_cut,
+                                        int32_t block, int32_t min_points, float min_cos_view, float min_distance2,
+                                        float ray_offset, py::array luminance) {
+    const GatherPoints g = gather_points(points);
+    const Materials m = materials(mats);
+    const VPLs v = vpls(lights);
+    check_materials_in_range(g, m);
+    py::dict px;
+    px["pixel_x"] = pixel_x;
+    px["pixel_y"] = pixel_y;
+    py::ssize_t n = static_cast<py::ssize_t>(g.count);
+    const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
+    const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
+    for (py::ssize_t i = 0; i < n; ++i)
+        if (x[i] < 0 || y[i] < 0) throw std::invalid_argument("pixel_x and pixel_y must be >= 0");
+    if (block < 1) throw std::invalid_argument("block must be >= 1");
+    if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
+    auto engine = std::make_unique<CoherentTile>(
+        g, x, y, m, v, trees_of(trees, v),
+        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points);
+    return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, trees}, std::move(engine), n);
+}
 
 }  // namespace
 
@@ -310,18 +440,39 @@ direction (p, 3) float32, tfar (p,) float32. Point-major order, VPLs ascending.)
             py::arg("n_points"),
             R"doc(Radiance (n_points, 3) float64: the sum, in pair order, of the contributions of
 the pairs (``all_pairs`` output) whose shadow ray is not occluded ((p,) bool).)doc");
-    py::class_<PyLightcutsTile>(mod, "LightcutsTile", R"doc(Per-point Lightcuts over a tile of gather points.
+    mod.def("bound_terms", &bound_terms_py, py::arg("points"), py::arg("materials"), py::arg("clusters"),
+            py::arg("min_cos_view"), py::arg("min_distance2"),
+            R"doc(Upper bounds for every (point, cluster) pair: material (n, c, 3) and geometric (n, c),
+float32. `clusters` holds kind (c,) uint8, box_min, box_max, cone_axis (c, 3), cone_cos (c,).)doc");
+    mod.def("box_cos_bound", &box_cos_bound_py, py::arg("box_min"), py::arg("box_max"), py::arg("axis"),
+            R"doc(Upper bound of cos(angle(axis, v)) over every v in each box: (c,) float32.)doc");
+    const char* tile_doc = R"doc(A tile of gather points refined in waves of shadow rays.
 
 Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays));
-then tile.result() and tile.counters(). Rays are dicts of origin (p, 3), direction (p, 3)
-and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.)doc")
-        .def(py::init<py::dict, py::dict, py::dict, py::list, float, float, int32_t, float, float, float, py::array>(),
-             py::arg("points"), py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"),
-             py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"), py::arg("min_distance2"),
-             py::arg("ray_offset"), py::arg("luminance"))
-        .def("begin", &PyLightcutsTile::begin)
-        .def("advance", &PyLightcutsTile::advance, py::arg("occluded"))
-        .def_property_readonly("active", &PyLightcutsTile::active)
-        .def("result", &PyLightcutsTile::result)
-        .def("counters", &PyLightcutsTile::counters);
+then tile.result(), tile.counters() and tile.remaining(). Rays are dicts of origin (p, 3),
+direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.)doc";
+    py::class_<PyTile<LightcutsTile>>(mod, "LightcutsTile", tile_doc)
+        .def("begin", &PyTile<LightcutsTile>::begin)
+        .def("advance", &PyTile<LightcutsTile>::advance, py::arg("occluded"))
+        .def_property_readonly("active", &PyTile<LightcutsTile>::active)
+        .def("result", &PyTile<LightcutsTile>::result)
+        .def("remaining", &PyTile<LightcutsTile>::remaining)
+        .def("counters", &PyTile<LightcutsTile>::counters);
+    py::class_<PyTile<CoherentTile>>(mod, "CoherentTile", tile_doc)
+        .def("begin", &PyTile<CoherentTile>::begin)
+        .def("advance", &PyTile<CoherentTile>::advance, py::arg("occluded"))
+        .def_property_readonly("active", &PyTile<CoherentTile>::active)
+        .def("result", &PyTile<CoherentTile>::result)
+        .def("remaining", &PyTile<CoherentTile>::remaining)
+        .def("counters", &PyTile<CoherentTile>::counters)
+        .def("built_before_split", &PyTile<CoherentTile>::built_before_split);
+    mod.def("lightcuts_tile", &make_lightcuts_tile, py::arg("points"), py::arg("materials"), py::arg("vpls"),
+            py::arg("trees"), py::arg("error"), py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"),
+            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),
+            "Per-point Lightcuts over a tile of gather points (see LightcutsTile).");
+    mod.def("coherent_tile", &make_coherent_tile, py::arg("points"), py::arg("pixel_x"), py::arg("pixel_y"),
+            py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"), py::arg("floor"),
+            py::arg("max_cut"), py::arg("block"), py::arg("min_points"), py::arg("min_cos_view"),
+            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),
+            "Coherent Lightcuts over a tile of gather points: blocks of block x block pixels (see CoherentTile).");
 }

@@ -11,7 +11,7 @@ from coherent_lightcuts.render import TILE, render
 from coherent_lightcuts.scene import load_scene
 
 WIDTH, HEIGHT = 40, 30  # two 32 x 32 tiles: enough to share between two workers
-assert WIDTH > TILE
+assert WIDTH > TILE["brute"]  # more than one tile, so that workers share the image
 
 SCENE = """
 [camera]

@@ -46,10 +46,39 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
     reached max_cut).
     """
-    tile = _core.LightcutsTile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
-                               settings.error, settings.floor, settings.max_cut, tolerances.MIN_COS_VIEW,
-                               settings.min_distance**2, settings.ray_offset,
-                               color.luminance_weights().astype(np.float32))
+    tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
+                                **_core_settings(settings))
+    return _run(tile, tracer)
+
+
+def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
+                       tracer: Tracer, settings: CutSettings, width: int, block: int,
+                       min_points: int = 10) -> tuple[np.ndarray, dict, dict]:
+    """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
+
+    Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
+    int32: each point's cut size when it left its last block of side ≥ the level
+    (``counters["levels"]``), the data of Table II and Fig. 3.
+    """
+    row, col = np.divmod(points.pixel, width)
+    tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
+                               vpls.as_core(), [t.as_core() for t in trees], block=block, min_points=min_points,
+                               **_core_settings(settings))
+    radiance, per_point, counters = _run(tile, tracer)
+    built = tile.built_before_split()
+    per_point["built_before_split"] = built["built"]
+    counters["levels"] = built["levels"]
+    return radiance, per_point, counters
+
+
+def _core_settings(settings: CutSettings) -> dict:
+    return dict(error=settings.error, floor=settings.floor, max_cut=settings.max_cut,
+                min_cos_view=tolerances.MIN_COS_VIEW, min_distance2=settings.min_distance**2,
+                ray_offset=settings.ray_offset, luminance=color.luminance_weights().astype(np.float32))
+
+
+def _run(tile, tracer: Tracer) -> tuple[np.ndarray, dict, dict]:
+    """The wave loop: trace each wave's rays in one embree call, hand the answers back."""
     trace_s, waves = 0.0, 0
     rays = tile.begin()
     while tile.active:

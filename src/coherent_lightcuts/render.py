@@ -17,15 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import color
-from .cuts import CutSettings, lightcuts
+from .cuts import CutSettings, coherent_lightcuts, lightcuts
 from .errors import RenderError
 from .gather import GatherPoints, camera_hits
 from .scene import METHODS, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
 
-#: Side of the square pixel tiles handed to workers.
-TILE = 32
+#: Side of the square pixel tiles handed to workers: brute force sends more, smaller
+#: tasks; cut methods need fewer waves per pixel with larger tiles (memory: see stats).
+TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
 
 @dataclass
@@ -67,6 +68,8 @@ class _Job:
     trees: list
     cut: CutSettings | None
     ray_offset: float
+    width: int = 0
+    block: int = 16
 
 
 _WORKER: dict = {}
@@ -89,16 +92,23 @@ def _render_tile(points: GatherPoints):
     elif job.method == "lightcuts":
         radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut)
     else:
-        raise NotImplementedError(f"method {job.method!r} is not implemented yet")
+        radiance, per_point, counters = coherent_lightcuts(points, job.materials, job.vpls, job.trees, tracer,
+                                                           job.cut, job.width, job.block)
     counters["time_tile_s"] = time.perf_counter() - t0
     return radiance, per_point, counters
 
 
-def _tiles(points: GatherPoints, width: int) -> list[np.ndarray]:
-    """Indices of the gather points of each TILE x TILE block of pixels, in raster order."""
+def tile_side(method: str, block: int) -> int:
+    """Tiles are unions of whole blocks (Coherent Lightcuts): a multiple of ``block``."""
+    side = TILE[method]
+    return block * -(-side // block) if method == "coherent" else side
+
+
+def _tiles(points: GatherPoints, width: int, side: int) -> list[np.ndarray]:
+    """Indices of the gather points of each side x side square of pixels, in raster order."""
     row, col = np.divmod(points.pixel, width)
-    tiles_per_row = -(-width // TILE)
-    key = (row // TILE) * tiles_per_row + col // TILE
+    tiles_per_row = -(-width // side)
+    key = (row // side) * tiles_per_row + col // side
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
     return np.split(order, bounds) if len(order) else []
@@ -121,13 +131,12 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     method = method or scene.render.method
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if method == "coherent":
-        raise NotImplementedError("method 'coherent' is not implemented yet; use 'brute' or 'lightcuts'")
     _check_settings(error=error, max_cut=max_cut, block=block, seed=seed, width=width, height=height,
                     workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance)
     seed = scene.render.seed if seed is None else seed
     error = scene.render.error if error is None else error
     max_cut = scene.render.max_cut if max_cut is None else max_cut
+    block = scene.render.block if block is None else block
     scene = scene.with_resolution(width, height)
     cam = scene.camera
     vpls = scene.vpls(seed=seed)
@@ -138,7 +147,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     points, direct = camera_hits(scene, tracer)
     materials = material_arrays(scene)
     trees, cut, extra = [], None, {}
-    if method == "lightcuts":
+    if method in ("lightcuts", "coherent"):
         from .light_tree import build_light_trees
 
         t0 = time.perf_counter()
@@ -149,13 +158,17 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         f = error / 10 if floor_fraction is None else floor_fraction
         cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
         extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
+    if method == "coherent":
+        extra["block"] = block
     job = _Job(method, geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, trees, cut,
-               scene.ray_offset)
+               scene.ray_offset, cam.width, block)
     radiance, per_point, counters = _run_tiles(job, scene, points, tracer, workers or default_workers(), progress)
     image = direct.astype(np.float64)
     image[points.pixel] += radiance
     image = image.reshape(cam.height, cam.width, 3).astype(np.float32)
     total = time.perf_counter() - t_start
+    if method == "coherent":
+        extra.update(coherence_statistics(per_point, counters))
     maps = _maps(cam, points, per_point)
     cut_size = per_point.get("cut_size", np.zeros(0))
     at_max = int(np.sum(cut_size >= max_cut)) if method != "brute" else 0
@@ -183,6 +196,24 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         **extra,
     }
     return RenderResult(image, stats, maps)
+
+
+def coherence_statistics(per_point: dict, counters: dict) -> dict:
+    """Table II (detected) and the Fig. 3 map from the cut sizes at block splits.
+
+    ``table2_detected[s]``: the share of the total cut (summed over pixels) built while the
+    pixel still belonged to a block of side ≥ s. ``fig3_share`` (per point): the share of
+    its cut built before its 2×2 block split. Moves ``built_before_split`` out of the maps.
+    """
+    built = per_point.pop("built_before_split")
+    levels = [int(v) for v in counters["levels"]]
+    cut = per_point["cut_size"].astype(np.float64)
+    total = cut.sum()
+    detected = {s: float(built[:, k].sum() / total) if total else 0.0 for k, s in enumerate(levels)}
+    k2 = levels.index(2)
+    per_point["fig3_share"] = np.where(cut > 0, built[:, k2] / np.maximum(cut, 1), 0.0).astype(np.float32)
+    return {"table2_detected": detected, "cubemaps_built": counters["cubemaps_built"],
+            "block_memory_bytes": counters["block_memory_bytes"], "blocks_split": counters["blocks_split"]}
 
 
 def _check_settings(**values) -> None:
@@ -237,11 +268,14 @@ def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
     """Render every tile, in this process (workers == 1) or in a pool of processes."""
     from tqdm.auto import tqdm
 
-    tiles = _tiles(points, scene.camera.width)
+    tiles = _tiles(points, scene.camera.width, tile_side(job.method, job.block))
     radiance = np.zeros((len(points), 3))
     per_point: dict = {}
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
-                "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0}
+                "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0, "cubemaps_built": 0,
+                "blocks_split": 0, "block_memory_bytes": 0}
+    maxima = ("memory_bytes", "block_memory_bytes")
+    summed = [k for k in counters if k not in maxima]
     t0 = time.perf_counter()
     with tqdm(total=len(tiles), desc=f"{job.method} {scene.name}", unit="tile", disable=not progress) as bar:
         for index, (value, arrays, stats) in _tile_results(job, points, tracer, tiles, workers):
@@ -250,11 +284,12 @@ def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
                 if name not in per_point:
                     per_point[name] = np.zeros((len(points), *a.shape[1:]), a.dtype)
                 per_point[name][index] = a
-            for key in counters:
-                if key == "memory_bytes":
-                    counters[key] = max(counters[key], int(stats.get(key, 0)))
-                else:
-                    counters[key] += stats.get(key, 0)
+            for key in summed:
+                counters[key] += stats.get(key, 0)
+            for key in maxima:
+                counters[key] = max(counters[key], int(stats.get(key, 0)))
+            if "levels" in stats:
+                counters["levels"] = stats["levels"]
             bar.update()
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = 1 if workers == 1 or len(tiles) <= 1 else workers

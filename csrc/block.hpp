@@ -1,0 +1,139 @@
+// Coherent Lightcuts (De Bodt & Dutre): one shared cut per block of pixels.
+//
+// A block keeps one cut for all its gather points, with every point's own estimate of
+// every cluster. Its error for a cluster bounds the error at every point:
+//   E = max_p max(L^_p, Y(U_B) - L^_p),   U_B = M_ub(block) * G_ub(block) * I,
+// with box-to-box bounds over the block's points (their box, their cone of normals and,
+// for glossy points, a 6x6-per-face cubemap of the glossy lobe built once per block).
+// Each wave, a block either
+//   * finishes, when E of its worst cluster is at most T(min_p L_p): every point then meets
+//     its own Lightcuts criterion, since its error is at most E;
+//   * splits, when the refinement is not needed by some point (the coherence test): into
+//     4 blocks, or into its points when it has fewer than `min_points`, which continue as
+//     per-point Lightcuts; cluster errors are re-estimated for the smaller block only when
+//     the old value exceeds the smaller block's T(min L) (paper eq. 1);
+//   * or refines its worst cluster for all its points: one coherent batch of shadow rays,
+//     contiguous and in the block's point order.
+//
+// The coherence test (paper eq. 2): a block is incoherent if some point may not need the
+// refinement. We evaluate it exactly, with per-point bounds, at a fixed sample of the
+// block's points (the ones nearest its corners and its centre) instead of the paper's
+// box-based minimum upper bound U_min (appendix eq. 8-12). Both are heuristics that only
+// decide when to split (the guarantee comes from E alone); the sample costs five bound
+// evaluations, like the paper's O(1) estimate, and is exact where it looks, whereas U_min
+// from boxes underestimates the bound and splits blocks that are still coherent.
+#pragma once
+#include <array>
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "cut.hpp"
+
+namespace clc {
+
+// What the block bounds need to know about a set of gather points.
+struct BlockGeometry {
+    Box points;                 // box of positions
+    Vec3 normal_axis;           // cone of shading normals
+    float normal_cos;           // cos of its half-angle (<= -1: the whole sphere)
+    Vec3 diffuse_max;           // per channel, over the points
+    Vec3 specular_max;          // per channel, over the glossy points
+    bool glossy = false;
+    float exponent_min = 0, exponent_max = 0, cos_view_min = 1;
+    Box wo;                     // box of view directions of the glossy points
+};
+
+// Upper bound of the glossy term k_s D / (4 n.v) per direction cell of a cube map
+// (6 faces x 6 x 6 cells), over every glossy point of a block.
+struct Cubemap {
+    static constexpr int kSide = 6, kCells = 6 * kSide * kSide;
+    std::array<Vec3, kCells> bound;
+};
+
+struct BlockStats {
+    int64_t cubemaps_built = 0, blocks_refined = 0, blocks_split = 0, points_handed_off = 0;
+    std::size_t block_memory_max = 0;
+};
+
+class CoherentTile {
+public:
+    // `px`, `py`: pixel coordinates of each point; blocks are aligned squares of side
+    // `block` in pixel space (the tile is a union of such squares).
+    CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
+                 VPLs vpls, std::vector<Tree> trees, CutParams params, int32_t block,
+                 int32_t min_points);
+
+    const ShadowRays& begin();
+    const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
+    std::size_t active() const { return blocks_.size() + cuts_.active(); }
+
+    LightcutsTile& cuts() { return cuts_; }   // per-point results once active() == 0
+    const LightcutsTile& cuts() const { return cuts_; }
+    // (n, levels) cut size of each point when it left its last block of side >= levels[k].
+    const std::vector<int32_t>& built_before_split() const { return built_; }
+    const std::vector<int32_t>& levels() const { return levels_; }
+    const BlockStats& block_stats() const { return stats_; }
+
+    struct Entry {               // a cluster on a block's cut that may still be refined
+        float error;             // E (luminance), the heap key
+        int32_t tree, node;
+        Vec3 upper;              // U_B (RGB)
+        uint32_t slot;           // its per-point estimates: mgv_[slot * n + k]
+    };
+
+private:
+    struct Block {
+        int32_t x0, y0, side;
+        std::vector<uint32_t> samples;  // coherence-test points (local indices)
+        std::vector<uint32_t> pts;
+        std::vector<double> L;   // (n, 3)
+        std::vector<Entry> heap;
+        std::vector<Vec3> mgv;   // (slots, n)
+        std::vector<uint32_t> free_slots;
+        int32_t cut = 0;
+        BlockGeometry geo;
+        std::unique_ptr<Cubemap> cube;
+        // The refinement in flight: `other` child's slot awaits its rays.
+        bool pending = false;
+        Entry parent{};
+        int32_t share = -1, other = -1;
+        uint32_t other_slot = 0;
+        std::vector<int64_t> ray;  // (n,) ray index in the wave, -1 for none
+    };
+
+    void init_geometry(Block& b) const;  // also picks the coherence-test sample
+    uint32_t new_slot(Block& b);
+    float block_error(Block& b, int32_t tree, int32_t node, uint32_t slot, Vec3* upper);
+    Vec3 block_upper(Block& b, int32_t tree, int32_t node);
+    float threshold_min(const Block& b) const;
+    bool coherent(Block& b, const Entry& e);
+    void refine(Block& b);
+    void consume(Block& b, const uint8_t* occluded);
+    void bound(Block& b);
+    // Finishes the block, splits it (children go to `out` or to per-point cuts), or
+    // refines it (it goes to `out` with its rays in the wave).
+    void select(std::vector<Block>& out, Block&& b);
+    void split(std::vector<Block>& out, Block&& b);
+    void hand_off(Block& b, bool active);
+    void record_built(const Block& b, int32_t child_side);
+    std::size_t memory_bytes(const Block& b) const;
+
+    GatherPoints points_;
+    const int32_t* px_;
+    const int32_t* py_;
+    Materials materials_;
+    VPLs vpls_;
+    CutParams params_;
+    int32_t block_side_, min_points_;
+    LightcutsTile cuts_;
+    std::vector<Block> blocks_;
+    ShadowRays rays_;
+    std::size_t block_rays_ = 0;
+    bool started_ = false;
+    std::vector<int32_t> levels_;
+    std::vector<int32_t> built_;
+    BlockStats stats_;
+};
+
+}  // namespace clc

@@ -1,0 +1,142 @@
+// Box-to-box bounds (Multidimensional Lightcuts): a cluster's contribution to any gather
+// point of a block. Built on box_cos_bound, like the per-point bounds in bounds.hpp, and
+// never smaller than them for any point of the block (tests/test_coherent.py checks it).
+#pragma once
+#include <cmath>
+
+#include "block.hpp"
+#include "bounds.hpp"
+
+namespace clc {
+
+inline bool contains_origin(const Box& b) {
+    return b.lo.x <= 0.f && b.hi.x >= 0.f && b.lo.y <= 0.f && b.hi.y >= 0.f && b.lo.z <= 0.f && b.hi.z >= 0.f;
+}
+
+// Upper bound of cos(angle(n, v)) for every n in the cone (axis, cos gamma) and v in box w:
+// with theta_min the smallest angle between the axis and w, cos(max(0, theta_min - gamma)).
+inline float cone_box_cos_bound(const Box& w, Vec3 axis, float cos_gamma) {
+    if (!(cos_gamma > 0.f)) return 1.f;  // a cone of 90 degrees or more: no useful bound
+    const float cos_theta = box_cos_bound(w, axis);
+    if (cos_theta >= cos_gamma) return 1.f;
+    const float sin_theta = std::sqrt(fmax(0.f, 1.f - cos_theta * cos_theta));
+    const float sin_gamma = std::sqrt(fmax(0.f, 1.f - cos_gamma * cos_gamma));
+    return fmin(1.f, cos_theta * cos_gamma + sin_theta * sin_gamma);
+}
+
+inline float box_box_distance2(const Box& a, const Box& b) {
+    const float dx = fmax(0.f, fmax(a.lo.x - b.hi.x, b.lo.x - a.hi.x));
+    const float dy = fmax(0.f, fmax(a.lo.y - b.hi.y, b.lo.y - a.hi.y));
+    const float dz = fmax(0.f, fmax(a.lo.z - b.hi.z, b.lo.z - a.hi.z));
+    return dx * dx + dy * dy + dz * dz;
+}
+
+inline float box_box_max_distance(const Box& a, const Box& b) {
+    const float dx = fmax(a.hi.x - b.lo.x, b.hi.x - a.lo.x);
+    const float dy = fmax(a.hi.y - b.lo.y, b.hi.y - a.lo.y);
+    const float dz = fmax(a.hi.z - b.lo.z, b.hi.z - a.lo.z);
+    return std::sqrt(dx * dx + dy * dy + dz * dz);
+}
+
+// G over every (point of the block, VPL of the cluster) pair; see geometric_bound.
+inline float block_geometric_bound(const ClusterBounds& c, const BlockGeometry& g, const ShadingParams& sp) {
+    if (c.kind == kDirectional) return 1.f;
+    const float d2 = fmax(box_box_distance2(c.box, g.points), sp.min_distance2);
+    if (!(d2 > 0.f)) return INFINITY;
+    float cosine = 1.f;
+    if (c.kind == kOriented && c.cone_cos > 0.f) {
+        const Box away{g.points.lo - c.box.hi, g.points.hi - c.box.lo};  // light -> point
+        cosine = cone_box_cos_bound(away, c.cone_axis, c.cone_cos);
+    }
+    return cosine / d2;
+}
+
+// Directions (unnormalised) from the block's points toward the cluster.
+inline Box toward_cluster(const ClusterBounds& c, const BlockGeometry& g) {
+    if (c.kind == kDirectional) return c.box;
+    return {c.box.lo - g.points.hi, c.box.hi - g.points.lo};
+}
+
+// (e + 2) / (2 pi) * c^e maximised over exponents e in [lo, hi]: the maximum of
+// (e + 2) c^e is at e* = -1/ln c - 2 (for c < 1).
+inline float blinn_max(float c, float lo, float hi) {
+    if (!(c > 0.f)) return lo == 0.f ? 2.f / (2.f * kPi) : 0.f;
+    float e = hi;
+    if (c < 1.f) e = fmin(hi, fmax(lo, -1.f / std::log(c) - 2.f));
+    return (e + 2.f) / (2.f * kPi) * std::pow(c, e);
+}
+
+// Unit-vector box of cube-map cell k: face f = k / 36 (+x, -x, +y, -y, +z, -z).
+inline Box cube_cell(int k) {
+    const int face = k / (Cubemap::kSide * Cubemap::kSide);
+    const int i = (k / Cubemap::kSide) % Cubemap::kSide, j = k % Cubemap::kSide;
+    const float step = 2.f / Cubemap::kSide;
+    const float u0 = -1.f + step * i, u1 = u0 + step, v0 = -1.f + step * j, v1 = v0 + step;
+    const float major = (face % 2 == 0) ? 1.f : -1.f;
+    Box b;
+    switch (face / 2) {
+        case 0: b = {{major, u0, v0}, {major, u1, v1}}; break;
+        case 1: b = {{u0, major, v0}, {u1, major, v1}}; break;
+        default: b = {{u0, v0, major}, {u1, v1, major}}; break;
+    }
+    const Vec3 zero{0.f, 0.f, 0.f};
+    const float dmin = std::sqrt(box_distance2(b, zero)), dmax = box_max_distance(b, zero);
+    return normalized_box(b, dmin, dmax);
+}
+
+// The 216 cell boxes, computed once.
+inline const std::array<Box, Cubemap::kCells>& cube_cells() {
+    static const std::array<Box, Cubemap::kCells> cells = [] {
+        std::array<Box, Cubemap::kCells> c;
+        for (int k = 0; k < Cubemap::kCells; ++k) c[k] = cube_cell(k);
+        return c;
+    }();
+    return cells;
+}
+
+inline bool overlaps(const Box& a, const Box& b) {
+    return a.lo.x <= b.hi.x && b.lo.x <= a.hi.x && a.lo.y <= b.hi.y && b.lo.y <= a.hi.y &&
+           a.lo.z <= b.hi.z && b.lo.z <= a.hi.z;
+}
+
+// The glossy bound of every cell, over the block's glossy points: 216 bound evaluations.
+inline void build_cubemap(Cubemap& cube, const BlockGeometry& g) {
+    const Vec3 slack{8e-7f, 8e-7f, 8e-7f};  // as kUnitSlack in bounds.hpp
+    const float scale = 1.f / (4.f * g.cos_view_min);
+    for (int k = 0; k < Cubemap::kCells; ++k) {
+        const Box& cell = cube_cells()[k];
+        Box h{cell.lo + g.wo.lo - slack, cell.hi + g.wo.hi + slack};
+        const float cos_h = contains_origin(h) ? 1.f : cone_box_cos_bound(h, g.normal_axis, g.normal_cos);
+        cube.bound[k] = g.specular_max * (blinn_max(cos_h, g.exponent_min, g.exponent_max) * scale);
+    }
+}
+
+// M over every (point of the block, direction toward the cluster) pair (RGB).
+inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g, const Cubemap* cube) {
+    const Box w = toward_cluster(c, g);
+    const bool everywhere = contains_origin(w);
+    const float cos_ub = everywhere ? 1.f : cone_box_cos_bound(w, g.normal_axis, g.normal_cos);
+    if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
+    Vec3 result = g.diffuse_max * (cos_ub / kPi);
+    if (g.glossy && cube) {
+        Box unit{{-1.f, -1.f, -1.f}, {1.f, 1.f, 1.f}};
+        if (!everywhere && c.kind != kDirectional) {
+            const Vec3 zero{0.f, 0.f, 0.f};
+            unit = normalized_box(w, std::sqrt(box_distance2(w, zero)), box_max_distance(w, zero));
+        } else if (!everywhere) {
+            unit = w;
+        }
+        const Vec3 slack{8e-7f, 8e-7f, 8e-7f};
+        unit = {unit.lo - slack, unit.hi + slack};
+        Vec3 glossy{0.f, 0.f, 0.f};
+        for (int k = 0; k < Cubemap::kCells; ++k)
+            if (overlaps(unit, cube_cells()[k])) {
+                const Vec3 b = cube->bound[k];
+                glossy = {fmax(glossy.x, b.x), fmax(glossy.y, b.y), fmax(glossy.z, b.z)};
+            }
+        result = result + glossy;
+    }
+    return result;
+}
+
+}  // namespace clc
