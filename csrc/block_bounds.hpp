@@ -1,6 +1,7 @@
 // Box-to-box bounds (Multidimensional Lightcuts): a cluster's contribution to any gather
 // point of a block. Built on box_cos_bound, like the per-point bounds in bounds.hpp, and
-// never smaller than them for any point of the block (tests/test_coherent.py checks it).
+// never smaller than them for any point of the block (tests/test_coherent.py recomputes
+// every pixel's bounds and checks the final cuts against them).
 #pragma once
 #include <cmath>
 

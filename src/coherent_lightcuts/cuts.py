@@ -38,22 +38,23 @@ class CutSettings:
 
 
 def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
-              tracer: Tracer, settings: CutSettings) -> tuple[np.ndarray, dict, dict]:
+              tracer: Tracer, settings: CutSettings, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
     """Radiance (n, 3) float64 of each point, per-point arrays, and counters.
 
     Per-point arrays: ``cut_size`` (n,) int32, ``error_bound`` (n, 3) float64 (Σ over the
     final cut of max(L̂, U − L̂) per channel: |L − L_exact| ≤ it), ``largest_error`` (n,)
     and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
-    reached max_cut).
+    reached max_cut). With ``return_cuts``, ``counters["remaining"]`` lists the clusters
+    left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32.
     """
     tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
                                 **_core_settings(settings))
-    return _run(tile, tracer)
+    return _run(tile, tracer, return_cuts)
 
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10) -> tuple[np.ndarray, dict, dict]:
+                       min_points: int = 10, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
@@ -64,7 +65,7 @@ def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, tree
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
                                vpls.as_core(), [t.as_core() for t in trees], block=block, min_points=min_points,
                                **_core_settings(settings))
-    radiance, per_point, counters = _run(tile, tracer)
+    radiance, per_point, counters = _run(tile, tracer, return_cuts)
     built = tile.built_before_split()
     per_point["built_before_split"] = built["built"]
     counters["levels"] = built["levels"]
@@ -77,7 +78,7 @@ def _core_settings(settings: CutSettings) -> dict:
                 ray_offset=settings.ray_offset, luminance=color.luminance_weights().astype(np.float32))
 
 
-def _run(tile, tracer: Tracer) -> tuple[np.ndarray, dict, dict]:
+def _run(tile, tracer: Tracer, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
     """The wave loop: trace each wave's rays in one embree call, hand the answers back."""
     trace_s, waves = 0.0, 0
     rays = tile.begin()
@@ -92,4 +93,6 @@ def _run(tile, tracer: Tracer) -> tuple[np.ndarray, dict, dict]:
     counters["time_trace_s"] = trace_s
     counters["time_estimate_s"] += trace_s
     counters["waves"] = waves
+    if return_cuts:
+        counters["remaining"] = tile.remaining()
     return result.pop("radiance"), result, counters

@@ -1,0 +1,204 @@
+"""Coherent Lightcuts: the per-pixel Lightcuts criterion everywhere, against brute force.
+
+A block's cut is shared, but each pixel's final cut must still meet the Lightcuts
+criterion with *per-pixel* bounds: every cluster left on it has error ≤ T(L_p) unless the
+cut reached max_cut, and |L_coherent − L_brute| ≤ Σ of those per-pixel error bounds. The
+per-pixel bounds are recomputed here independently: the NumPy twins of the bounds
+(``bounds.py``), the NumPy shading twin for the representatives, and embree for their
+visibility.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import bounds, color, data, load_scene, render, tolerances
+from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts
+from coherent_lightcuts.gather import camera_hits
+from coherent_lightcuts.light_tree import build_light_trees
+from coherent_lightcuts.reference import brute_force, unoccluded_contributions
+from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
+from coherent_lightcuts.visibility import Tracer
+from coherent_lightcuts.vpl import VPLSet
+
+#: Float slack: estimates are float32 products in a different order than the oracle's,
+#: and the twins run in float64 (their agreement with the core: tests/test_bounds.py).
+RELATIVE_SLACK = 1e-4
+
+
+def _has_data() -> bool:
+    d = data.data_dir()
+    return d is not None and (d / "conference" / "conference.zip").exists()
+
+
+DATA = ["conference", "conference-diffuse", "conference-diffuse-gi", "statues", "statues-diffuse"]
+SCENES = ["cornell", "shirley6"] + [
+    pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")]) for s in DATA]
+
+
+class Setup:
+    """A small render's gather points, trees and settings, as the renderer builds them."""
+
+    def __init__(self, name: str, width: int = 24, height: int = 18, scene=None):
+        self.scene = (scene or load_scene(name)).with_resolution(width, height)
+        self.width = width
+        self.vpls = self.scene.vpls()
+        geo = self.scene.geometry
+        self.tracer = Tracer(geo.vertices, geo.faces)
+        self.points, _ = camera_hits(self.scene, self.tracer)
+        self.materials = material_arrays(self.scene)
+        self.trees = build_light_trees(self.vpls, seed=0)
+        la = estimate_adaptation_luminance(self.points, self.materials, self.vpls, self.tracer,
+                                           self.scene.ray_offset, 0)
+        self.settings = CutSettings(error=0.02, floor=0.002 * la, max_cut=1000, ray_offset=self.scene.ray_offset)
+
+    def coherent(self, block: int):
+        return coherent_lightcuts(self.points, self.materials, self.vpls, self.trees, self.tracer, self.settings,
+                                  self.width, block, return_cuts=True)
+
+    def brute(self):
+        return brute_force(self.points, self.materials, self.vpls, self.tracer, self.scene.ray_offset)[0]
+
+
+def per_pixel_errors(s: Setup, remaining: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel luminance error bound of each remaining cluster (k,) and its per-channel
+    error bound (k, 3), from the twins: max(L̂, U − L̂) with U = M_ub·G_ub·I."""
+    p, t, node = remaining["point"], remaining["tree"], remaining["node"]
+    kind = np.array([s.trees[k].kind for k in t], np.uint8)
+    field = {name: np.stack([getattr(s.trees[k], name)[n] for k, n in zip(t, node)]) if len(t) else None
+             for name in ("box_min", "box_max", "cone_axis", "cone_cos", "intensity", "rep")}
+    x, n, wo, mat = s.points.position[p], s.points.normal[p], s.points.wo[p], s.points.material[p]
+    m = s.materials
+    g_ub = bounds.geometric_bound(kind, field["box_min"], field["box_max"], field["cone_axis"], field["cone_cos"],
+                                  x, 0.0)
+    m_ub = bounds.material_bound(m["diffuse"][mat], m["specular"][mat], m["exponent"][mat], n, wo, kind,
+                                 field["box_min"], field["box_max"], x, tolerances.MIN_COS_VIEW)
+    intensity = field["intensity"].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        upper = np.where((m_ub == 0) | (intensity == 0), 0.0, m_ub * g_ub[:, None] * intensity)
+    # The estimate: the representative's exact M·G (NumPy twin) times its visibility and I.
+    rep = field["rep"]
+    estimate = np.zeros((len(p), 3))
+    for point in np.unique(p):  # one twin call per pixel, over the reps of its clusters
+        here = np.flatnonzero(p == point)
+        light = VPLSet(s.vpls.kind[rep[here]], s.vpls.position[rep[here]], s.vpls.normal[rep[here]],
+                       np.ones((len(here), 3), np.float32))
+        estimate[here] = unoccluded_contributions(s.points.subset([point]), m, light)[0]
+    # Visibility of each representative: the shadow ray the renderer traces (offset
+    # origin, stopping ray_offset short of a positional VPL), all in one batch.
+    offset = np.float32(s.scene.ray_offset)
+    origin = s.points.position[p] + s.points.geo_normal[p] * offset
+    target = s.vpls.position[rep]
+    directional = s.vpls.kind[rep] == 2
+    d = np.where(directional[:, None], target, target - origin).astype(np.float64)
+    length = np.linalg.norm(d, axis=1)
+    far = np.where(directional, np.inf, np.maximum(0.0, length - offset))
+    occluded = s.tracer.occluded(origin, d / np.maximum(length, 1e-30)[:, None], far)
+    estimate[occluded] = 0.0
+    estimate *= intensity
+    y_est, y_up = color.luminance(estimate), color.luminance(upper)
+    return np.maximum(y_est, y_up - y_est), np.maximum(estimate, upper - estimate)
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_every_pixel_meets_the_lightcuts_criterion_with_per_pixel_bounds(name):
+    s = Setup(name)
+    radiance, per_point, counters = s.coherent(block=8)
+    exact = s.brute()
+    key, channel_error = per_pixel_errors(s, counters["remaining"])
+    p = counters["remaining"]["point"]
+    threshold = s.settings.error * np.maximum(color.luminance(radiance), 0) + s.settings.floor
+    capped = per_point["cut_size"][p] >= s.settings.max_cut
+    ok = (key <= threshold[p] * (1 + RELATIVE_SLACK) + 1e-30) | capped
+    assert ok.all(), f"{int((~ok).sum())} clusters exceed their pixel's threshold, e.g. {key[~ok][:3]} > {threshold[p][~ok][:3]}"
+    bound = np.zeros_like(radiance)
+    np.add.at(bound, p, channel_error)
+    diff = np.abs(radiance - exact)
+    bad = diff > bound * (1 + RELATIVE_SLACK) + RELATIVE_SLACK * np.abs(exact) + 1e-30
+    assert not bad.any(), f"{int(bad.any(axis=1).sum())} pixels farther from brute force than their bounds"
+    assert counters["blocks_refined"] > 0, "no block ever shared a refinement: the test saw no coherence"
+
+
+@pytest.mark.parametrize("name", ["cornell", "shirley6"])
+def test_coherent_image_is_within_the_threshold_of_lightcuts(name):
+    scene = load_scene(name)
+    size = dict(width=48, height=36, workers=1)
+    lc = render(scene, method="lightcuts", **size)
+    coh = render(scene, method="coherent", block=16, **size)
+    y_lc, y_coh = color.luminance(lc.image), color.luminance(coh.image)
+    # Both are within their bound sums of the exact image; each such sum is a few T.
+    threshold = coh.stats["error"] * y_lc + coh.stats["floor_fraction"] * coh.stats["adaptation_luminance"]
+    assert np.mean(np.abs(y_coh - y_lc) <= threshold + 1e-12) > 0.99
+    assert coh.stats["cut_size_mean"] <= 1.1 * lc.stats["cut_size_mean"]
+
+
+@pytest.mark.parametrize("name", ["cornell", "shirley6"])
+def test_block_1_is_exactly_lightcuts(name):
+    scene = load_scene(name)
+    size = dict(width=40, height=30, workers=1)
+    lc = render(scene, method="lightcuts", **size)
+    coh = render(scene, method="coherent", block=1, **size)
+    assert coh.image.tobytes() == lc.image.tobytes()
+    np.testing.assert_array_equal(coh.maps["cut_size"], lc.maps["cut_size"])
+
+
+def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
+    path = tmp_path / "plane.toml"
+    path.write_text("""
+[camera]
+position = [0, 3, 0.01]
+look_at = [0, 0, 0]
+up = [0, 0, -1]
+fov_deg = 60
+width = 64
+height = 64
+
+[materials.grey]
+diffuse = 0.5
+
+[[meshes]]
+shape = "quad"
+corners = [[-20, 0, -20], [-20, 0, 20], [20, 0, 20], [20, 0, -20]]
+material = "grey"
+
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-0.5, 4, -0.5], [0.5, 4, -0.5], [0.5, 4, 0.5], [-0.5, 4, 0.5]]
+radiance = 10
+vpls = 1000
+""")
+    result = render(load_scene(path), method="coherent", block=16, workers=1)
+    assert result.stats["table2_detected"][16] > 0.9
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_detected_shares_lie_in_0_1_and_fall_as_blocks_grow(name):
+    result = render(load_scene(name), method="coherent", width=64, height=48, workers=1)
+    shares = result.stats["table2_detected"]
+    values = [shares[s] for s in (2, 4, 8, 16)]
+    assert all(0.0 <= v <= 1.0 for v in values)
+    assert values == sorted(values, reverse=True), values
+    fig3 = result.maps["fig3_share"]
+    assert fig3.min() >= 0 and fig3.max() <= 1
+
+
+def test_coherent_is_deterministic_and_independent_of_workers():
+    scene = load_scene("cornell")
+    a = render(scene, method="coherent", width=80, height=60, workers=1)
+    b = render(scene, method="coherent", width=80, height=60, workers=2)
+    assert a.image.tobytes() == b.image.tobytes()
+    assert a.stats["table2_detected"] == b.stats["table2_detected"]
+
+
+def test_glossy_blocks_build_cubemaps_and_diffuse_ones_do_not():
+    glossy = render(load_scene("cornell"), method="coherent", width=32, height=24, workers=1)
+    assert glossy.stats["cubemaps_built"] == 0  # the Cornell box is diffuse
+    s = Setup("cornell", 32, 24)
+    shiny = [m if m.name != "white" else type(m)(m.name, m.diffuse * 0.5, np.full(3, 0.4), 50.0)
+             for m in s.scene.materials]
+    s.scene.materials[:] = shiny
+    s.materials = material_arrays(s.scene)
+    _, _, counters = s.coherent(block=8)
+    assert counters["cubemaps_built"] > 0
