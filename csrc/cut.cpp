@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <iterator>
+#include <map>
 
 namespace clc {
 
@@ -18,7 +20,13 @@ double seconds_since(Clock::time_point t0) {
 LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls,
                              std::vector<Tree> trees, CutParams params, bool roots)
     : points_(points), materials_(materials), vpls_(vpls), trees_(std::move(trees)),
-      params_(params), state_(points.count), roots_(roots) {}
+      params_(params), state_(points.count), roots_(roots) {
+    int32_t offset = 0;
+    for (const Tree& t : trees_) {
+        node_offset_.push_back(offset);
+        offset += static_cast<int32_t>(t.count);
+    }
+}
 
 float LightcutsTile::threshold_at(const double L[3]) const {
     return params_.error * fmax(0.f, luminance(L)) + params_.floor;
@@ -52,6 +60,39 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t tree, int32_t node, Vec3 mg
     const float est = luminance(mgv * intensity);
     ++counters_.bound_evals;
     return {fmax(est, luminance(upper) - est), tree, node, mgv, upper};  // paper eq. 6
+}
+
+void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, const std::vector<int32_t>& sides,
+                                       int32_t* out, uint64_t* hash) const {
+    const std::size_t n = state_.size(), levels = sides.size();
+    const auto roots = static_cast<int32_t>(trees_.size());
+    std::vector<std::vector<int32_t>> sets(n);
+    for (std::size_t i = 0; i < n; ++i) {
+        sets[i] = state_[i].refined;
+        std::sort(sets[i].begin(), sets[i].end());
+        uint64_t h = 0x9E3779B97F4A7C15ull;  // order-free: a sum of mixed ids (splitmix64)
+        for (int32_t id : sets[i]) {
+            uint64_t z = static_cast<uint64_t>(id) + 0x9E3779B97F4A7C15ull;
+            z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+            z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+            h += z ^ (z >> 31);
+        }
+        hash[i] = h;
+    }
+    for (std::size_t l = 0; l < levels; ++l) {
+        std::map<std::pair<int32_t, int32_t>, std::vector<std::size_t>> squares;
+        for (std::size_t i = 0; i < n; ++i) squares[{py[i] / sides[l], px[i] / sides[l]}].push_back(i);
+        for (const auto& [key, members] : squares) {
+            std::vector<int32_t> common = sets[members[0]], next;
+            for (std::size_t m = 1; m < members.size() && !common.empty(); ++m) {
+                next.clear();
+                std::set_intersection(common.begin(), common.end(), sets[members[m]].begin(),
+                                      sets[members[m]].end(), std::back_inserter(next));
+                common.swap(next);
+            }
+            for (std::size_t i : members) out[i * levels + l] = static_cast<int32_t>(common.size()) + roots;
+        }
+    }
 }
 
 void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree,
@@ -175,6 +216,7 @@ void LightcutsTile::select(std::size_t i) {
     st.L[2] -= est.z;
     st.cut -= 1;
     ++counters_.refinements;
+    if (track_) st.refined.push_back(node_offset_[parent.tree] + parent.node);
     for (const int32_t child : {t.left[parent.node], t.right[parent.node]}) {
         if (t.rep[child] == t.rep[parent.node])
             add_pending(i, parent.tree, child, parent.mgv, true);

@@ -94,6 +94,13 @@ public:
     void cut_size(int32_t* out) const;            // (n,)
     void largest_error(float* out) const;         // (n,) luminance error of the worst cluster left
     void threshold(float* out) const;             // (n,) T at the final estimate
+    // Record every point's refined clusters (for Fig. 1 and Table II, optimal).
+    void track_refinements() { track_ = true; }
+    // For aligned squares of each side in `sides`: per point, the size of the cut formed by
+    // the refinements common to every point of its square (out (n, sides)), and a hash of
+    // its own set of refinements (equal cuts, equal hashes; hash (n,)).
+    void common_refinements(const int32_t* px, const int32_t* py, const std::vector<int32_t>& sides,
+                            int32_t* out, uint64_t* hash) const;
     // The clusters left on every cut that are not leaves: (point, tree, node) triples.
     void remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node) const;
     // The error bound of a cluster at point i (per-point bounds), and its estimate.
@@ -118,6 +125,7 @@ private:
         double L[3] = {0, 0, 0};
         int32_t cut = 0;
         bool active = false;
+        std::vector<int32_t> refined;  // node ids offset by tree (when tracking)
     };
 
     void add_pending(std::size_t point, int32_t tree, int32_t node, Vec3 mg, bool reuse);
@@ -137,6 +145,8 @@ private:
     std::size_t active_ = 0;
     CutCounters counters_;
     bool roots_;
+    bool track_ = false;
+    std::vector<int32_t> node_offset_;  // first global node id of each tree
 };
 
 }  // namespace clc

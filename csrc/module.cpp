@@ -3,6 +3,7 @@
 // (std::invalid_argument) naming the argument, expected and actual.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
 
 #include <sstream>
 #include <stdexcept>
@@ -352,6 +353,30 @@ public:
         return out;
     }
 
+    // Fig. 1 and Table II (optimal) data of a Lightcuts tile; see common_refinements.
+    py::dict regions(const py::array& pixel_x, const py::array& pixel_y, std::vector<int32_t> sides) const {
+        if constexpr (std::is_same_v<Engine, LightcutsTile>) {
+            py::dict px;
+            px["pixel_x"] = pixel_x;
+            px["pixel_y"] = pixel_y;
+            py::ssize_t n = n_;
+            const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
+            const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
+            for (int32_t side : sides)
+                if (side < 1) throw std::invalid_argument("sides must be >= 1");
+            const auto l = static_cast<py::ssize_t>(sides.size());
+            py::array_t<int32_t> common({n_, l});
+            py::array_t<uint64_t> hash(n_);
+            engine_->common_refinements(x, y, sides, common.mutable_data(), hash.mutable_data());
+            py::dict out;
+            out["common"] = common;
+            out["cut_hash"] = hash;
+            return out;
+        } else {
+            throw std::invalid_argument("regions() is for Lightcuts tiles");
+        }
+    }
+
     // (n, levels) cut size of each point when it left its last block of side >= level.
     py::dict built_before_split() const {
         const auto& levels = engine_->levels();
@@ -389,7 +414,8 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v) {
 
 PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights, py::list trees,
                                           float error, float floor, int32_t max_cut, float min_cos_view,
-                                          float min_distance2, float ray_offset, py::array luminance) {
+                                          float min_distance2, float ray_offset, py::array luminance,
+                                          bool track_refinements) {
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
@@ -397,6 +423,7 @@ PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::di
     auto engine = std::make_unique<LightcutsTile>(
         g, m, v, trees_of(trees, v),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
+    if (track_refinements) engine->track_refinements();
     return PyTile<LightcutsTile>({points, mats, lights, trees}, std::move(engine), static_cast<py::ssize_t>(g.count));
 }
 
@@ -457,7 +484,8 @@ direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last ray
         .def_property_readonly("active", &PyTile<LightcutsTile>::active)
         .def("result", &PyTile<LightcutsTile>::result)
         .def("remaining", &PyTile<LightcutsTile>::remaining)
-        .def("counters", &PyTile<LightcutsTile>::counters);
+        .def("counters", &PyTile<LightcutsTile>::counters)
+        .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
     py::class_<PyTile<CoherentTile>>(mod, "CoherentTile", tile_doc)
         .def("begin", &PyTile<CoherentTile>::begin)
         .def("advance", &PyTile<CoherentTile>::advance, py::arg("occluded"))
@@ -469,6 +497,7 @@ direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last ray
     mod.def("lightcuts_tile", &make_lightcuts_tile, py::arg("points"), py::arg("materials"), py::arg("vpls"),
             py::arg("trees"), py::arg("error"), py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"),
             py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),
+            py::arg("track_refinements") = false,
             "Per-point Lightcuts over a tile of gather points (see LightcutsTile).");
     mod.def("coherent_tile", &make_coherent_tile, py::arg("points"), py::arg("pixel_x"), py::arg("pixel_y"),
             py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"), py::arg("floor"),

@@ -1,4 +1,4 @@
-"""The command line: ``coherent-lightcuts render|info``.
+"""The command line: ``coherent-lightcuts render|maps|info``.
 
 Errors in the input print one line on stderr and exit with status 2; an interrupted
 render exits with 130 and leaves existing output files untouched.
@@ -30,27 +30,61 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("render", help="render a scene file or built-in scene to EXR")
-    r.add_argument("scene", help="a scene file (.toml) or a built-in name, e.g. cornell")
-    r.add_argument("--method", choices=["brute", "lightcuts", "coherent"], help="default: the scene's [render] method")
-    r.add_argument("--error", type=float, help="relative error threshold a (0.02 = 2%%)")
-    r.add_argument("--max-cut", type=int, help="maximum cut size (default 1000)")
-    r.add_argument("--block", type=int, help="initial block side in pixels (coherent; default 16)")
-    r.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
-    r.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
-    r.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
-    r.add_argument("--workers", type=int, help="worker processes (default: every core)")
-    r.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+    _render_options(r, method=True)
     r.add_argument("--out", required=True, help="output EXR file (linear RGB, float32)")
     r.add_argument("--png", help="also write an sRGB PNG preview")
     r.add_argument("--exposure", type=float, help="PNG exposure in stops (default: automatic)")
     r.add_argument("--stats", help="also write the statistics as JSON")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    m = sub.add_parser("maps", help="coherent-region maps (Fig. 1, Fig. 3) and Table II as PNG, JSON and markdown")
+    _render_options(m, method=False)
+    m.add_argument("--out", required=True, help="output folder (created if missing)")
+    m.add_argument("--quiet", action="store_true", help="no progress bar")
+
     i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
     i.add_argument("scene")
     i.add_argument("--data-dir")
     i.add_argument("--json", action="store_true", help="print JSON")
     return p
+
+
+def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
+    p.add_argument("scene", help="a scene file (.toml) or a built-in name, e.g. cornell")
+    if method:
+        p.add_argument("--method", choices=["brute", "lightcuts", "coherent"],
+                       help="default: the scene's [render] method")
+    p.add_argument("--error", type=float, help="relative error threshold a (0.02 = 2%%)")
+    p.add_argument("--max-cut", type=int, help="maximum cut size (default 1000)")
+    p.add_argument("--block", type=int, help="initial block side in pixels (coherent; default 16)")
+    p.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
+    p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
+    p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
+    p.add_argument("--workers", type=int, help="worker processes (default: every core)")
+    p.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+
+
+def _maps(args) -> None:
+    from . import film
+    from .coherence import region_colours, table2_markdown
+    from .render import render
+    from .scene import load_scene
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = load_scene(args.scene, data_dir=args.data_dir)
+    result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
+                    seed=args.seed, width=args.width, height=args.height, workers=args.workers,
+                    optimal=True, progress=not args.quiet)
+    film.write_png(out / "image.png", result.image)
+    film.write_png(out / "fig1_regions.png", region_colours(result.maps["fig1_regions"]), exposure=0.0)
+    film.write_png(out / "fig3_share.png", result.maps["fig3_share"][..., None].repeat(3, axis=2), exposure=0.0)
+    cut = result.maps["cut_size"].astype("float32")
+    film.write_png(out / "cut_size.png", (cut / max(float(cut.max()), 1.0))[..., None].repeat(3, axis=2), exposure=0.0)
+    film.write_stats(out / "stats.json", result.stats)
+    (out / "table2.md").write_text(table2_markdown(scene.name, result.stats) + "\n")
+    print(f"{out}: image.png fig1_regions.png fig3_share.png cut_size.png stats.json table2.md")
+    print(table2_markdown(scene.name, result.stats))
 
 
 def _render(args) -> None:
@@ -95,7 +129,7 @@ def _info(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        {"render": _render, "info": _info}[args.command](args)
+        {"render": _render, "maps": _maps, "info": _info}[args.command](args)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130

@@ -37,8 +37,13 @@ class CutSettings:
     min_distance: float = 0.0
 
 
+#: Block sides of Table II.
+TABLE2_SIDES = (16, 8, 4, 2)
+
+
 def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
-              tracer: Tracer, settings: CutSettings, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
+              tracer: Tracer, settings: CutSettings, return_cuts: bool = False,
+              width: int | None = None) -> tuple[np.ndarray, dict, dict]:
     """Radiance (n, 3) float64 of each point, per-point arrays, and counters.
 
     Per-point arrays: ``cut_size`` (n,) int32, ``error_bound`` (n, 3) float64 (Σ over the
@@ -46,10 +51,19 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
     reached max_cut). With ``return_cuts``, ``counters["remaining"]`` lists the clusters
     left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32.
+    Given the image ``width``, also per point: ``common_refinements`` (n, 4) int32, the size
+    of the cut common to every pixel of its aligned square of side 16, 8, 4, 2
+    (``TABLE2_SIDES``), and ``cut_hash`` (n,) uint64, equal for equal cuts.
     """
     tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
-                                **_core_settings(settings))
-    return _run(tile, tracer, return_cuts)
+                                track_refinements=width is not None, **_core_settings(settings))
+    radiance, per_point, counters = _run(tile, tracer, return_cuts)
+    if width is not None:
+        row, col = np.divmod(points.pixel, width)
+        regions = tile.regions(col.astype(np.int32), row.astype(np.int32), list(TABLE2_SIDES))
+        per_point["common_refinements"] = regions["common"]
+        per_point["cut_hash"] = regions["cut_hash"]
+    return radiance, per_point, counters
 
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],

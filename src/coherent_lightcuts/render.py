@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import color
+from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings, coherent_lightcuts, lightcuts
 from .errors import RenderError
 from .gather import GatherPoints, camera_hits
@@ -90,7 +91,8 @@ def _render_tile(points: GatherPoints):
         per_point = {"cut_size": np.full(len(points), len(job.vpls), np.int32)}
         counters["time_estimate_s"] += counters["time_trace_s"]
     elif job.method == "lightcuts":
-        radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut)
+        radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut,
+                                                  width=job.width)
     else:
         radiance, per_point, counters = coherent_lightcuts(points, job.materials, job.vpls, job.trees, tracer,
                                                            job.cut, job.width, job.block)
@@ -119,14 +121,15 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
            max_cut: int | None = None, block: int | None = None, seed: int | None = None,
            width: int | None = None, height: int | None = None, workers: int | None = None,
            floor_fraction: float | None = None, adaptation_luminance: float | None = None,
-           progress: bool = False) -> RenderResult:
+           optimal: bool = False, progress: bool = False) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
     Unset settings come from the scene's ``[render]`` table. The threshold of a point of
     estimate L is ``error·Y(L) + floor_fraction·L_a`` (default floor_fraction = error/10),
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
     stochastic pre-pass). ``workers`` processes (default: every core; 1 renders in this
-    process) share the tiles.
+    process) share the tiles. ``optimal`` (coherent only) also renders Lightcuts with the
+    same settings for Table II's optimal shares and the Fig. 1 map.
     """
     method = method or scene.render.method
     if method not in METHODS:
@@ -169,6 +172,8 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     total = time.perf_counter() - t_start
     if method == "coherent":
         extra.update(coherence_statistics(per_point, counters))
+    if method == "lightcuts":
+        extra["table2_optimal"] = optimal_shares(per_point)
     maps = _maps(cam, points, per_point)
     cut_size = per_point.get("cut_size", np.zeros(0))
     at_max = int(np.sum(cut_size >= max_cut)) if method != "brute" else 0
@@ -195,25 +200,15 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         "seed": seed,
         **extra,
     }
-    return RenderResult(image, stats, maps)
-
-
-def coherence_statistics(per_point: dict, counters: dict) -> dict:
-    """Table II (detected) and the Fig. 3 map from the cut sizes at block splits.
-
-    ``table2_detected[s]``: the share of the total cut (summed over pixels) built while the
-    pixel still belonged to a block of side ≥ s. ``fig3_share`` (per point): the share of
-    its cut built before its 2×2 block split. Moves ``built_before_split`` out of the maps.
-    """
-    built = per_point.pop("built_before_split")
-    levels = [int(v) for v in counters["levels"]]
-    cut = per_point["cut_size"].astype(np.float64)
-    total = cut.sum()
-    detected = {s: float(built[:, k].sum() / total) if total else 0.0 for k, s in enumerate(levels)}
-    k2 = levels.index(2)
-    per_point["fig3_share"] = np.where(cut > 0, built[:, k2] / np.maximum(cut, 1), 0.0).astype(np.float32)
-    return {"table2_detected": detected, "cubemaps_built": counters["cubemaps_built"],
-            "block_memory_bytes": counters["block_memory_bytes"], "blocks_split": counters["blocks_split"]}
+    result = RenderResult(image, stats, maps)
+    if optimal and method == "coherent":
+        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
+                    floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance, progress=progress)
+        stats["table2_optimal"] = lc.stats["table2_optimal"]
+        stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
+        stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
+        maps["fig1_regions"] = lc.maps["fig1_regions"]
+    return result
 
 
 def _check_settings(**values) -> None:
