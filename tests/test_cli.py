@@ -303,3 +303,14 @@ def test_interrupted_render_exits_130_and_keeps_the_old_file(tmp_path, scene_fil
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "interrupted" in err
     assert out.read_bytes() == b"the previous render"
+
+
+def test_maps_writes_the_coherent_region_maps_and_table2(tmp_path, scene_file):
+    out = tmp_path / "maps"
+    assert cli.main(["maps", str(scene_file), "--width", "32", "--height", "24", "--workers", "1",
+                     "--out", str(out), "--quiet"]) == 0
+    for name in ("image.png", "fig1_regions.png", "fig3_share.png", "cut_size.png"):
+        assert film.read_png(out / name).shape == (24, 32, 3)
+    stats = json.loads((out / "stats.json").read_text())
+    assert set(stats["table2_detected"]) == set(stats["table2_optimal"]) == {"16", "8", "4", "2"}
+    assert "optimal 16" in (out / "table2.md").read_text()

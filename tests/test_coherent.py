@@ -174,14 +174,34 @@ vpls = 1000
 
 
 @pytest.mark.parametrize("name", SCENES)
-def test_detected_shares_lie_in_0_1_and_fall_as_blocks_grow(name):
-    result = render(load_scene(name), method="coherent", width=64, height=48, workers=1)
-    shares = result.stats["table2_detected"]
-    values = [shares[s] for s in (2, 4, 8, 16)]
-    assert all(0.0 <= v <= 1.0 for v in values)
-    assert values == sorted(values, reverse=True), values
+def test_table2_shares_lie_in_0_1_and_fall_as_blocks_grow(name):
+    result = render(load_scene(name), method="coherent", width=64, height=48, workers=1, optimal=True)
+    for table in ("table2_detected", "table2_optimal"):
+        shares = result.stats[table]
+        values = [shares[s] for s in (2, 4, 8, 16)]
+        assert all(0.0 <= v <= 1.0 for v in values), (table, values)
+        assert values == sorted(values, reverse=True), (table, values)
     fig3 = result.maps["fig3_share"]
     assert fig3.min() >= 0 and fig3.max() <= 1
+    # Fig. 1: one label per distinct Lightcuts cut; equal cuts have equal sizes.
+    labels = result.maps["fig1_regions"]
+    lc = render(load_scene(name), method="lightcuts", width=64, height=48, workers=1)
+    np.testing.assert_array_equal(labels, lc.maps["fig1_regions"])
+    for label in np.unique(labels[labels > 0])[:50]:
+        assert len(np.unique(lc.maps["cut_size"][labels == label])) == 1
+
+
+def test_optimal_share_of_a_uniform_block_is_one_and_of_no_common_refinement_is_the_roots():
+    """The optimal share counts exactly the refinements common to a block (plus its roots)."""
+    from coherent_lightcuts.coherence import optimal_shares
+
+    cut = np.array([10, 10, 10, 10], np.int32)
+    common = np.array([[10, 10, 10, 10]] * 4, np.int32)
+    assert optimal_shares({"cut_size": cut, "common_refinements": common,
+                           "cut_hash": np.zeros(4, np.uint64)}) == {16: 1.0, 8: 1.0, 4: 1.0, 2: 1.0}
+    common = np.array([[1, 1, 1, 10]] * 4, np.int32)
+    shares = optimal_shares({"cut_size": cut, "common_refinements": common, "cut_hash": np.arange(4, dtype=np.uint64)})
+    assert shares[16] == pytest.approx(0.1) and shares[2] == 1.0
 
 
 def test_coherent_is_deterministic_and_independent_of_workers():
