@@ -1,0 +1,109 @@
+"""Table I and Table II of the paper: Lightcuts against Coherent Lightcuts, same run.
+
+For each scene variant, at 640x480, error 2%, max cut 1000, 16x16 initial blocks: a
+Lightcuts render (cut sizes, time, time split, Table II optimal shares, rays per second of
+its per-point waves) and a Coherent Lightcuts render (cut sizes, time, detected shares,
+rays per second of its block batches, cubemaps, memory per block). Both run in one worker
+process by default, as the paper's single-core times; the ratio Coherent / Lightcuts is
+measured in the same run. Before reporting, both images are checked against each other
+(they must agree within the threshold on 99% of the pixels).
+
+    python benchmarks/paper_tables.py                    # all seven variants (~15 min)
+    python benchmarks/paper_tables.py cornell --width 320 --height 240
+
+Writes benchmarks/results/table1.{md,csv} and table2.{md,csv}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from coherent_lightcuts import color, load_scene, render
+
+SCENES = ["shirley6", "conference", "conference-diffuse", "conference-diffuse-gi", "statues",
+          "statues-diffuse", "cornell"]
+RESULTS = Path(__file__).parent / "results"
+SIDES = (16, 8, 4, 2)
+
+
+def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
+    scene = load_scene(name).with_resolution(width, height)
+    scene.vpls()  # generated once, outside the timings (as scene loading)
+    lc = render(scene, method="lightcuts", block=block, workers=workers)
+    coh = render(scene, method="coherent", block=block, workers=workers,
+                 adaptation_luminance=lc.stats["adaptation_luminance"])
+    y_lc, y_coh = color.luminance(lc.image), color.luminance(coh.image)
+    threshold = lc.stats["error"] * y_lc + lc.stats["floor_fraction"] * lc.stats["adaptation_luminance"]
+    agree = float(np.mean(np.abs(y_coh - y_lc) <= threshold + 1e-12))
+    if agree < 0.99:
+        raise AssertionError(f"{name}: Coherent and Lightcuts images agree on only {agree:.1%} of the pixels")
+    a, b = lc.stats, coh.stats
+    busy = a["time_estimate_s"] + a["time_error_s"] + a["time_rest_s"]
+    return {
+        "scene": name, "polygons": a["polygons"], "lights": sum(v for k, v in a["vpls"].items() if k != "indirect"),
+        "lc_cut": a["cut_size_mean"], "lc_time_s": a["time_total_s"],
+        "coh_cut": b["cut_size_mean"], "coh_time_s": b["time_total_s"],
+        "cut_diff": b["cut_size_mean"] / a["cut_size_mean"] - 1, "time_ratio": b["time_total_s"] / a["time_total_s"],
+        "lc_estimate": a["time_estimate_s"] / busy, "lc_error": a["time_error_s"] / busy, "lc_rest": a["time_rest_s"] / busy,
+        "lc_bound_evals": a["bound_evals"], "coh_bound_evals": b["bound_evals"],
+        "lc_rays_per_s": a["shadow_rays"] / a["time_trace_s"], "coh_rays_per_s": b["shadow_rays"] / b["time_trace_s"],
+        "cubemaps": b["cubemaps_built"], "block_memory_MB": b["block_memory_bytes"] / 2**20,
+        "agree_within_threshold": agree,
+        **{f"optimal_{s}": a["table2_optimal"][s] for s in SIDES},
+        **{f"detected_{s}": b["table2_detected"][s] for s in SIDES},
+    }
+
+
+def write(rows: list[dict], args) -> None:
+    RESULTS.mkdir(exist_ok=True)
+    for name, keys in (("table1", [k for k in rows[0] if not k.startswith(("optimal", "detected"))]),
+                       ("table2", ["scene"] + [f"optimal_{s}" for s in SIDES] + [f"detected_{s}" for s in SIDES])):
+        with open(RESULTS / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+    setting = (f"{args.width}x{args.height}, error 2%, max cut 1000, {args.block}x{args.block} initial blocks, "
+               f"{args.workers} worker process(es); times are wall seconds of the render (scene and VPLs excluded).")
+    t1 = [f"Table I. {setting}", "",
+          "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | cubemaps | MB/block |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        t1.append(f"| {r['scene']} | {r['polygons']:,} | {r['lights']:,} | {r['lc_cut']:.0f} | {r['lc_time_s']:.1f} | "
+                  f"{r['coh_cut']:.0f} | {r['coh_time_s']:.1f} | {r['cut_diff']:+.1%} | ×{r['time_ratio']:.2f} | "
+                  f"{r['lc_estimate']:.0%} | {r['lc_error']:.0%} | {r['lc_rest']:.0%} | {r['lc_rays_per_s'] / 1e6:.1f} M | "
+                  f"{r['coh_rays_per_s'] / 1e6:.1f} M | {r['cubemaps']:,} | {r['block_memory_MB']:.1f} |")
+    t2 = [f"Table II. Share of the total cut common to s×s blocks of the Lightcuts image (optimal) and built "
+          f"before the blocks of that size split (Coherent Lightcuts, detected), in %. {setting}", "",
+          "| scene | " + " | ".join(f"opt. {s}" for s in SIDES) + " | " + " | ".join(f"det. {s}" for s in SIDES) + " |",
+          "|---" * (1 + 2 * len(SIDES)) + "|"]
+    for r in rows:
+        t2.append(f"| {r['scene']} | " + " | ".join(f"{100 * r[f'optimal_{s}']:.0f}" for s in SIDES) + " | "
+                  + " | ".join(f"{100 * r[f'detected_{s}']:.0f}" for s in SIDES) + " |")
+    (RESULTS / "table1.md").write_text("\n".join(t1) + "\n")
+    (RESULTS / "table2.md").write_text("\n".join(t2) + "\n")
+    print("\n".join(t1) + "\n\n" + "\n".join(t2))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("scenes", nargs="*", default=SCENES)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--block", type=int, default=16)
+    p.add_argument("--workers", type=int, default=1)
+    args = p.parse_args()
+    rows = []
+    for name in args.scenes:
+        rows.append(measure(name, args.width, args.height, args.block, args.workers))
+        r = rows[-1]
+        print(f"{name:22s} LC cut {r['lc_cut']:6.1f} {r['lc_time_s']:6.1f} s | Coh cut {r['coh_cut']:6.1f} "
+              f"{r['coh_time_s']:6.1f} s | ratio {r['time_ratio']:.2f}", flush=True)
+        write(rows, args)
+
+
+if __name__ == "__main__":
+    main()
