@@ -60,6 +60,11 @@ AXIS_WEIGHT = 0.5
 #: contracted along the merges.
 REQUERY_FRACTION = 0.5
 
+#: Jitter added to the k-d tree coordinates, relative to their extent: it spreads
+#: coincident clusters apart (so their candidate graph is not a star) and is far below
+#: any distance that separates distinct VPLs. It only picks candidates, never costs.
+JITTER = 1e-6
+
 #: Largest set exact_greedy_tree accepts (its memory and time grow as k²).
 GREEDY_MAX = 4000
 
@@ -377,11 +382,13 @@ class _Clusters:
             self.theta[:k] = 0.0
 
     def features(self, nodes: np.ndarray) -> np.ndarray:
-        """k-d tree coordinates: box centre, plus the weighted cone axis (oriented)."""
-        centre = 0.5 * (self.bmin[nodes] + self.bmax[nodes])
-        if not self.oriented:
-            return centre
-        return np.concatenate([centre, self.axis_weight * self.axis[nodes]], axis=1)
+        """k-d tree coordinates: box centre, plus the weighted cone axis (oriented), plus a
+        deterministic jitter of 1e-6 of their extent (see _jitter)."""
+        feat = 0.5 * (self.bmin[nodes] + self.bmax[nodes])
+        if self.oriented:
+            feat = np.concatenate([feat, self.axis_weight * self.axis[nodes]], axis=1)
+        extent = float(np.linalg.norm(feat.max(axis=0) - feat.min(axis=0)))
+        return feat + _jitter(nodes, feat.shape[1]) * (JITTER * (extent if extent > 0 else 1.0))
 
     def take(self, nodes: np.ndarray) -> _State:
         """The state of ``nodes`` that the size metric reads."""
@@ -526,6 +533,19 @@ def _pair_hash(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     x *= np.uint64(0x94D049BB133111EB)
     x ^= x >> np.uint64(31)
     return x.view(np.int64)
+
+
+def _jitter(nodes: np.ndarray, dims: int) -> np.ndarray:
+    """(n, dims) values in [-0.5, 0.5) hashed from the node ids.
+
+    Coincident clusters (duplicate VPLs) otherwise all get the same few neighbours from
+    the k-d tree, a star graph in which each round merges only about k pairs.
+    """
+    out = np.empty((len(nodes), dims))
+    for d in range(dims):
+        h = _pair_hash(nodes, np.full(len(nodes), d + 1)).view(np.uint64) >> np.uint64(11)
+        out[:, d] = h * 2.0**-53 - 0.5
+    return out
 
 
 def _keys(cost: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -150,17 +150,9 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     points, direct = camera_hits(scene, tracer)
     materials = material_arrays(scene)
     trees, cut, extra = [], None, {}
-    if method in ("lightcuts", "coherent"):
-        from .light_tree import build_light_trees
-
-        t0 = time.perf_counter()
-        trees = build_light_trees(vpls, seed=seed)
-        extra["time_tree_build_s"] = time.perf_counter() - t0
-        if adaptation_luminance is None:
-            adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed)
-        f = error / 10 if floor_fraction is None else floor_fraction
-        cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
-        extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
+    if method != "brute":
+        trees, cut, extra = _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut,
+                                          floor_fraction, adaptation_luminance)
     if method == "coherent":
         extra["block"] = block
     job = _Job(method, geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, trees, cut,
@@ -174,14 +166,44 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         extra.update(coherence_statistics(per_point, counters))
     if method == "lightcuts":
         extra["table2_optimal"] = optimal_shares(per_point)
-    maps = _maps(cam, points, per_point)
+    stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
+    stats.update(seed=seed, **extra)
+    result = RenderResult(image, stats, _maps(cam, points, per_point))
+    if optimal and method == "coherent":
+        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
+                    floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance, progress=progress)
+        stats["table2_optimal"] = lc.stats["table2_optimal"]
+        stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
+        stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
+        result.maps["fig1_regions"] = lc.maps["fig1_regions"]
+    return result
+
+
+def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
+                  adaptation_luminance):
+    """Light trees, the threshold's floor (from L_a) and the cut settings of the cut methods."""
+    from .light_tree import build_light_trees
+
+    t0 = time.perf_counter()
+    trees = build_light_trees(vpls, seed=seed)
+    extra = {"time_tree_build_s": time.perf_counter() - t0}
+    if adaptation_luminance is None:
+        adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed)
+    f = error / 10 if floor_fraction is None else floor_fraction
+    cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
+    extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
+    return trees, cut, extra
+
+
+def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut) -> dict:
+    """The DESIGN §7 statistics. Times: total is wall-clock; the split estimate / error /
+    rest is of the core-seconds spent (summed over worker processes)."""
     cut_size = per_point.get("cut_size", np.zeros(0))
-    at_max = int(np.sum(cut_size >= max_cut)) if method != "brute" else 0
-    busy = counters["time_tile_s"] + (total - counters["time_tiles_wall_s"])  # core-seconds
-    stats = {
+    busy = counters["time_tile_s"] + (total - counters["time_tiles_wall_s"])
+    return {
         "method": method,
-        "width": cam.width,
-        "height": cam.height,
+        "width": scene.camera.width,
+        "height": scene.camera.height,
         "vpls": vpls.counts(),
         "polygons": scene.polygons,
         "gather_points": len(points),
@@ -194,21 +216,10 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         "shadow_rays": counters["shadow_rays"],
         "shadow_rays_per_s_per_core": counters["shadow_rays"] / max(counters["time_trace_s"], 1e-12),
         "bound_evals": counters["bound_evals"],
-        "max_cut_pixels": at_max,
+        "max_cut_pixels": int(np.sum(cut_size >= max_cut)) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
         "workers": counters["workers"],
-        "seed": seed,
-        **extra,
     }
-    result = RenderResult(image, stats, maps)
-    if optimal and method == "coherent":
-        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
-                    floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance, progress=progress)
-        stats["table2_optimal"] = lc.stats["table2_optimal"]
-        stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
-        stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
-        maps["fig1_regions"] = lc.maps["fig1_regions"]
-    return result
 
 
 def _check_settings(**values) -> None:
