@@ -405,3 +405,20 @@ def test_fast_build_matches_greedy_when_candidates_are_complete():
             return set(below)
 
         assert merges(fast) == merges(greedy)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_coincident_vpls_merge_in_few_rounds(kind, monkeypatch):
+    """Duplicates must not degrade the build to ~k pairs a round (a star-shaped candidate
+    graph): 5000 coincident VPLs, half of them black, take O(log k) rounds."""
+    rounds = []
+    real = lt._mutual_pairs
+    monkeypatch.setattr(lt, "_mutual_pairs", lambda *a: rounds.append(1) or real(*a))
+    n = 5000
+    nrm = np.tile([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], (n // 2, 1))
+    pos = nrm if kind == DIRECTIONAL else np.zeros((n, 3))
+    intensity = np.repeat([[0.0], [1.0]], n // 2, axis=0) * np.ones((1, 3))
+    vpls = VPLSet.make(kind, pos, nrm if kind == ORIENTED else None, intensity)
+    tree = build_tree(vpls, np.arange(n))
+    assert tree.root == 2 * n - 2
+    assert len(rounds) < 80, len(rounds)

@@ -382,13 +382,14 @@ class _Clusters:
             self.theta[:k] = 0.0
 
     def features(self, nodes: np.ndarray) -> np.ndarray:
-        """k-d tree coordinates: box centre, plus the weighted cone axis (oriented), plus a
-        deterministic jitter of 1e-6 of their extent (see _jitter)."""
+        """k-d tree coordinates: box centre, plus the weighted cone axis (oriented). The
+        centre gets a deterministic jitter of JITTER times the extent (see _jitter)."""
         feat = 0.5 * (self.bmin[nodes] + self.bmax[nodes])
         if self.oriented:
             feat = np.concatenate([feat, self.axis_weight * self.axis[nodes]], axis=1)
         extent = float(np.linalg.norm(feat.max(axis=0) - feat.min(axis=0)))
-        return feat + _jitter(nodes, feat.shape[1]) * (JITTER * (extent if extent > 0 else 1.0))
+        feat[:, :3] += _jitter(nodes, 3) * (JITTER * (extent if extent > 0 else 1.0))
+        return feat
 
     def take(self, nodes: np.ndarray) -> _State:
         """The state of ``nodes`` that the size metric reads."""
