@@ -23,9 +23,9 @@ bool by_error(const CoherentTile::Entry& a, const CoherentTile::Entry& b) { retu
 
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                            VPLs vpls, std::vector<Tree> trees, CutParams params, int32_t block,
-                           int32_t min_points)
+                           int32_t min_points, bool cubemaps)
     : points_(points), px_(px), py_(py), materials_(materials), vpls_(vpls), params_(params),
-      block_side_(block), min_points_(min_points),
+      block_side_(block), min_points_(min_points), cubemaps_(cubemaps),
       cuts_(points, materials, vpls, std::move(trees), params, /*roots=*/false) {
     for (int32_t s : {16, 8, 4, 2}) levels_.push_back(s);
     for (int32_t s = block; s > 16; s /= 2) levels_.push_back(s);
@@ -102,7 +102,7 @@ uint32_t CoherentTile::new_slot(Block& b) {
 
 Vec3 CoherentTile::block_upper(Block& b, int32_t tree, int32_t node) {
     const Tree& t = cuts_.trees()[tree];
-    if (b.geo.glossy && !b.cube) {
+    if (cubemaps_ && b.geo.glossy && !b.cube) {
         b.cube = std::make_unique<Cubemap>();
         build_cubemap(*b.cube, b.geo);
         ++stats_.cubemaps_built;
@@ -132,6 +132,15 @@ float CoherentTile::block_error(Block& b, int32_t tree, int32_t node, uint32_t s
 }
 
 // T at the block's smallest estimate (T grows with Y(L)).
+// E from every point's own bound: the largest per-point error max(L^_p, Y(U_p) - L^_p).
+float CoherentTile::tight_error(Block& b, const Entry& e) {
+    const std::size_t n = b.pts.size();
+    float error = 0.f;
+    for (std::size_t k = 0; k < n; ++k)
+        error = fmax(error, cuts_.entry(b.pts[k], e.tree, e.node, b.mgv[e.slot * n + k]).key);
+    return error;
+}
+
 float CoherentTile::threshold_min(const Block& b) const {
     double y = INFINITY;
     for (std::size_t k = 0; k < b.pts.size(); ++k) {
@@ -173,7 +182,7 @@ void CoherentTile::hand_off(Block& b, bool active) {
         heap.reserve(b.heap.size());
         for (const Entry& e : b.heap) {
             const Vec3 mgv = b.mgv[e.slot * n + k];
-            if (active && e.error > threshold) {
+            if (e.tight || (active && e.error > threshold)) {
                 heap.push_back(cuts_.entry(i, e.tree, e.node, mgv));
             } else {
                 const Vec3 intensity = load3(cuts_.trees()[e.tree].intensity + 3 * e.node);
@@ -217,7 +226,11 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             Entry entry = b.heap[e];
             for (std::size_t j = 0; j < m; ++j) c.mgv[e * m + j] = b.mgv[entry.slot * n + local[j]];
             entry.slot = static_cast<uint32_t>(e);
-            if (entry.error > t_min) entry.error = block_error(c, entry.tree, entry.node, entry.slot, &entry.upper);
+            if (entry.error > t_min) {  // eq. 1; the old E stays a valid bound, keep the smaller
+                Vec3 upper;
+                const float fresh = block_error(c, entry.tree, entry.node, entry.slot, &upper);
+                if (fresh < entry.error) entry = {fresh, entry.tree, entry.node, upper, entry.slot, false};
+            }
             c.heap.push_back(entry);
         }
         std::make_heap(c.heap.begin(), c.heap.end(), by_error);
@@ -227,25 +240,37 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
 
 // Next step of a block: finish, split, or refine its worst cluster for all its points.
 void CoherentTile::select(std::vector<Block>& out, Block&& b) {
-    if (b.heap.empty() || b.cut >= params_.max_cut || !(b.heap.front().error > threshold_min(b))) {
-        hand_off(b, false);
-        return;
-    }
-    const auto t0 = Clock::now();
-    const bool keep = coherent(b, b.heap.front());
-    cuts_.counters_mut().error_s += seconds_since(t0);
-    if (!keep) {
-        if (static_cast<int32_t>(b.pts.size()) < min_points_) {
-            hand_off(b, true);
-        } else {
-            const auto t1 = Clock::now();
-            split(out, std::move(b));
-            cuts_.counters_mut().error_s += seconds_since(t1);
+    for (;;) {
+        if (b.heap.empty() || b.cut >= params_.max_cut || !(b.heap.front().error > threshold_min(b))) {
+            hand_off(b, false);
+            return;
         }
+        const auto t0 = Clock::now();
+        const bool keep = coherent(b, b.heap.front());
+        const bool tighten = !keep && b.geo.glossy && !b.heap.front().tight;
+        if (tighten) {
+            std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
+            Entry& e = b.heap.back();
+            e.error = fmin(e.error, tight_error(b, e));
+            e.tight = true;
+            std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+        }
+        cuts_.counters_mut().error_s += seconds_since(t0);
+        if (tighten) continue;  // the worst cluster may have changed
+        if (!keep) {
+            if (static_cast<int32_t>(b.pts.size()) < min_points_) {
+                hand_off(b, true);
+            } else {
+                const auto t1 = Clock::now();
+                split(out, std::move(b));
+                cuts_.counters_mut().error_s += seconds_since(t1);
+            }
+            return;
+        }
+        refine(b);
+        out.push_back(std::move(b));
         return;
     }
-    refine(b);
-    out.push_back(std::move(b));
 }
 
 // Replace the worst cluster by its children for every point: the one sharing the

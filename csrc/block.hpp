@@ -15,6 +15,11 @@
 //   * or refines its worst cluster for all its points: one coherent batch of shadow rays,
 //     contiguous and in the block's point order.
 //
+// Glossy blocks: box-to-box glossy bounds are loose, so the worst cluster by E is often not
+// needed by any point. Before such a block splits, the error of that cluster is tightened
+// to the largest per-point error over the block (a valid, tighter E); the block splits
+// only if the sample still finds a point that does not need it.
+//
 // The coherence test (paper eq. 2): a block is incoherent if some point may not need the
 // refinement. We evaluate it exactly, with per-point bounds, at a fixed sample of the
 // block's points (the ones nearest its corners and its centre) instead of the paper's
@@ -62,7 +67,7 @@ public:
     // `block` in pixel space (the tile is a union of such squares).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                  VPLs vpls, std::vector<Tree> trees, CutParams params, int32_t block,
-                 int32_t min_points);
+                 int32_t min_points, bool cubemaps = true);
 
     const ShadowRays& begin();
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
@@ -80,6 +85,7 @@ public:
         int32_t tree, node;
         Vec3 upper;              // U_B (RGB)
         uint32_t slot;           // its per-point estimates: mgv_[slot * n + k]
+        bool tight = false;      // error is the max of the per-point errors, not from U_B
     };
 
 private:
@@ -105,6 +111,7 @@ private:
     void init_geometry(Block& b) const;  // also picks the coherence-test sample
     uint32_t new_slot(Block& b);
     float block_error(Block& b, int32_t tree, int32_t node, uint32_t slot, Vec3* upper);
+    float tight_error(Block& b, const Entry& e);
     Vec3 block_upper(Block& b, int32_t tree, int32_t node);
     float threshold_min(const Block& b) const;
     bool coherent(Block& b, const Entry& e);
@@ -126,6 +133,7 @@ private:
     VPLs vpls_;
     CutParams params_;
     int32_t block_side_, min_points_;
+    bool cubemaps_;
     LightcutsTile cuts_;
     std::vector<Block> blocks_;
     ShadowRays rays_;

@@ -119,23 +119,30 @@ inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g,
     const float cos_ub = everywhere ? 1.f : cone_box_cos_bound(w, g.normal_axis, g.normal_cos);
     if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
     Vec3 result = g.diffuse_max * (cos_ub / kPi);
-    if (g.glossy && cube) {
-        Box unit{{-1.f, -1.f, -1.f}, {1.f, 1.f, 1.f}};
+    if (g.glossy) {
+        // Walter's half-angle bound over the whole block, evaluated directly: the unit
+        // directions toward the cluster plus the block's view directions.
+        Box unit = w;
         if (!everywhere && c.kind != kDirectional) {
             const Vec3 zero{0.f, 0.f, 0.f};
             unit = normalized_box(w, std::sqrt(box_distance2(w, zero)), box_max_distance(w, zero));
-        } else if (!everywhere) {
-            unit = w;
         }
         const Vec3 slack{8e-7f, 8e-7f, 8e-7f};
-        unit = {unit.lo - slack, unit.hi + slack};
-        Vec3 glossy{0.f, 0.f, 0.f};
-        for (int k = 0; k < Cubemap::kCells; ++k)
-            if (overlaps(unit, cube_cells()[k])) {
-                const Vec3 b = cube->bound[k];
-                glossy = {fmax(glossy.x, b.x), fmax(glossy.y, b.y), fmax(glossy.z, b.z)};
-            }
-        result = result + glossy;
+        Box h{unit.lo + g.wo.lo - slack, unit.hi + g.wo.hi + slack};
+        const float cos_h = (everywhere || contains_origin(h)) ? 1.f : cone_box_cos_bound(h, g.normal_axis, g.normal_cos);
+        Vec3 direct = g.specular_max * (blinn_max(cos_h, g.exponent_min, g.exponent_max) / (4.f * g.cos_view_min));
+        if (cube) {
+            Box u{{-1.f, -1.f, -1.f}, {1.f, 1.f, 1.f}};
+            if (!everywhere) u = {unit.lo - slack, unit.hi + slack};
+            Vec3 cells{0.f, 0.f, 0.f};
+            for (int k = 0; k < Cubemap::kCells; ++k)
+                if (overlaps(u, cube_cells()[k])) {
+                    const Vec3 b = cube->bound[k];
+                    cells = {fmax(cells.x, b.x), fmax(cells.y, b.y), fmax(cells.z, b.z)};
+                }
+            direct = {fmin(direct.x, cells.x), fmin(direct.y, cells.y), fmin(direct.z, cells.z)};
+        }
+        result = result + direct;
     }
     return result;
 }

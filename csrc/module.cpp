@@ -430,7 +430,7 @@ PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::di
 PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y, py::dict mats,
                                         py::dict lights, py::list trees, float error, float floor, int32_t max_cut,
                                         int32_t block, int32_t min_points, float min_cos_view, float min_distance2,
-                                        float ray_offset, py::array luminance) {
+                                        float ray_offset, py::array luminance, bool cubemaps) {
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
@@ -447,7 +447,8 @@ PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
         g, x, y, m, v, trees_of(trees, v),
-        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points);
+        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
+        cubemaps);
     return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, trees}, std::move(engine), n);
 }
 
@@ -502,6 +503,6 @@ direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last ray
     mod.def("coherent_tile", &make_coherent_tile, py::arg("points"), py::arg("pixel_x"), py::arg("pixel_y"),
             py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"), py::arg("floor"),
             py::arg("max_cut"), py::arg("block"), py::arg("min_points"), py::arg("min_cos_view"),
-            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),
+            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"), py::arg("cubemaps") = true,
             "Coherent Lightcuts over a tile of gather points: blocks of block x block pixels (see CoherentTile).");
 }

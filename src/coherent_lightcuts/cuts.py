@@ -68,7 +68,8 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
+                       min_points: int = 10, return_cuts: bool = False,
+                       cubemaps: bool = True) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
@@ -78,7 +79,7 @@ def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, tree
     row, col = np.divmod(points.pixel, width)
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
                                vpls.as_core(), [t.as_core() for t in trees], block=block, min_points=min_points,
-                               **_core_settings(settings))
+                               cubemaps=cubemaps, **_core_settings(settings))
     radiance, per_point, counters = _run(tile, tracer, return_cuts)
     built = tile.built_before_split()
     per_point["built_before_split"] = built["built"]
