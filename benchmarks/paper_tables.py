@@ -8,7 +8,7 @@ process by default, as the paper's single-core times; the ratio Coherent / Light
 measured in the same run. Before reporting, both images are checked against each other
 (they must agree within the threshold on 99% of the pixels).
 
-    python benchmarks/paper_tables.py                    # all seven variants (~15 min)
+    python benchmarks/paper_tables.py                    # all seven variants (~20 min)
     python benchmarks/paper_tables.py cornell --width 320 --height 240
 
 Writes benchmarks/results/table1.{md,csv} and table2.{md,csv}.
@@ -33,9 +33,13 @@ SIDES = (16, 8, 4, 2)
 def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
     scene = load_scene(name).with_resolution(width, height)
     scene.vpls()  # generated once, outside the timings (as scene loading)
-    lc = render(scene, method="lightcuts", block=block, workers=workers)
+    lc = render(scene, method="lightcuts", workers=workers)
     coh = render(scene, method="coherent", block=block, workers=workers,
                  adaptation_luminance=lc.stats["adaptation_luminance"])
+    # Table II's optimal shares need every pixel's refinements: tracked in a third render,
+    # so that tracking them does not count in the Lightcuts time.
+    optimal = render(scene, method="lightcuts", workers=workers, optimal=True,
+                     adaptation_luminance=lc.stats["adaptation_luminance"]).stats["table2_optimal"]
     y_lc, y_coh = color.luminance(lc.image), color.luminance(coh.image)
     threshold = lc.stats["error"] * y_lc + lc.stats["floor_fraction"] * lc.stats["adaptation_luminance"]
     agree = float(np.mean(np.abs(y_coh - y_lc) <= threshold + 1e-12))
@@ -53,7 +57,7 @@ def measure(name: str, width: int, height: int, block: int, workers: int) -> dic
         "lc_rays_per_s": a["shadow_rays"] / a["time_trace_s"], "coh_rays_per_s": b["shadow_rays"] / b["time_trace_s"],
         "cubemaps": b["cubemaps_built"], "block_memory_MB": b["block_memory_bytes"] / 2**20,
         "agree_within_threshold": agree,
-        **{f"optimal_{s}": a["table2_optimal"][s] for s in SIDES},
+        **{f"optimal_{s}": optimal[s] for s in SIDES},
         **{f"detected_{s}": b["table2_detected"][s] for s in SIDES},
     }
 

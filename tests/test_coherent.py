@@ -185,7 +185,7 @@ def test_table2_shares_lie_in_0_1_and_fall_as_blocks_grow(name):
     assert fig3.min() >= 0 and fig3.max() <= 1
     # Fig. 1: one label per distinct Lightcuts cut; equal cuts have equal sizes.
     labels = result.maps["fig1_regions"]
-    lc = render(load_scene(name), method="lightcuts", width=64, height=48, workers=1)
+    lc = render(load_scene(name), method="lightcuts", width=64, height=48, workers=1, optimal=True)
     np.testing.assert_array_equal(labels, lc.maps["fig1_regions"])
     for label in np.unique(labels[labels > 0])[:50]:
         assert len(np.unique(lc.maps["cut_size"][labels == label])) == 1

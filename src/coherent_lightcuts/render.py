@@ -71,6 +71,7 @@ class _Job:
     ray_offset: float
     width: int = 0
     block: int = 16
+    regions: bool = False
 
 
 _WORKER: dict = {}
@@ -92,7 +93,7 @@ def _render_tile(points: GatherPoints):
         counters["time_estimate_s"] += counters["time_trace_s"]
     elif job.method == "lightcuts":
         radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut,
-                                                  width=job.width)
+                                                  width=job.width if job.regions else None)
     else:
         radiance, per_point, counters = coherent_lightcuts(points, job.materials, job.vpls, job.trees, tracer,
                                                            job.cut, job.width, job.block)
@@ -128,8 +129,9 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     estimate L is ``error·Y(L) + floor_fraction·L_a`` (default floor_fraction = error/10),
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
     stochastic pre-pass). ``workers`` processes (default: every core; 1 renders in this
-    process) share the tiles. ``optimal`` (coherent only) also renders Lightcuts with the
-    same settings for Table II's optimal shares and the Fig. 1 map.
+    process) share the tiles. ``optimal`` adds Table II's optimal shares and the Fig. 1
+    map: for Lightcuts from its own cuts, for Coherent Lightcuts from an extra Lightcuts
+    render with the same settings.
     """
     method = method or scene.render.method
     if method not in METHODS:
@@ -156,7 +158,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     if method == "coherent":
         extra["block"] = block
     job = _Job(method, geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, trees, cut,
-               scene.ray_offset, cam.width, block)
+               scene.ray_offset, cam.width, block, regions=optimal and method == "lightcuts")
     radiance, per_point, counters = _run_tiles(job, scene, points, tracer, workers or default_workers(), progress)
     image = direct.astype(np.float64)
     image[points.pixel] += radiance
@@ -164,14 +166,15 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     total = time.perf_counter() - t_start
     if method == "coherent":
         extra.update(coherence_statistics(per_point, counters))
-    if method == "lightcuts":
+    if job.regions:
         extra["table2_optimal"] = optimal_shares(per_point)
     stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
     stats.update(seed=seed, **extra)
     result = RenderResult(image, stats, _maps(cam, points, per_point))
     if optimal and method == "coherent":
         lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
-                    floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance, progress=progress)
+                    floor_fraction=floor_fraction, adaptation_luminance=stats["adaptation_luminance"],
+                    optimal=True, progress=progress)
         stats["table2_optimal"] = lc.stats["table2_optimal"]
         stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
         stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
@@ -248,7 +251,7 @@ def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
 
 
 def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tracer,
-                                  ray_offset: float, seed: int, stride: int = 8, samples: int = 256) -> float:
+                                  ray_offset: float, seed: int, stride: int = 64, samples: int = 256) -> float:
     """Log-average luminance of a sparse, unbiased pre-pass (the image's L_a).
 
     Every ``stride``-th gather point sums ``samples`` VPLs drawn uniformly (seeded), scaled

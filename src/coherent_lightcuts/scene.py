@@ -6,6 +6,7 @@ documented in ``scenes/README.md``; every table rejects keys it does not know.
 
 from __future__ import annotations
 
+import functools
 import gzip
 import io
 import tomllib
@@ -267,8 +268,9 @@ class Geometry:
     face_emission: np.ndarray  # (f, 3) float32 radiance seen on the front side (emitters)
     vertex_normals: np.ndarray  # (v, 3) float64 unit (area-weighted)
 
-    @property
+    @functools.cached_property
     def face_normals(self) -> np.ndarray:
+        """(f, 3) float64 unit normals by the right-hand rule (computed once)."""
         tri = self.vertices[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), tolerances.ZERO_LENGTH)
