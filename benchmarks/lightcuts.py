@@ -43,10 +43,16 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
     exact, _ = brute_force(subset, material_arrays(scene), vpls, tracer, scene.ray_offset)
     brute_s = (time.perf_counter() - t0) * len(points) / max(len(pick), 1)
 
-    approx = lc.image.reshape(-1, 3)[subset.pixel].astype(np.float64)
+    # The image also holds what pixels see directly (emitters, environment): take it out.
+    seen = lc.image.reshape(-1, 3)[subset.pixel].astype(np.float64)
+    approx = seen - _direct_radiance(scene, subset.pixel)
     y_exact, y_lc = color.luminance(exact), color.luminance(approx)
     lit = y_exact > 0
     rel = np.abs(y_lc[lit] - y_exact[lit]) / y_exact[lit]
+    # The criterion itself: |error| <= T(L) = a·Y(L) + f·L_a at the exact L.
+    s0 = lc.stats
+    threshold = s0["error"] * y_exact + s0["floor_fraction"] * s0["adaptation_luminance"]
+    over = float(np.mean(np.abs(y_lc - y_exact) > threshold))
     s = lc.stats
     busy = s["time_estimate_s"] + s["time_error_s"] + s["time_rest_s"]
     return {
@@ -56,9 +62,16 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
         "brute_s_scaled": brute_s, "ratio_lc_brute": s["time_total_s"] * s["workers"] / brute_s,
         "rel_err_mean": float(rel.mean()) if rel.size else 0.0,
         "rel_err_p99": float(np.percentile(rel, 99)) if rel.size else 0.0,
+        "over_threshold": over,
         "max_cut_pixels": s["max_cut_pixels"], "shadow_rays": s["shadow_rays"],
         "tile_memory_MB": s["tile_memory_bytes_max"] / 2**20,
     }
+
+
+def _direct_radiance(scene, pixels: np.ndarray) -> np.ndarray:
+    """The radiance pixels see directly (emitters' front faces, the environment)."""
+    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
+    return camera_hits(scene, tracer)[1][pixels].astype(np.float64)
 
 
 def main() -> None:
@@ -75,7 +88,8 @@ def main() -> None:
         r = rows[-1]
         print(f"{name:22s} cut {r['cut_mean']:7.1f}  LC {r['lightcuts_s']:7.1f} s  brute~{r['brute_s_scaled']:8.1f} s  "
               f"ratio {r['ratio_lc_brute']:.3f}  split {r['estimate']:.0%}/{r['error']:.0%}/{r['rest']:.0%}  "
-              f"rel.err mean {r['rel_err_mean']:.4f} p99 {r['rel_err_p99']:.4f}", flush=True)
+              f"rel.err mean {r['rel_err_mean']:.4f} p99 {r['rel_err_p99']:.4f} over T {r['over_threshold']:.4f}",
+              flush=True)
     RESULTS.mkdir(exist_ok=True)
     with open(RESULTS / "lightcuts.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -83,12 +97,13 @@ def main() -> None:
         w.writerows(rows)
     lines = [f"Lightcuts vs brute force, {args.width}x{args.height}, error 2%, max cut 1000, "
              f"{args.workers} worker(s); brute force on every {args.stride}th pixel, scaled.", "",
-             "| scene | polygons | VPLs | cut | LC time (s) | estimate | error | rest | LC/brute | rel. err. mean | p99 | max-cut px | tile MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| scene | polygons | VPLs | cut | LC time (s) | estimate | error | rest | LC/brute | rel. err. mean | p99 | error > T | max-cut px | tile MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['scene']} | {r['polygons']} | {r['vpls']} | {r['cut_mean']:.1f} | {r['lightcuts_s']:.1f} | "
                      f"{r['estimate']:.0%} | {r['error']:.0%} | {r['rest']:.0%} | {r['ratio_lc_brute']:.3f} | "
-                     f"{r['rel_err_mean']:.4f} | {r['rel_err_p99']:.4f} | {r['max_cut_pixels']} | {r['tile_memory_MB']:.1f} |")
+                     f"{r['rel_err_mean']:.4f} | {r['rel_err_p99']:.4f} | {r['over_threshold']:.2%} | "
+                     f"{r['max_cut_pixels']} | {r['tile_memory_MB']:.1f} |")
     (RESULTS / "lightcuts.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
