@@ -73,8 +73,8 @@ void CoherentTile::init_geometry(Block& b) const {
     if (g.normal_cos <= 0.f) g.normal_cos = -1.f;
     b.cube.reset();
     // The coherence test's sample: the points nearest the block's corners and centre.
-    const int32_t last = b.side - 1, half = b.side / 2;
-    const std::array<std::pair<int32_t, int32_t>, 5> targets{
+    const int64_t last = b.side - 1, half = b.side / 2;
+    const std::array<std::pair<int64_t, int64_t>, 5> targets{
         {{0, 0}, {last, 0}, {0, last}, {last, last}, {half, half}}};
     b.samples.clear();
     for (const auto& [tx, ty] : targets) {
@@ -160,7 +160,7 @@ bool CoherentTile::coherent(Block& b, const Entry& e) {
     return true;
 }
 
-void CoherentTile::record_built(const Block& b, int32_t child_side) {
+void CoherentTile::record_built(const Block& b, int64_t child_side) {
     const std::size_t levels = levels_.size();
     for (std::size_t l = 0; l < levels; ++l)
         if (levels_[l] <= b.side && levels_[l] > child_side)
@@ -199,7 +199,7 @@ void CoherentTile::hand_off(Block& b, bool active) {
 // block only if its old value exceeds the smaller block's T(min L) (paper eq. 1).
 void CoherentTile::split(std::vector<Block>& out, Block&& b) {
     ++stats_.blocks_split;
-    const int32_t h = (b.side + 1) / 2;
+    const int64_t h = (b.side + 1) / 2;
     record_built(b, h);
     const std::size_t n = b.pts.size();
     for (int q = 0; q < 4; ++q) {
@@ -209,7 +209,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
         c.side = h;
         std::vector<std::size_t> local;
         for (std::size_t k = 0; k < n; ++k) {
-            const int32_t x = px_[b.pts[k]], y = py_[b.pts[k]];
+            const int64_t x = px_[b.pts[k]], y = py_[b.pts[k]];
             if (x >= c.x0 && x < c.x0 + h && y >= c.y0 && y < c.y0 + h) local.push_back(k);
         }
         if (local.empty()) continue;
@@ -239,37 +239,52 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
 }
 
 // Next step of a block: finish, split, or refine its worst cluster for all its points.
+void CoherentTile::undefer(Block& b) {
+    for (const Entry& e : b.deferred) {
+        b.heap.push_back(e);
+        std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+    }
+    b.deferred.clear();
+}
+
 void CoherentTile::select(std::vector<Block>& out, Block&& b) {
-    for (;;) {
-        if (b.heap.empty() || b.cut >= params_.max_cut || !(b.heap.front().error > threshold_min(b))) {
-            hand_off(b, false);
-            return;
+    const auto t0 = Clock::now();
+    const float t_min = threshold_min(b);
+    bool refine_top = false;
+    while (!b.heap.empty() && b.cut < params_.max_cut && b.heap.front().error > t_min &&
+           b.deferred.size() <= kMaxDeferred) {
+        if (coherent(b, b.heap.front())) {
+            refine_top = true;
+            break;
         }
-        const auto t0 = Clock::now();
-        const bool keep = coherent(b, b.heap.front());
-        const bool tighten = !keep && b.geo.glossy && !b.heap.front().tight;
-        if (tighten) {
-            std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
-            Entry& e = b.heap.back();
+        std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
+        Entry e = b.heap.back();
+        b.heap.pop_back();
+        if (b.geo.glossy && !e.tight) {  // a loose glossy E: tighten, then look again
             e.error = fmin(e.error, tight_error(b, e));
             e.tight = true;
+            b.heap.push_back(e);
             std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+        } else {
+            b.deferred.push_back(e);
         }
-        cuts_.counters_mut().error_s += seconds_since(t0);
-        if (tighten) continue;  // the worst cluster may have changed
-        if (!keep) {
-            if (static_cast<int32_t>(b.pts.size()) < min_points_) {
-                hand_off(b, true);
-            } else {
-                const auto t1 = Clock::now();
-                split(out, std::move(b));
-                cuts_.counters_mut().error_s += seconds_since(t1);
-            }
-            return;
-        }
+    }
+    cuts_.counters_mut().error_s += seconds_since(t0);
+    if (refine_top) {
         refine(b);
         out.push_back(std::move(b));
         return;
+    }
+    const bool incoherent = !b.deferred.empty() && b.cut < params_.max_cut;
+    undefer(b);
+    if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
+        hand_off(b, false);
+    } else if (static_cast<int32_t>(b.pts.size()) < min_points_) {
+        hand_off(b, true);
+    } else {
+        const auto t1 = Clock::now();
+        split(out, std::move(b));
+        cuts_.counters_mut().error_s += seconds_since(t1);
     }
 }
 
@@ -365,8 +380,8 @@ const ShadowRays& CoherentTile::begin() {
             continue;
         }
         Block b;
-        b.y0 = key.first * block_side_;
-        b.x0 = key.second * block_side_;
+        b.y0 = static_cast<int64_t>(key.first) * block_side_;
+        b.x0 = static_cast<int64_t>(key.second) * block_side_;
         b.side = block_side_;
         b.pts = std::move(pts);
         b.L.assign(3 * b.pts.size(), 0.0);
@@ -457,7 +472,10 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
     // Per-point cuts consume their answers (after the blocks' rays) and pick their next step.
     cuts_.advance(occluded + block_rays_, count - block_rays_);
 
+    // Selection: its coherence tests and splits count as error (select adds them to
+    // error_s itself); the rest, refinement set-up and hand-offs, as estimate.
     t0 = Clock::now();
+    const double error_before = cuts_.counters().error_s;
     rays_.clear();
     std::vector<Block> next;
     next.reserve(blocks_.size());
@@ -470,7 +488,7 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
     rays_.origin.insert(rays_.origin.end(), point_rays.origin.begin(), point_rays.origin.end());
     rays_.direction.insert(rays_.direction.end(), point_rays.direction.begin(), point_rays.direction.end());
     rays_.tfar.insert(rays_.tfar.end(), point_rays.tfar.begin(), point_rays.tfar.end());
-    cuts_.counters_mut().estimate_s += seconds_since(t0);
+    cuts_.counters_mut().estimate_s += seconds_since(t0) - (cuts_.counters().error_s - error_before);
     return rays_;
 }
 

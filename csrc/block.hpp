@@ -20,6 +20,16 @@
 // to the largest per-point error over the block (a valid, tighter E); the block splits
 // only if the sample still finds a point that does not need it.
 //
+// Deferral (our addition): a cluster that some sampled point does not need is set aside
+// rather than splitting the block at once, and the block goes on with the next cluster
+// that every sampled point needs. Table II's optimal share counts refinements common to
+// all pixels of a block, which need not come first in any pixel's order; the paper's
+// split at the first incoherent cluster leaves that coherence to the sub-blocks. The
+// block splits when nothing but deferred clusters is left above T(min L), or once
+// `kMaxDeferred` clusters wait (a block across an edge would otherwise test in vain).
+// Deferred clusters go back on the cut of the sub-blocks and handed-off points, so every
+// pixel still meets its own criterion.
+//
 // The coherence test (paper eq. 2): a block is incoherent if some point may not need the
 // refinement. We evaluate it exactly, with per-point bounds, at a fixed sample of the
 // block's points (the ones nearest its corners and its centre) instead of the paper's
@@ -80,6 +90,8 @@ public:
     const std::vector<int32_t>& levels() const { return levels_; }
     const BlockStats& block_stats() const { return stats_; }
 
+    static constexpr std::size_t kMaxDeferred = 8;
+
     struct Entry {               // a cluster on a block's cut that may still be refined
         float error;             // E (luminance), the heap key
         int32_t tree, node;
@@ -90,11 +102,13 @@ public:
 
 private:
     struct Block {
-        int32_t x0, y0, side;
+        // int64: x0 + side reaches 2^32 for int32 pixel coordinates and block sides.
+        int64_t x0, y0, side;
         std::vector<uint32_t> samples;  // coherence-test points (local indices)
         std::vector<uint32_t> pts;
         std::vector<double> L;   // (n, 3)
         std::vector<Entry> heap;
+        std::vector<Entry> deferred;  // clusters some sampled point does not need: not refined here
         std::vector<Vec3> mgv;   // (slots, n)
         std::vector<uint32_t> free_slots;
         int32_t cut = 0;
@@ -123,7 +137,8 @@ private:
     void select(std::vector<Block>& out, Block&& b);
     void split(std::vector<Block>& out, Block&& b);
     void hand_off(Block& b, bool active);
-    void record_built(const Block& b, int32_t child_side);
+    void undefer(Block& b);  // deferred clusters back on the heap
+    void record_built(const Block& b, int64_t child_side);
     std::size_t memory_bytes(const Block& b) const;
 
     GatherPoints points_;
