@@ -38,14 +38,15 @@ def main() -> None:
     tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
     points, _ = camera_hits(scene, tracer)
     materials = material_arrays(scene)
-    rays = _core.all_pairs(points.subset(slice(0, 2000)).as_core(), materials, vpls.as_core(), 0, len(vpls),
+    spread = np.linspace(0, len(points) - 1, min(2000, len(points))).astype(np.int64)  # not just the top rows
+    rays = _core.all_pairs(points.subset(spread).as_core(), materials, vpls.as_core(), 0, len(vpls),
                            tolerances.MIN_COS_VIEW, 0.0, scene.ray_offset)
     t0 = time.perf_counter()
     occluded = tracer.occluded(rays["origin"], rays["direction"], rays["tfar"])
     embree_rate = len(occluded) / (time.perf_counter() - t0)
 
     # Check: unoccluded pixels' sums against the NumPy twin (a few points).
-    sample = points.subset(slice(0, 8))
+    sample = points.subset(spread[:: max(1, len(spread) // 8)][:8])
     twin = unoccluded_contributions(sample, materials, vpls).sum(axis=1)
     pairs = _core.all_pairs(sample.as_core(), materials, vpls.as_core(), 0, len(vpls),
                             tolerances.MIN_COS_VIEW, 0.0, scene.ray_offset)

@@ -4,7 +4,8 @@ For each scene: a full Lightcuts render, and brute force on a regular subset of 
 pixels (every ``--stride``-th pixel in x and y) whose time is scaled to the whole image.
 Both run in one process here (``--workers 1``) so that the ratio compares like with like.
 Relative error per pixel is |L_lc − L_brute| / L_brute in luminance, over the subset's
-pixels with L_brute > 0. Results go to benchmarks/results/lightcuts.{md,csv}.
+pixels with L_brute > 0. Results go to OUT/lightcuts.{md,csv} (``--out``, default
+benchmarks/results).
 
     python benchmarks/lightcuts.py                       # 640x480, all scenes
     python benchmarks/lightcuts.py cornell --width 160 --height 120
@@ -81,6 +82,7 @@ def main() -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--stride", type=int, default=8, help="brute force on every stride-th pixel")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     args = p.parse_args()
     rows = []
     for name in args.scenes:
@@ -90,8 +92,8 @@ def main() -> None:
               f"ratio {r['ratio_lc_brute']:.3f}  split {r['estimate']:.0%}/{r['error']:.0%}/{r['rest']:.0%}  "
               f"rel.err mean {r['rel_err_mean']:.4f} p99 {r['rel_err_p99']:.4f} over T {r['over_threshold']:.4f}",
               flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    with open(RESULTS / "lightcuts.csv", "w", newline="") as f:
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "lightcuts.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -104,7 +106,7 @@ def main() -> None:
                      f"{r['estimate']:.0%} | {r['error']:.0%} | {r['rest']:.0%} | {r['ratio_lc_brute']:.3f} | "
                      f"{r['rel_err_mean']:.4f} | {r['rel_err_p99']:.4f} | {r['over_threshold']:.2%} | "
                      f"{r['max_cut_pixels']} | {r['tile_memory_MB']:.1f} |")
-    (RESULTS / "lightcuts.md").write_text("\n".join(lines) + "\n")
+    (args.out / "lightcuts.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -10,8 +10,9 @@ measured in the same run. Before reporting, both images are checked against each
 
     python benchmarks/paper_tables.py                    # all seven variants (~20 min)
     python benchmarks/paper_tables.py cornell --width 320 --height 240
+    python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell and shirley6
 
-Writes benchmarks/results/table1.{md,csv} and table2.{md,csv}.
+Writes OUT/table1.{md,csv} and OUT/table2.{md,csv} (OUT: benchmarks/results by default).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ SCENES = ["shirley6", "conference", "conference-diffuse", "conference-diffuse-gi
           "statues-diffuse", "cornell"]
 RESULTS = Path(__file__).parent / "results"
 SIDES = (16, 8, 4, 2)
+QUICK = {"scenes": ["cornell", "shirley6"], "width": 64, "height": 48}
 
 
 def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
@@ -63,10 +65,11 @@ def measure(name: str, width: int, height: int, block: int, workers: int) -> dic
 
 
 def write(rows: list[dict], args) -> None:
-    RESULTS.mkdir(exist_ok=True)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     for name, keys in (("table1", [k for k in rows[0] if not k.startswith(("optimal", "detected"))]),
                        ("table2", ["scene"] + [f"optimal_{s}" for s in SIDES] + [f"detected_{s}" for s in SIDES])):
-        with open(RESULTS / f"{name}.csv", "w", newline="") as f:
+        with open(out / f"{name}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
             w.writerows(rows)
@@ -87,26 +90,36 @@ def write(rows: list[dict], args) -> None:
     for r in rows:
         t2.append(f"| {r['scene']} | " + " | ".join(f"{100 * r[f'optimal_{s}']:.0f}" for s in SIDES) + " | "
                   + " | ".join(f"{100 * r[f'detected_{s}']:.0f}" for s in SIDES) + " |")
-    (RESULTS / "table1.md").write_text("\n".join(t1) + "\n")
-    (RESULTS / "table2.md").write_text("\n".join(t2) + "\n")
+    (out / "table1.md").write_text("\n".join(t1) + "\n")
+    (out / "table2.md").write_text("\n".join(t2) + "\n")
     print("\n".join(t1) + "\n\n" + "\n".join(t2))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    from tqdm.auto import tqdm
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenes", nargs="*", default=SCENES)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
+    p.add_argument("scenes", nargs="*", help="default: all seven variants (--quick: cornell shirley6)")
+    p.add_argument("--width", type=int, help="default 640 (--quick: 64)")
+    p.add_argument("--height", type=int, help="default 480 (--quick: 48)")
     p.add_argument("--block", type=int, default=16)
     p.add_argument("--workers", type=int, default=1)
-    args = p.parse_args()
+    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell and shirley6")
+    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
+    args.width = args.width or (QUICK["width"] if args.quick else 640)
+    args.height = args.height or (QUICK["height"] if args.quick else 480)
     rows = []
-    for name in args.scenes:
-        rows.append(measure(name, args.width, args.height, args.block, args.workers))
-        r = rows[-1]
-        print(f"{name:22s} LC cut {r['lc_cut']:6.1f} {r['lc_time_s']:6.1f} s | Coh cut {r['coh_cut']:6.1f} "
-              f"{r['coh_time_s']:6.1f} s | ratio {r['time_ratio']:.2f}", flush=True)
-        write(rows, args)
+    with tqdm(args.scenes, desc="paper tables", unit="scene", disable=args.quiet) as bar:
+        for name in bar:
+            bar.set_postfix_str(name, refresh=True)
+            rows.append(measure(name, args.width, args.height, args.block, args.workers))
+            r = rows[-1]
+            bar.write(f"{name:22s} LC cut {r['lc_cut']:6.1f} {r['lc_time_s']:6.1f} s | Coh cut {r['coh_cut']:6.1f} "
+                      f"{r['coh_time_s']:6.1f} s | ratio {r['time_ratio']:.2f}")
+            write(rows, args)
 
 
 if __name__ == "__main__":

@@ -314,3 +314,57 @@ def test_maps_writes_the_coherent_region_maps_and_table2(tmp_path, scene_file):
     stats = json.loads((out / "stats.json").read_text())
     assert set(stats["table2_detected"]) == set(stats["table2_optimal"]) == {"16", "8", "4", "2"}
     assert "optimal 16" in (out / "table2.md").read_text()
+
+
+# ----------------------------------------------------------------------------- bench
+def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_path, capsys):
+    import csv
+
+    out = tmp_path / "bench"
+    assert cli.main(["bench", "tradeoff", "--quick", "--quiet", "--out", str(out), "--",
+                     "--scenes", "cornell", "--width", "16", "--height", "12", "--errors", "0.08",
+                     "--blocks", "8"]) == 0
+    with open(out / "tradeoff.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["method"] for r in rows] == ["brute", "lightcuts", "coherent", "stochastic"]
+    assert all(r["width"] == "16" and r["height"] == "12" for r in rows)
+    assert float(rows[0]["rel_err_p99"]) == 0.0 and rows[0]["pareto_p99"] == "True"  # brute force: the reference
+    assert rows[3]["samples"] == str(round(float(rows[1]["cut_mean"])))  # equal budget: Lightcuts' mean cut
+    assert (out / "tradeoff_cornell.png").stat().st_size > 0
+    assert "tradeoff.csv" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name, script", [("table1", "paper_tables.py"), ("table2", "paper_tables.py"),
+                                          ("tradeoff", "tradeoff.py"), ("scaling", "scaling.py"),
+                                          ("convergence", "vpl_convergence.py")])
+def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch, tmp_path):
+    import runpy
+
+    seen = {}
+
+    def fake_run_path(path, run_name=None):
+        seen.update(path=Path(path), argv=list(sys.argv), run_name=run_name)
+
+    monkeypatch.setattr(runpy, "run_path", fake_run_path)
+    argv = sys.argv
+    assert cli.main(["bench", name, "--out", str(tmp_path), "--quick"]) == 0
+    assert seen["path"] == Path(__file__).resolve().parents[1] / "benchmarks" / script
+    assert seen["argv"][1:] == ["--out", str(tmp_path), "--quick"] and seen["run_name"] == "__main__"
+    assert sys.argv is argv  # restored
+
+
+def test_bench_without_the_repository_names_what_is_missing(tmp_path, monkeypatch, capsys):
+    # As if pip-installed: the package in site-packages, run outside any checkout.
+    monkeypatch.setattr(cli, "__file__", str(tmp_path / "site-packages" / "coherent_lightcuts" / "cli.py"))
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["bench", "tradeoff", "--quick"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(PREFIX)
+    assert "benchmarks/" in err and "tradeoff.py" in err and "checkout" in err
+
+
+def test_bench_unknown_name_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["bench", "table3"])
+    assert info.value.code == 2
+    assert "table3" in capsys.readouterr().err

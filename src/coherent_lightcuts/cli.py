@@ -1,4 +1,4 @@
-"""The command line: ``coherent-lightcuts render|maps|info``.
+"""The command line: ``coherent-lightcuts render|maps|info|bench``.
 
 Errors in the input print one line on stderr and exit with status 2; an interrupted
 render exits with 130 and leaves existing output files untouched.
@@ -15,6 +15,11 @@ from .errors import RenderError, SceneError
 
 
 PROG = "coherent-lightcuts"
+#: ``bench`` names and the scripts of the repository's ``benchmarks/`` folder they run.
+BENCHMARKS = {"table1": "paper_tables.py", "table2": "paper_tables.py", "tradeoff": "tradeoff.py",
+              "scaling": "scaling.py", "convergence": "vpl_convergence.py"}
+#: Scripts that plot (matplotlib: the ``notebooks`` extra).
+PLOTTING = {"tradeoff.py", "scaling.py", "vpl_convergence.py"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -41,6 +46,18 @@ def _parser() -> argparse.ArgumentParser:
     _render_options(m, method=False)
     m.add_argument("--out", required=True, help="output folder (created if missing)")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    b = sub.add_parser("bench", usage=f"{PROG} bench NAME [--out DIR] [--quick] [--quiet] [-- SCRIPT_OPTIONS]",
+                       help="run a benchmark of the repository's benchmarks/ folder",
+                       description="Run one of the repository's benchmark scripts (benchmarks/*.py) in this "
+                                   "process. table1 and table2 both run paper_tables.py, which writes both tables.",
+                       epilog="Options after -- go to the script itself, e.g. "
+                              "`coherent-lightcuts bench tradeoff --quick -- --scenes cornell`.")
+    b.add_argument("name", choices=list(BENCHMARKS), help="which benchmark (" + ", ".join(
+        f"{k}: {v}" for k, v in BENCHMARKS.items()) + ")")
+    b.add_argument("--out", help="results folder (default: the repository's benchmarks/results)")
+    b.add_argument("--quick", action="store_true", help="a tiny run (seconds to a minute)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
     i.add_argument("scene")
@@ -111,6 +128,49 @@ def _render(args) -> None:
           f"{s['shadow_rays']:,} shadow rays, {s['time_total_s']:.2f} s")
 
 
+def benchmarks_dir() -> Path:
+    """The repository's ``benchmarks/`` folder.
+
+    The scripts are not part of the installed package (they are the repository's
+    measurements, with their results beside them), so they are looked for in the source
+    checkout the package runs from (``src/coherent_lightcuts/../../benchmarks``: an editable
+    install or ``PYTHONPATH=src``), then in the current directory and its parents (a
+    checkout with the package installed from it). They import nothing relative to their own
+    location, so ``runpy`` can run them from wherever they are found.
+    """
+    wanted = sorted(set(BENCHMARKS.values()))
+    here = Path.cwd().resolve()
+    candidates = [Path(__file__).resolve().parents[2] / "benchmarks",
+                  *(d / "benchmarks" for d in (here, *here.parents))]
+    for folder in candidates:
+        if all((folder / name).is_file() for name in wanted):
+            return folder
+    raise FileNotFoundError(
+        f"`{PROG} bench` runs the repository's benchmark scripts (benchmarks/{', '.join(wanted)}), which are "
+        f"not installed with the package: none found beside the package ({candidates[0]}) nor in "
+        f"{here} or its parents; run it from a checkout of the repository")
+
+
+def _bench(args) -> None:
+    import importlib.util
+    import runpy
+
+    script = benchmarks_dir() / BENCHMARKS[args.name]
+    if script.name in PLOTTING and importlib.util.find_spec("matplotlib") is None:
+        raise FileNotFoundError(f"{script.name} plots with matplotlib, which is not installed: "
+                                f"pip install \"coherent_lightcuts[notebooks]\" (or matplotlib)")
+    argv = [str(script), *(["--out", args.out] if args.out else []), *(["--quick"] if args.quick else []),
+            *(["--quiet"] if args.quiet else []), *args.script_args]
+    saved = sys.argv
+    sys.argv = argv
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except AssertionError as e:  # a benchmark's check of its result against the reference
+        raise RenderError(f"{script.name}: check failed, nothing reported: {e}") from e
+    finally:
+        sys.argv = saved
+
+
 def _info(args) -> None:
     from .scene import load_scene
 
@@ -127,9 +187,15 @@ def _info(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    script_args: list[str] = []
+    if "--" in argv and "bench" in argv[:argv.index("--")]:  # bench ... -- options of the script
+        k = argv.index("--")
+        argv, script_args = argv[:k], argv[k + 1:]
     args = _parser().parse_args(argv)
+    args.script_args = script_args
     try:
-        {"render": _render, "maps": _maps, "info": _info}[args.command](args)
+        {"render": _render, "maps": _maps, "info": _info, "bench": _bench}[args.command](args)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130
