@@ -279,7 +279,9 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     undefer(b);
     if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
-    } else if (static_cast<int32_t>(b.pts.size()) < min_points_) {
+    } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1) {
+        // (a block of one pixel cannot split: its quarter would be itself again, forever. The
+        // renderer has one point a pixel; a direct caller of the core may give a pixel several.)
         hand_off(b, true);
     } else {
         const auto t1 = Clock::now();

@@ -167,6 +167,9 @@ void LightcutsTile::start(std::size_t i) {
 const ShadowRays& LightcutsTile::begin() {
     const auto t0 = Clock::now();
     rays_.clear();
+    // A fresh start, also when called again: begin() twice used to add the roots twice.
+    state_.assign(points_.count, PointState{});
+    active_ = 0;
     if (roots_)
         for (std::size_t i = 0; i < points_.count; ++i) start(i);
     counters_.estimate_s += seconds_since(t0);

@@ -55,6 +55,27 @@ const T* field(const py::dict& group, const char* group_name, const char* key,
     return static_cast<const T*>(a.data());
 }
 
+// A shallow copy of a dict of arrays. The core keeps raw pointers into the arrays, so
+// every entry point reads them from, and tiles keep, a dict of their own: replacing an
+// entry of the caller's dict (while the GIL is released, or while a tile lives) would
+// otherwise free an array still in use.
+py::dict own(const py::dict& d) {
+    PyObject* copy = PyDict_Copy(d.ptr());
+    if (!copy) throw py::error_already_set();
+    return py::reinterpret_steal<py::dict>(copy);
+}
+
+// Rows of `width` floats: every value finite (and >= 0 if `non_negative`), else a
+// ValueError naming the row. The bounds hold for such input only (0 <= estimate <= U needs
+// non-negative albedos and intensities); O(n), beside work that is at least as large.
+void check_values(const float* p, std::size_t rows, std::size_t width, const std::string& name,
+                  bool non_negative) {
+    for (std::size_t i = 0; i < rows * width; ++i)
+        if (!std::isfinite(p[i]) || (non_negative && p[i] < 0.f))
+            throw std::invalid_argument(name + "[" + std::to_string(i / width) + "] holds " + std::to_string(p[i]) +
+                                        (non_negative ? ": must be finite and >= 0" : ": must be finite"));
+}
+
 GatherPoints gather_points(const py::dict& d) {
     py::ssize_t n = -1;
     GatherPoints g{};
@@ -64,6 +85,10 @@ GatherPoints gather_points(const py::dict& d) {
     g.wo = field<float>(d, "points", "wo", {-1, 3}, n);
     g.material = field<int32_t>(d, "points", "material", {-1}, n);
     g.count = static_cast<std::size_t>(n);
+    check_values(g.position, g.count, 3, "points['position']", false);
+    check_values(g.normal, g.count, 3, "points['normal']", false);
+    check_values(g.geo_normal, g.count, 3, "points['geo_normal']", false);
+    check_values(g.wo, g.count, 3, "points['wo']", false);
     return g;
 }
 
@@ -74,6 +99,9 @@ Materials materials(const py::dict& d) {
     t.specular = field<float>(d, "materials", "specular", {-1, 3}, m);
     t.exponent = field<float>(d, "materials", "exponent", {-1}, m);
     t.count = static_cast<std::size_t>(m);
+    check_values(t.diffuse, t.count, 3, "materials['diffuse']", true);
+    check_values(t.specular, t.count, 3, "materials['specular']", true);
+    check_values(t.exponent, t.count, 1, "materials['exponent']", true);
     return t;
 }
 
@@ -89,6 +117,8 @@ VPLs vpls(const py::dict& d) {
         if (v.kind[j] > kDirectional)
             throw std::invalid_argument("vpls['kind'][" + std::to_string(j) + "] = " +
                                         std::to_string(v.kind[j]) + " is not 0, 1 or 2");
+    check_values(v.position, v.count, 3, "vpls['position']", false);
+    check_values(v.intensity, v.count, 3, "vpls['intensity']", true);
     return v;
 }
 
@@ -116,9 +146,10 @@ py::array_t<T> to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) {
     return py::array_t<T>(shape, heap->data(), owner);
 }
 
-py::dict all_pairs_py(const py::dict& points, const py::dict& mats, const py::dict& lights,
+py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights,
                       py::ssize_t vpl_begin, py::ssize_t vpl_end, float min_cos_view,
                       float min_distance2, float ray_offset) {
+    points = own(points), mats = own(mats), lights = own(lights);
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
@@ -145,8 +176,9 @@ py::dict all_pairs_py(const py::dict& points, const py::dict& mats, const py::di
     return out;
 }
 
-py::array_t<double> accumulate_visible_py(const py::dict& pairs, const py::array& occluded_arr,
+py::array_t<double> accumulate_visible_py(py::dict pairs, const py::array& occluded_arr,
                                           py::ssize_t n_points) {
+    pairs = own(pairs);
     py::ssize_t p = -1;
     const int32_t* point = field<int32_t>(pairs, "pairs", "point", {-1}, p);
     const float* contribution = field<float>(pairs, "pairs", "contribution", {-1, 3}, p);
@@ -191,6 +223,7 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
             throw std::invalid_argument(name + ": node " + std::to_string(k) + " has representative " +
                                         std::to_string(t.rep[k]) + " outside the VPLs");
     }
+    check_values(t.intensity, t.count, 3, name + "['intensity']", true);
     t.kind = static_cast<VPLKind>(v.kind[t.rep[0]]);
     for (py::ssize_t k = 0; k < m; ++k)
         if (v.kind[t.rep[k]] != t.kind)
@@ -199,8 +232,9 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
 }
 
 // Bounds of every (point, cluster) pair, for tests against their NumPy twins.
-py::dict bound_terms_py(const py::dict& points, const py::dict& mats, const py::dict& clusters,
+py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
                         float min_cos_view, float min_distance2) {
+    points = own(points), mats = own(mats), clusters = own(clusters);
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     check_materials_in_range(g, m);
@@ -263,6 +297,7 @@ CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_vi
     wrap["luminance"] = luminance;
     py::ssize_t three = 3;
     const float* w = field<float>(wrap, "argument", "luminance", {3}, three);
+    check_values(w, 1, 3, "luminance", true);
     return {error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset, {w[0], w[1], w[2]}};
 }
 
@@ -405,9 +440,17 @@ private:
     std::size_t last_rays_ = 0;
 };
 
-std::vector<Tree> trees_of(const py::list& trees, const VPLs& v) {
+// The trees, read from `kept` (filled with a copy of each tree's dict, see own()).
+std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept) {
     std::vector<Tree> ts;
-    for (std::size_t k = 0; k < trees.size(); ++k) ts.push_back(tree(trees[k].cast<py::dict>(), k, v));
+    for (std::size_t k = 0; k < trees.size(); ++k) {
+        py::object item = trees[k];
+        if (!py::isinstance<py::dict>(item))
+            throw std::invalid_argument("trees[" + std::to_string(k) + "] must be a dict of arrays, got " +
+                                        py::str(py::type::of(item).attr("__name__")).cast<std::string>());
+        kept.append(own(item.cast<py::dict>()));
+        ts.push_back(tree(kept[k].cast<py::dict>(), k, v));
+    }
     if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
     return ts;
 }
@@ -416,21 +459,25 @@ PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::di
                                           float error, float floor, int32_t max_cut, float min_cos_view,
                                           float min_distance2, float ray_offset, py::array luminance,
                                           bool track_refinements) {
+    points = own(points), mats = own(mats), lights = own(lights);
+    py::list kept;
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
     check_materials_in_range(g, m);
     auto engine = std::make_unique<LightcutsTile>(
-        g, m, v, trees_of(trees, v),
+        g, m, v, trees_of(trees, v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
     if (track_refinements) engine->track_refinements();
-    return PyTile<LightcutsTile>({points, mats, lights, trees}, std::move(engine), static_cast<py::ssize_t>(g.count));
+    return PyTile<LightcutsTile>({points, mats, lights, kept}, std::move(engine), static_cast<py::ssize_t>(g.count));
 }
 
 PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y, py::dict mats,
                                         py::dict lights, py::list trees, float error, float floor, int32_t max_cut,
                                         int32_t block, int32_t min_points, float min_cos_view, float min_distance2,
                                         float ray_offset, py::array luminance, bool cubemaps) {
+    points = own(points), mats = own(mats), lights = own(lights);
+    py::list kept;
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
@@ -446,10 +493,10 @@ PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::
     if (block < 1) throw std::invalid_argument("block must be >= 1");
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
-        g, x, y, m, v, trees_of(trees, v),
+        g, x, y, m, v, trees_of(trees, v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps);
-    return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, trees}, std::move(engine), n);
+    return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, kept}, std::move(engine), n);
 }
 
 }  // namespace
@@ -478,7 +525,9 @@ float32. `clusters` holds kind (c,) uint8, box_min, box_max, cone_axis (c, 3), c
 
 Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays));
 then tile.result(), tile.counters() and tile.remaining(). Rays are dicts of origin (p, 3),
-direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.)doc";
+direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.
+The tile holds the arrays it was given (replacing entries of the caller's dicts is safe) and
+reads them until it is freed: they must not be modified in place meanwhile.)doc";
     py::class_<PyTile<LightcutsTile>>(mod, "LightcutsTile", tile_doc)
         .def("begin", &PyTile<LightcutsTile>::begin)
         .def("advance", &PyTile<LightcutsTile>::advance, py::arg("occluded"))

@@ -43,8 +43,11 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 
 def _spectral_distribution(wavelengths_nm, values, name: str):
     colour = _colour()
-    wl = np.asarray(wavelengths_nm, dtype=np.float64)
-    v = np.asarray(values, dtype=np.float64)
+    try:
+        wl = np.asarray(wavelengths_nm, dtype=np.float64)
+        v = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):  # e.g. a table or a string among the numbers
+        raise ValueError(f"{name}: wavelengths_nm and values must be lists of numbers") from None
     if wl.ndim != 1 or wl.shape != v.shape or len(wl) < 2:
         raise ValueError(f"{name}: wavelengths_nm and values must be equal-length lists (>= 2)")
     if np.any(np.diff(wl) <= 0):

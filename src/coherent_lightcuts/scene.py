@@ -23,6 +23,12 @@ from .errors import SceneError
 
 METHODS = ("brute", "lightcuts", "coherent")
 
+#: Largest ``max_cut`` and ``block``: the core holds cut sizes and block sides in int32.
+CORE_INT_MAX = 2**31 - 1
+
+#: Most VPLs a light asks for: a light tree of k VPLs has 2k - 1 nodes, indexed in int32.
+MAX_VPLS = 2**30
+
 
 # --------------------------------------------------------------------------- parsing help
 class _Table:
@@ -63,9 +69,26 @@ class _Table:
             raise self.error(key, f"must be <= {hi}, got {value!r}")
         return value
 
-    def vector(self, key: str, default=None, *, required=False, shape=(3,)) -> np.ndarray | None:
+    def vector(self, key: str, default=None, *, required=False, shape=(3,), point=False) -> np.ndarray | None:
+        """A list of numbers of ``shape``; ``point``: a position, within ±MAX_COORDINATE."""
         value = self.get(key, default, required=required)
-        return None if value is None else self._array(key, value, shape)
+        if value is None:
+            return None
+        array = self._array(key, value, shape)
+        if point and np.abs(array).max() > tolerances.MAX_COORDINATE:
+            raise self.error(key, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {value!r}")
+        return array
+
+    def direction(self, key: str, default=None, *, required=False) -> np.ndarray | None:
+        """A non-zero 3-vector, made unit length (scaled first, so any magnitude works)."""
+        d = self.vector(key, default, required=required)
+        if d is None:
+            return None
+        m = np.abs(d).max()  # |d| lies in [m, √3 m]: no norm of a huge d is needed
+        if m < tolerances.ZERO_LENGTH and np.linalg.norm(d) < tolerances.ZERO_LENGTH:
+            raise self.error(key, "must be non-zero")
+        d = d / m
+        return d / np.linalg.norm(d)
 
     def _array(self, key: str, value, shape) -> np.ndarray:
         if not isinstance(value, list) or not _all_numbers(value):
@@ -101,6 +124,8 @@ class _Table:
             rgb = self._array(key, value, (3,))
         if not np.all(np.isfinite(rgb)):
             raise self.error(key, "must be finite")
+        if np.any(np.abs(rgb) > tolerances.FLOAT32_MAX):  # stored as float32: it would become inf
+            raise self.error(key, f"must be <= {tolerances.FLOAT32_MAX:.7g} (float32) in every channel, got {rgb.tolist()}")
         if lo is not None and np.any(rgb < lo):
             raise self.error(key, f"must be >= {lo} in every channel, got {rgb.tolist()}")
         if hi is not None and np.any(rgb > hi):
@@ -273,7 +298,7 @@ class Geometry:
         """(f, 3) float64 unit normals by the right-hand rule (computed once)."""
         tri = self.vertices[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), tolerances.ZERO_LENGTH)
+        return _unit_or_zero(n)
 
 
 @dataclass
@@ -297,9 +322,9 @@ class Scene:
     def polygons(self) -> int:
         return len(self.geometry.faces)
 
-    @property
+    @functools.cached_property
     def bounds(self) -> np.ndarray:
-        """(2, 3) box of the geometry and finite lights."""
+        """(2, 3) box of the geometry and finite lights (computed once)."""
         pts = [self.geometry.vertices] + [p.position[None] for p in self.point_lights]
         pts = np.concatenate(pts)
         return np.stack([pts.min(axis=0), pts.max(axis=0)])
@@ -401,10 +426,11 @@ class _SceneBuilder:
 
     # -- tables
     def _camera(self, t: _Table) -> Camera:
+        up = t.vector("up", [0.0, 1.0, 0.0])
         cam = Camera(
-            position=t.vector("position", required=True),
-            look_at=t.vector("look_at", required=True),
-            up=t.vector("up", [0.0, 1.0, 0.0]),
+            position=t.vector("position", required=True, point=True),
+            look_at=t.vector("look_at", required=True, point=True),
+            up=up / np.abs(up).max() if np.any(up) else up,  # any length (its squares must not overflow)
             fov_deg=float(t.number("fov_deg", 40.0, lo=1e-3, hi=179.0)),
             width=t.number("width", 640, integer=True, lo=1, hi=65536),
             height=t.number("height", 480, integer=True, lo=1, hi=65536),
@@ -441,10 +467,10 @@ class _SceneBuilder:
         s = RenderSettings(
             method=method,
             error=float(t.number("error", 0.02, lo=0.0)),
-            max_cut=t.number("max_cut", 1000, integer=True, lo=1),
-            block=t.number("block", 16, integer=True, lo=1),
+            max_cut=t.number("max_cut", 1000, integer=True, lo=1, hi=CORE_INT_MAX),
+            block=t.number("block", 16, integer=True, lo=1, hi=CORE_INT_MAX),
             seed=t.number("seed", 0, integer=True, lo=0),
-            indirect_vpls=t.number("indirect_vpls", 0, integer=True, lo=0),
+            indirect_vpls=t.number("indirect_vpls", 0, integer=True, lo=0, hi=MAX_VPLS),
         )
         t.finish()
         return s
@@ -529,6 +555,10 @@ class _SceneBuilder:
         if not np.all(np.isfinite(vertices)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))[0])
             raise t.error("file" if t.has("file") else "shape", f"vertex {bad} is not finite: {vertices[bad].tolist()}")
+        if len(vertices) and np.abs(vertices).max() > tolerances.MAX_COORDINATE:
+            bad = int(np.flatnonzero(np.abs(vertices).max(axis=1) > tolerances.MAX_COORDINATE)[0])
+            raise t.error("file" if t.has("file") else "shape",
+                          f"vertex {bad} lies outside ±{tolerances.MAX_COORDINATE:g} m: {vertices[bad].tolist()}")
         return vertices, np.asarray(faces, dtype=np.int64), mtl
 
     def _mesh(self, t: _Table) -> None:
@@ -567,17 +597,14 @@ class _SceneBuilder:
     def _light(self, t: _Table, lights: dict) -> None:
         kind = t.get("type", required=True)
         if kind == "point":
-            lights["point"].append(PointLight(t.vector("position", required=True),
+            lights["point"].append(PointLight(t.vector("position", required=True, point=True),
                                               t.colour("intensity", required=True, emission=True)))
         elif kind == "directional":
-            d = t.vector("direction", required=True)
-            if np.linalg.norm(d) < tolerances.ZERO_LENGTH:
-                raise t.error("direction", "must be non-zero")
-            lights["directional"].append(DirectionalLight(d / np.linalg.norm(d),
+            lights["directional"].append(DirectionalLight(t.direction("direction", required=True),
                                                           t.colour("irradiance", required=True, emission=True)))
         elif kind == "area":
             radiance = t.colour("radiance", required=True, emission=True)
-            vpls = t.number("vpls", 1000, integer=True, lo=1)
+            vpls = t.number("vpls", 1000, integer=True, lo=1, hi=MAX_VPLS)
             vertices, faces, _ = self._placed(t)
             name = _material_name(t)
             if name is not None and name not in self.material_index:
@@ -602,10 +629,13 @@ class _SceneBuilder:
         layout = t.get("layout", "pbrt")
         if layout not in ("pbrt", "y-up"):
             raise t.error("layout", f"must be 'pbrt' or 'y-up', got {layout!r}")
-        scale = t.number("scale", 1.0, lo=0.0)
-        image = read_radiance_image(file, t) * np.float32(scale)
+        scale = t.number("scale", 1.0, lo=0.0, hi=tolerances.FLOAT32_MAX)
+        with np.errstate(over="ignore"):  # caught as non-finite below
+            image = read_radiance_image(file, t) * np.float32(scale)
+        if not np.all(np.isfinite(image)):
+            raise t.error("scale", f"{scale!r} takes the map's radiance beyond float32")
         return EnvironmentMap(image, shapes.rotation_matrix(t.vector("rotate_deg", [0.0, 0.0, 0.0])),
-                              layout, t.number("vpls", 4000, integer=True, lo=1), file.stem)
+                              layout, t.number("vpls", 4000, integer=True, lo=1, hi=MAX_VPLS), file.stem)
 
     def _geometry(self) -> Geometry:
         vertices, faces, mats, smooth, emission, offset = [], [], [], [], [], 0
@@ -628,9 +658,21 @@ class _SceneBuilder:
         normals = np.zeros_like(v)
         for k in range(3):  # area-weighted vertex normals
             np.add.at(normals, f[keep, k], cross[keep])
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), tolerances.ZERO_LENGTH)
+        normals = _unit_or_zero(normals)
         return Geometry(v, f[keep], np.concatenate(mats)[keep], np.concatenate(smooth)[keep],
                         np.concatenate(emission)[keep].astype(np.float32), normals)
+
+
+def _unit_or_zero(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` (n, 3) scaled to unit length; zero rows stay zero.
+
+    Cross products of edges have units of m², so no absolute floor on their length is
+    scale-free: a floor such as ZERO_LENGTH shrank the normals of the fine triangles of a
+    millimetre-sized scene. Degenerate faces are dropped beforehand, relative to the scene
+    diagonal (DEGENERATE_AREA_RELATIVE); only exact zeros are guarded here.
+    """
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    return v / np.where(length > 0, length, 1.0)
 
 
 def _missing(t: _Table, key: str):

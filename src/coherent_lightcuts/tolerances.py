@@ -26,3 +26,13 @@ ZERO_LENGTH = 1e-12
 #: of the stored axis (~1e-7 rad) and of the VPL normals, so the stored cone contains
 #: every normal below it; it widens no cone measurably (cos changes by < 1e-6).
 CONE_MARGIN = 1e-6
+
+#: Largest coordinate magnitude of a scene, metres (camera, vertices, point lights). Geometry
+#: is float32 (embree, the core): a 4 m scene scaled by any factor in [1e-7, 1e12] rendered the
+#: same image (measured; tests/test_extremes.py checks 2^-20 to 1e4); from ~2e12 m embree starts
+#: to miss hits (a 1e13 m triangle seen from 1e13 m away), below ~1e-8 m it reports wrong hit
+#: points, and from ~1e19 m squared distances overflow float32.
+MAX_COORDINATE = 1e12
+
+#: Largest float32 (colours and intensities are stored as float32: beyond, they become inf).
+FLOAT32_MAX = 3.4028234663852886e38
