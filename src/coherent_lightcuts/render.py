@@ -7,8 +7,10 @@ executor with ``submit`` (e.g. Dask's ``Client.get_executor()``) can be passed i
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
+import signal
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -21,7 +23,7 @@ from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings, coherent_lightcuts, lightcuts
 from .errors import RenderError
 from .gather import GatherPoints, camera_hits
-from .scene import METHODS, Scene
+from .scene import CORE_INT_MAX, METHODS, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -77,15 +79,21 @@ class _Job:
 _WORKER: dict = {}
 
 
-def _init_worker(job: _Job, tracer: Tracer | None = None) -> None:
-    _WORKER.update(job=job, tracer=tracer or Tracer(job.vertices, job.faces))
+def _init_worker(job: _Job, tracer: Tracer | None = None, started=None) -> None:
+    """``started``: given in worker processes only, a shared (tiles,) int64 array into which
+    each worker writes its pid at the slot of every tile it starts."""
+    if started is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the parent, which ends the workers
+    _WORKER.update(job=job, tracer=tracer or Tracer(job.vertices, job.faces), started=started)
 
 
-def _render_tile(points: GatherPoints):
-    """(radiance (n, 3), per-point arrays, counters) of one tile, in the worker."""
+def _render_tile(points: GatherPoints, tile: int = 0):
+    """(radiance (n, 3), per-point arrays, counters) of tile number ``tile``, in the worker."""
     from .reference import brute_force
 
     job, tracer = _WORKER["job"], _WORKER["tracer"]
+    if _WORKER["started"] is not None:
+        _WORKER["started"][tile] = os.getpid()
     t0 = time.perf_counter()
     if job.method == "brute":
         radiance, counters = brute_force(points, job.materials, job.vpls, tracer, job.ray_offset)
@@ -108,13 +116,17 @@ def tile_side(method: str, block: int) -> int:
 
 
 def _tiles(points: GatherPoints, width: int, side: int) -> list[np.ndarray]:
-    """Indices of the gather points of each side x side square of pixels, in raster order."""
+    """Indices of the gather points of each side x side square of pixels, in raster order.
+
+    An image without gather points (every camera ray missed) is one empty tile, so that
+    every method still returns its per-point arrays and statistics (with 0 rows).
+    """
     row, col = np.divmod(points.pixel, width)
     tiles_per_row = -(-width // side)
     key = (row // side) * tiles_per_row + col // side
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
-    return np.split(order, bounds) if len(order) else []
+    return np.split(order, bounds)
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -226,18 +238,31 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
 
 
 def _check_settings(**values) -> None:
-    rules = {"error": (0, False), "max_cut": (1, True), "block": (1, True), "seed": (0, True),
-             "width": (1, True), "height": (1, True), "workers": (1, True), "floor_fraction": (0, False),
-             "adaptation_luminance": (0, False)}
+    rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
+             "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
+             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False)}
     for name, value in values.items():
         if value is None:
             continue
-        lo, integer = rules[name]
-        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-        ok = ok and np.isfinite(value) and value >= lo and (not integer or int(value) == value)
+        lo, hi, integer = rules[name]
+        # Integer settings must be integers (16.0 would reach the core, which takes int32, as a
+        # TypeError); bools are not numbers here.
+        types = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+        ok = isinstance(value, types) and not isinstance(value, bool)
+        ok = ok and (integer or _finite(value)) and value >= lo and (hi is None or value <= hi)
         if not ok:
             kind = "an integer" if integer else "a finite number"
-            raise ValueError(f"{name} must be {kind} >= {lo}, got {value!r}")
+            limit = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise ValueError(f"{name} must be {kind} {limit}, got {value!r}")
+
+
+def _finite(value) -> bool:
+    """Is ``value`` a finite float? (An int too large for a float is not: np.isfinite raised
+    TypeError on it and math.isfinite OverflowError.)"""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
@@ -254,15 +279,18 @@ def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: V
                                   ray_offset: float, seed: int, stride: int = 64, samples: int = 256) -> float:
     """Log-average luminance of a sparse, unbiased pre-pass (the image's L_a).
 
-    Every ``stride``-th gather point sums ``samples`` VPLs drawn uniformly (seeded), scaled
-    by N/samples; points whose estimate is 0 are left out of the log-average.
+    One gather point in ``stride``, drawn at random over the whole image (a regular stride
+    in raster order would see one column when the width divides it), sums ``samples`` VPLs
+    drawn uniformly, scaled by N/samples; points whose estimate is 0 are left out of the
+    log-average. Seeded: the same scene and seed give the same L_a.
     """
     from .reference import brute_force
 
     if len(points) == 0:
         return 0.0
-    sparse = points.subset(np.arange(0, len(points), stride))
     rng = np.random.default_rng([seed, 0x1A])
+    count = max(1, min(len(points), -(-len(points) // stride)))
+    sparse = points.subset(np.sort(rng.choice(len(points), size=count, replace=False)))
     k = min(samples, len(vpls))
     pick = np.sort(rng.choice(len(vpls), size=k, replace=False))
     subset = VPLSet(vpls.kind[pick], vpls.position[pick], vpls.normal[pick],
@@ -312,20 +340,86 @@ def _tile_results(job: _Job, points, tracer, tiles, workers):
         for index in tiles:
             yield index, _render_tile(points.subset(index))
         return
-    executor: Executor = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(job,),
-                                             mp_context=multiprocessing.get_context("spawn"))
-    with executor:
-        futures = {executor.submit(_render_tile, points.subset(index)): (k, index)
-                   for k, index in enumerate(tiles)}
-        try:
-            for future in as_completed(futures):
-                k, index = futures[future]
-                try:
+    context = multiprocessing.get_context("spawn")
+    # The pid of the worker that started each tile: when one dies, the executor fails every
+    # pending future alike, and this tells which tile it was rendering.
+    started = context.RawArray("q", len(tiles))
+    others = set(multiprocessing.active_children())
+    executor: Executor = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                             initargs=(job, None, started), mp_context=context)
+    pool: set = set()  # the workers' Process objects, for their exit codes
+    finished: set[int] = set()
+    starting = True
+    try:
+        with executor:
+            try:
+                futures = {}
+                for k, index in enumerate(tiles):
+                    # The workers start during the first submits: one may die (and break the pool)
+                    # already here. Each is kept as soon as it exists, for its exit code.
+                    futures[executor.submit(_render_tile, points.subset(index), k)] = (k, index)
+                    if len(pool) < workers:
+                        pool |= set(multiprocessing.active_children()) - others
+                starting = False
+                for future in as_completed(futures):
+                    k, index = futures[future]
                     result = future.result()
-                except BrokenProcessPool as e:
-                    raise RenderError(f"a worker process died while rendering tile {k} "
-                                      f"({len(index)} gather points)") from e
-                yield index, result
-        except BaseException:
-            executor.shutdown(wait=False, cancel_futures=True)
-            raise
+                    finished.add(k)
+                    yield index, result
+            except BaseException:  # a dead worker, an error in a tile, Ctrl-C, or the caller gave up
+                executor.shutdown(wait=False, cancel_futures=True)
+                # End the workers rather than wait for their tiles (shutdown runs the ones already
+                # queued to completion). This also ends a worker the executor missed, one spawned
+                # while another died (CPython 3.11): shutdown would have waited for it forever.
+                pool |= set(multiprocessing.active_children()) - others
+                for process in pool:
+                    process.terminate()
+                raise
+    except Exception as e:  # every worker has been told to end
+        dead = {pid: code for pid, code in _exit_codes(pool).items() if code not in (None, -signal.SIGTERM)}
+        if isinstance(e, BrokenProcessPool) or dead or starting:
+            # (a pool that breaks while starting a worker may raise other errors from submit,
+            # e.g. ValueError "bad value(s) in fds_to_keep")
+            raise RenderError(_worker_died(started, finished, tiles, points, job.width, dead, e)) from e
+        raise
+
+
+def _exit_codes(processes: set, timeout: float = 5.0) -> dict:
+    """pid -> exit code of each ended process (None if still running after ``timeout`` s).
+    Polled: the executor's own thread may be the one that reaps them."""
+    deadline = time.monotonic() + timeout
+    while any(p.exitcode is None for p in processes) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return {p.pid: p.exitcode for p in processes}
+
+
+def _worker_died(started, finished: set, tiles: list, points: GatherPoints, width: int, dead: dict,
+                 error: BaseException) -> str:
+    """The message for a dead worker: its pid, how it ended and the tile it was rendering.
+
+    ``dead`` maps the pids of the workers that did not end by our SIGTERM to their exit codes.
+    Unless exactly one did, every tile in flight (started, not finished) is named instead.
+    """
+    def tile(k: int) -> str:
+        row, col = np.divmod(points.pixel[tiles[k]], width)
+        return (f"tile {k} ({len(tiles[k])} gather points, pixels x {col.min()}-{col.max()}, "
+                f"y {row.min()}-{row.max()})")
+
+    def how(code: int) -> str:
+        if code >= 0:
+            return f"exit status {code}"
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+
+    running = {started[k]: k for k in range(len(tiles)) if started[k] and k not in finished}
+    if len(dead) == 1:
+        ((pid, code),) = dead.items()
+        who = f"a worker process (pid {pid}, {how(code)}) died"
+        return f"{who} while rendering {tile(running[pid])}" if pid in running else \
+            f"{who} while it was not rendering a tile (setting up, or between two tiles)"
+    if not running:
+        return f"a worker process died or could not start, before any tile was rendered ({type(error).__name__}: {error})"
+    return "a worker process died; the tiles in flight were " + ", ".join(
+        f"{tile(k)} in worker pid {pid}" for pid, k in running.items())
