@@ -112,9 +112,8 @@ Vec3 CoherentTile::block_upper(Block& b, int32_t tree, int32_t node) {
     const Vec3 m = block_material_bound(c, b.geo, b.cube.get());
     const float g = block_geometric_bound(c, b.geo, params_.shading);
     const Vec3 intensity = load3(t.intensity + 3 * node);
-    const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
     ++cuts_.counters_mut().bound_evals;
-    return {times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+    return cluster_upper(m, g, intensity);
 }
 
 // E = max_p max(L^_p, Y(U_B) - L^_p) over the block's points.

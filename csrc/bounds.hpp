@@ -195,4 +195,11 @@ inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
     return result;
 }
 
+// U = M_ub * G_ub * I per channel, 0 wherever the material or the intensity is 0 (even
+// where G_ub is infinite: a receiver inside the cluster's box).
+inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
+    const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
+    return {times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+}
+
 }  // namespace clc

@@ -54,9 +54,7 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t tree, int32_t node, Vec3 mg
     const Vec3 m = material_bound(materials_, points_.material[i], load3(points_.normal + 3 * i),
                                   load3(points_.wo + 3 * i), c, x, params_.shading);
     const float g = geometric_bound(c, x, params_.shading);
-    // Per channel, 0 wherever the material or the intensity is 0 (even if G is infinite).
-    const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
-    const Vec3 upper{times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+    const Vec3 upper = cluster_upper(m, g, intensity);
     const float est = luminance(mgv * intensity);
     ++counters_.bound_evals;
     return {fmax(est, luminance(upper) - est), tree, node, mgv, upper};  // paper eq. 6

@@ -499,6 +499,19 @@ PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::
     return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, kept}, std::move(engine), n);
 }
 
+// The methods both tile engines share.
+template <typename Engine>
+py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const char* doc) {
+    using T = PyTile<Engine>;
+    return std::move(py::class_<T>(mod, name, doc)
+                         .def("begin", &T::begin)
+                         .def("advance", &T::advance, py::arg("occluded"))
+                         .def_property_readonly("active", &T::active)
+                         .def("result", &T::result)
+                         .def("remaining", &T::remaining)
+                         .def("counters", &T::counters));
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -528,21 +541,9 @@ then tile.result(), tile.counters() and tile.remaining(). Rays are dicts of orig
 direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.
 The tile holds the arrays it was given (replacing entries of the caller's dicts is safe) and
 reads them until it is freed: they must not be modified in place meanwhile.)doc";
-    py::class_<PyTile<LightcutsTile>>(mod, "LightcutsTile", tile_doc)
-        .def("begin", &PyTile<LightcutsTile>::begin)
-        .def("advance", &PyTile<LightcutsTile>::advance, py::arg("occluded"))
-        .def_property_readonly("active", &PyTile<LightcutsTile>::active)
-        .def("result", &PyTile<LightcutsTile>::result)
-        .def("remaining", &PyTile<LightcutsTile>::remaining)
-        .def("counters", &PyTile<LightcutsTile>::counters)
+    bind_tile<LightcutsTile>(mod, "LightcutsTile", tile_doc)
         .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
-    py::class_<PyTile<CoherentTile>>(mod, "CoherentTile", tile_doc)
-        .def("begin", &PyTile<CoherentTile>::begin)
-        .def("advance", &PyTile<CoherentTile>::advance, py::arg("occluded"))
-        .def_property_readonly("active", &PyTile<CoherentTile>::active)
-        .def("result", &PyTile<CoherentTile>::result)
-        .def("remaining", &PyTile<CoherentTile>::remaining)
-        .def("counters", &PyTile<CoherentTile>::counters)
+    bind_tile<CoherentTile>(mod, "CoherentTile", tile_doc)
         .def("built_before_split", &PyTile<CoherentTile>::built_before_split);
     mod.def("lightcuts_tile", &make_lightcuts_tile, py::arg("points"), py::arg("materials"), py::arg("vpls"),
             py::arg("trees"), py::arg("error"), py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"),
