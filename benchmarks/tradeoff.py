@@ -52,7 +52,7 @@ from coherent_lightcuts.gather import GatherPoints, camera_hits
 from coherent_lightcuts.reference import brute_force
 from coherent_lightcuts.render import material_arrays
 from coherent_lightcuts.visibility import Tracer
-from coherent_lightcuts.vpl import DIRECTIONAL, VPLSet
+from coherent_lightcuts.vpl import VPLSet
 
 SCENES = ["cornell", "conference-diffuse", "statues-diffuse"]
 ERRORS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)
@@ -96,14 +96,9 @@ class Reference:
 
 # ----------------------------------------------------------------------------- stochastic
 def selection_weights(scene, vpls: VPLSet) -> np.ndarray:
-    """(n,) float64 sampling weights ∝ emitted power (luminance of the flux, W).
-
-    Omni 4πY(I), oriented πY(I); a directional VPL's power is Y(E) times the area of the
-    disc bounding the scene (what of its beam can reach the scene), so kinds mix fairly.
-    """
-    weight = color.luminance(vpls.flux())
-    radius = 0.5 * scene.diagonal
-    return np.where(vpls.kind == DIRECTIONAL, weight * np.pi * radius**2, weight)
+    """(n,) float64 sampling weights ∝ emitted power (``VPLSet.power``: directional VPLs
+    count what of their beam crosses the disc bounding the scene, so kinds mix fairly)."""
+    return vpls.power(0.5 * scene.diagonal)
 
 
 def stochastic(scene, vpls: VPLSet, samples: int, seed: int, batch: int = BATCH):

@@ -10,7 +10,8 @@ from coherent_lightcuts import color, load_scene
 from coherent_lightcuts.indirect import indirect_vpls
 from coherent_lightcuts.scene import EnvironmentMap
 from coherent_lightcuts.shapes import box, quads, rotation_matrix
-from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, area_light_vpls, envmap_vpls, generate_vpls
+from coherent_lightcuts.vpl import (DIRECTIONAL, OMNI, ORIENTED, VPLSet, area_light_vpls, envmap_vpls,
+                                    generate_vpls)
 
 
 def _triangles(vertices, faces):
@@ -318,3 +319,14 @@ def test_rectangle_solid_angle():
     np.testing.assert_allclose(rectangle_solid_angle(-1e7, 1e7, -1e7, 1e7, 1.0), 2 * np.pi, rtol=1e-6)
     np.testing.assert_allclose(rectangle_solid_angle(0.5, 0.5001, -0.2, -0.1999, 2.0),
                                1e-8 * 2 / (0.25 + 0.04 + 4) ** 1.5, rtol=1e-3)  # A cos / r²
+
+
+def test_subset_and_power():
+    vpls = VPLSet.make([OMNI, ORIENTED, DIRECTIONAL], [[0, 0, 1], [1, 0, 0], [0, 1, 0]],
+                       normal=[[0, 0, 0], [0, 0, -1], [0, 0, 0]], intensity=[[1, 1, 1], [2, 2, 2], [3, 3, 3]])
+    picked = vpls.subset(np.array([False, True, True]))
+    assert len(picked) == 2 and list(picked.kind) == [ORIENTED, DIRECTIONAL] and picked.indirect == 0
+    np.testing.assert_array_equal(picked.intensity, vpls.intensity[1:])
+    assert vpls.subset([2, 0]).position.flags.c_contiguous
+    # grey light: Y(I) = I; omni 4πI, oriented πI, directional E·πR²
+    np.testing.assert_allclose(vpls.power(2.0), [4 * np.pi, 2 * np.pi, 3 * np.pi * 4], rtol=1e-6)

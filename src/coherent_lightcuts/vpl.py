@@ -76,6 +76,11 @@ class VPLSet:
         return cls(*(np.concatenate([getattr(s, f) for s in sets]) for f in ("kind", "position", "normal", "intensity")),
                    indirect=sets[-1].indirect)
 
+    def subset(self, index) -> VPLSet:
+        """The VPLs at ``index`` (an integer array or a boolean mask), direct ones all."""
+        return VPLSet(*(np.ascontiguousarray(getattr(self, f)[index]) for f in ("kind", "position", "normal",
+                                                                                "intensity")))
+
     def counts(self) -> dict[str, int]:
         """VPLs per kind, plus how many of the oriented ones are indirect."""
         out = {name: int(np.sum(self.kind == k)) for k, name in KIND_NAMES.items()}
@@ -89,6 +94,13 @@ class VPLSet:
         """(n, 3) float64 emitted flux in W: 4πI (omni), πI (oriented); E (W/m²) for directional."""
         factor = np.select([self.kind == OMNI, self.kind == ORIENTED], [4 * np.pi, np.pi], 1.0)
         return self.intensity.astype(np.float64) * factor[:, None]
+
+    def power(self, scene_radius: float) -> np.ndarray:
+        """(n,) float64 luminance of each VPL's emitted power, W: Y(4πI) omni, Y(πI) oriented;
+        a directional VPL's is Y(E)·πR², what of its beam crosses the disc of radius
+        ``scene_radius`` (m) bounding the scene, so that kinds compare fairly."""
+        weight = color.luminance(self.flux())
+        return np.where(self.kind == DIRECTIONAL, weight * np.pi * scene_radius**2, weight)
 
 
 # --------------------------------------------------------------------------- generation
