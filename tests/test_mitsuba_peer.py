@@ -110,6 +110,11 @@ def test_bad_arguments(cornell):
     peer = mitsuba_peer.MitsubaPeer(scene, ONE_VPL["omni"])
     with pytest.raises(ValueError, match="samples"):
         peer.render(0)
+    with pytest.raises(ValueError, match="threads"):
+        mitsuba_peer.MitsubaPeer(scene, ONE_VPL["omni"], threads=0)
+    dark = VPLSet.make(OMNI, [[0.3, 0.3, 0.3]], intensity=[[0.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="no VPL emits"):
+        mitsuba_peer.MitsubaPeer(scene, dark)
 
 
 def test_find_libllvm_takes_the_newest_recent_enough(tmp_path, monkeypatch):
@@ -147,3 +152,13 @@ def test_peer_benchmark_writes_its_rows(cornell, tmp_path):
     assert float(rows[-1]["rel_rmse"]) < 0.02
     assert (tmp_path / "peer_cornell.png").stat().st_size > 0
     assert "mismatch floor" in (tmp_path / "peer.md").read_text()
+
+
+@pytest.mark.parametrize("emitters", ["native", "single"])
+def test_vpls_of_no_power_are_left_out(cornell, emitters):
+    lit = ONE_VPL["oriented"]
+    vpls = VPLSet.concatenate([ONE_VPL["omni"], lit, ONE_VPL["directional"]])
+    vpls = VPLSet.make(vpls.kind, vpls.position, vpls.normal, vpls.intensity * np.array([[0.0], [1.0], [0.0]]))
+    want = ours(cornell, lit)
+    got = theirs(cornell, vpls, emitters=emitters)
+    assert np.mean(np.abs(got - want) <= 1e-4 * want.max()) >= 0.995

@@ -62,6 +62,8 @@ def find_libllvm() -> str | None:
 def import_mitsuba(threads: int | None = None):
     """``(mitsuba, drjit)`` with the ``llvm_ad_rgb`` variant set and ``threads`` worker
     threads (None: Dr.Jit's default, every core). Raises ImportError saying what to install."""
+    if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
     if "DRJIT_LIBLLVM_PATH" not in os.environ:
         lib = find_libllvm()
         if lib is None:
@@ -198,20 +200,20 @@ class MitsubaPeer:
 
     def _emitters(self, vpls: VPLSet, mode: str) -> dict:
         power = vpls.power(0.5 * self.scene.diagonal)
+        lit = power > 0  # a VPL of no power adds nothing, and Mitsuba refuses weights of 0
         out = {}
         if mode == "native":
-            for j in np.flatnonzero(vpls.kind == OMNI):
+            for j in np.flatnonzero(lit & (vpls.kind == OMNI)):
                 out[f"omni_{j}"] = {"type": "point", "position": [float(v) for v in vpls.position[j]],
                                     "intensity": _rgb(vpls.intensity[j]), "sampling_weight": float(power[j])}
-            for j in np.flatnonzero(vpls.kind == DIRECTIONAL):
+            for j in np.flatnonzero(lit & (vpls.kind == DIRECTIONAL)):
                 out[f"directional_{j}"] = {"type": "directional",
                                            "direction": [-float(v) for v in vpls.position[j]],
                                            "irradiance": _rgb(vpls.intensity[j]),
                                            "sampling_weight": float(power[j])}
-            rest = np.flatnonzero(vpls.kind == ORIENTED)
+            rest = np.flatnonzero(lit & (vpls.kind == ORIENTED))
         else:
-            rest = np.arange(len(vpls))
-        rest = rest[power[rest] > 0]
+            rest = np.flatnonzero(lit)
         if len(rest):
             _emitter_class(self.mi, self.dr)
             emitter = self.mi.load_dict({"type": _PLUGIN, "sampling_weight": float(power[rest].sum())})
