@@ -8,7 +8,7 @@ process by default, as the paper's single-core times; the ratio Coherent / Light
 measured in the same run. Before reporting, both images are checked against each other
 (they must agree within the threshold on 99% of the pixels).
 
-    python benchmarks/paper_tables.py                    # all seven variants (~20 min)
+    python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
     python benchmarks/paper_tables.py cornell --width 320 --height 240
     python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell and shirley6
 
