@@ -40,7 +40,8 @@ import numpy as np
 from .vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 
 VARIANT = "llvm_ad_rgb"
-#: The oldest LLVM the llvm variants are known to run with here (15 crashes Dr.Jit).
+#: The oldest LLVM accepted: 15 (Debian 12's default) crashes Dr.Jit, 19 is the one tested
+#: here, 16–18 are newer than what crashes and untested.
 MIN_LLVM = 16
 LLVM_GLOBS = ("/usr/lib/*/libLLVM-[0-9]*.so*", "/usr/lib/llvm-[0-9]*/lib/libLLVM*.so*",
               "/usr/lib*/libLLVM-[0-9]*.so*", "/usr/local/lib/libLLVM-[0-9]*.so*")
