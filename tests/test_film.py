@@ -151,3 +151,23 @@ def test_write_stats_rejects_other_objects_and_keeps_the_old_file(tmp_path):
         film.write_stats(path, {"a": {1, 2}})
     assert path.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json"]
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077])
+def test_written_files_get_the_mode_of_any_new_file(tmp_path, mask):
+    """The atomic write goes through a private temporary file (mode 0600); what lands must
+    have the mode the umask gives a new file, as any other program's output would."""
+    import os
+    import stat
+
+    image = np.full((2, 3, 3), 0.5, np.float32)
+    old = os.umask(mask)
+    try:
+        film.write_exr(tmp_path / "a.exr", image)
+        film.write_png(tmp_path / "a.png", image)
+        film.write_stats(tmp_path / "a.json", {"x": 1})
+    finally:
+        os.umask(old)
+    for name in ("a.exr", "a.png", "a.json"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~mask, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]  # no temporary left
