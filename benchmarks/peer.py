@@ -38,14 +38,15 @@ OUT/peer_<scene>.png
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tradeoff import Reference, best_of, log_ticks, read_csv  # noqa: E402  (the study's shared accuracy code)
+# the trade-off study's accuracy, timing, options and output code
+from tradeoff import (Reference, best_of, log_ticks, read_csv, study_arguments, study_settings,  # noqa: E402
+                      write_csv)
 
 from coherent_lightcuts import color, load_scene, render  # noqa: E402
 from coherent_lightcuts.gather import camera_hits  # noqa: E402
@@ -56,14 +57,11 @@ from coherent_lightcuts.visibility import Tracer  # noqa: E402
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, VPLSet  # noqa: E402
 
 SCENES = ["conference-diffuse", "statues-diffuse"]
-ERRORS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)
-QUICK = {"width": 64, "height": 48, "errors": (0.02, 0.08)}
 BLOCK = 16
 #: Light samples per pixel per pass of Mitsuba's integrator (one camera ray per pass).
 PER_PASS = 16
 #: Mitsuba's ladder goes this far at least, however fast the brute force.
 MIN_LADDER = 16
-RESULTS = Path(__file__).parent / "results"
 FIELDS = ["scene", "method", "setting", "width", "height", "vpls", "time_s", "time_load_s", "time_compile_s",
           "samples", "cut_mean", "rel_rmse", "rel_err_mean", "rel_err_p99"]
 
@@ -250,30 +248,14 @@ def figure(rows: list[dict], scene: str):
     return fig
 
 
-def write_csv(rows: list[dict], path) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS, restval="")
-        w.writeheader()
-        w.writerows(rows)
-
-
 def main(argv: list[str] | None = None) -> None:
     from tqdm.auto import tqdm
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", nargs="+", default=SCENES)
-    p.add_argument("--width", type=int, help="default 320 (--quick: 64)")
-    p.add_argument("--height", type=int, help="default 240 (--quick: 48)")
-    p.add_argument("--errors", type=float, nargs="+", help="error settings a (default: 0.005 ... 0.16)")
+    study_arguments(p, SCENES, quick="a tiny run: 64x48, errors 2%% and 8%%",
+                    workers="our worker processes and Mitsuba's threads")
     p.add_argument("--max-samples", type=int, default=1 << 14, help="Mitsuba's largest light-sample count")
     p.add_argument("--mismatch-vpls", type=int, default=8, help="VPLs rendered alone for the mismatch floor")
-    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, errors 2%% and 8%%")
-    p.add_argument("--workers", type=int, default=1, help="our worker processes and Mitsuba's threads")
-    p.add_argument("--repeat", type=int, default=1, help="time each run this many times, keep the fastest")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data-dir", help="folder of external scene data")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--summary", type=Path, metavar="CSV",
                    help="render nothing: print the summary of a peer.csv and redraw its plots into --out")
     args = p.parse_args(argv)
@@ -284,16 +266,14 @@ def main(argv: list[str] | None = None) -> None:
             figure(rows, name).savefig(args.out / f"peer_{name}.png", dpi=110)
         print(summary(rows))
         return
-    width = args.width or (QUICK["width"] if args.quick else 320)
-    height = args.height or (QUICK["height"] if args.quick else 240)
-    errors = args.errors or (QUICK["errors"] if args.quick else ERRORS)
+    width, height, errors = study_settings(args)
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     with tqdm(desc="peer", unit="step", disable=args.quiet) as bar:
         for name in args.scenes:
             rows += measure(name, width, height, errors, args.workers, args.seed, args.max_samples,
                             args.mismatch_vpls, bar, args.data_dir, args.repeat)
-            write_csv(rows, args.out / "peer.csv")  # after every scene: a partial run keeps its rows
+            write_csv(rows, args.out / "peer.csv", FIELDS)  # after every scene: a partial run keeps its rows
             figure(rows, name).savefig(args.out / f"peer_{name}.png", dpi=110)
     text = summary(rows)
     (args.out / "peer.md").write_text(f"# Mitsuba 3 at equal time (`python benchmarks/peer.py`, {width}x{height}, "

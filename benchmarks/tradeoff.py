@@ -248,9 +248,9 @@ def read_csv(path) -> list[dict]:
         return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def write_csv(rows: list[dict], path) -> None:
+def write_csv(rows: list[dict], path, fields=FIELDS) -> None:
     with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS, restval="")
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
         w.writeheader()
         w.writerows(rows)
 
@@ -310,26 +310,37 @@ def log_ticks(ax) -> None:
         axis.set_minor_formatter(ticker.FuncFormatter(some))
 
 
-def main(argv: list[str] | None = None) -> None:
-    from tqdm.auto import tqdm
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", nargs="+", default=SCENES)
+def study_arguments(p: argparse.ArgumentParser, scenes, quick: str, workers: str = "worker processes") -> None:
+    """The options of the studies at 320×240 over error settings (this script, peer.py)."""
+    p.add_argument("--scenes", nargs="+", default=scenes)
     p.add_argument("--width", type=int, help="default 320 (--quick: 64)")
     p.add_argument("--height", type=int, help="default 240 (--quick: 48)")
     p.add_argument("--errors", type=float, nargs="+", help="error settings a (default: 0.005 ... 0.16)")
-    p.add_argument("--blocks", type=int, nargs="+", help="initial block sides (default: 4 ... 64)")
-    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, errors 2%% and 8%%, blocks 8 and 16")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help=quick)
+    p.add_argument("--workers", type=int, default=1, help=workers)
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times, keep the fastest")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="folder of external scene data")
     p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = p.parse_args(argv)
+
+
+def study_settings(args) -> tuple[int, int, tuple]:
+    """Width, height and error settings: as given, else --quick's, else the full study's."""
     width = args.width or (QUICK["width"] if args.quick else 320)
     height = args.height or (QUICK["height"] if args.quick else 240)
     errors = args.errors or (QUICK["errors"] if args.quick else ERRORS)
+    return width, height, errors
+
+
+def main(argv: list[str] | None = None) -> None:
+    from tqdm.auto import tqdm
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    study_arguments(p, SCENES, quick="a tiny run: 64x48, errors 2%% and 8%%, blocks 8 and 16")
+    p.add_argument("--blocks", type=int, nargs="+", help="initial block sides (default: 4 ... 64)")
+    args = p.parse_args(argv)
+    width, height, errors = study_settings(args)
     blocks = args.blocks or (QUICK["blocks"] if args.quick else BLOCKS)
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
