@@ -455,37 +455,48 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
     return ts;
 }
 
+// What every tile engine reads: copies of the argument dicts that the tile owns (the engine
+// keeps pointers into their arrays) and their validated views.
+struct TileInputs {
+    py::dict points, mats, lights;
+    GatherPoints g;
+    Materials m;
+    VPLs v;
+};
+
+TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
+    TileInputs in{own(points), own(mats), own(lights), {}, {}, {}};
+    in.g = gather_points(in.points);
+    in.m = materials(in.mats);
+    in.v = vpls(in.lights);
+    check_materials_in_range(in.g, in.m);
+    return in;
+}
+
 PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights, py::list trees,
                                           float error, float floor, int32_t max_cut, float min_cos_view,
                                           float min_distance2, float ray_offset, py::array luminance,
                                           bool track_refinements) {
-    points = own(points), mats = own(mats), lights = own(lights);
+    const TileInputs in = tile_inputs(points, mats, lights);
     py::list kept;
-    const GatherPoints g = gather_points(points);
-    const Materials m = materials(mats);
-    const VPLs v = vpls(lights);
-    check_materials_in_range(g, m);
     auto engine = std::make_unique<LightcutsTile>(
-        g, m, v, trees_of(trees, v, kept),
+        in.g, in.m, in.v, trees_of(trees, in.v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
     if (track_refinements) engine->track_refinements();
-    return PyTile<LightcutsTile>({points, mats, lights, kept}, std::move(engine), static_cast<py::ssize_t>(g.count));
+    return PyTile<LightcutsTile>({in.points, in.mats, in.lights, kept}, std::move(engine),
+                                 static_cast<py::ssize_t>(in.g.count));
 }
 
 PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y, py::dict mats,
                                         py::dict lights, py::list trees, float error, float floor, int32_t max_cut,
                                         int32_t block, int32_t min_points, float min_cos_view, float min_distance2,
                                         float ray_offset, py::array luminance, bool cubemaps) {
-    points = own(points), mats = own(mats), lights = own(lights);
+    const TileInputs in = tile_inputs(points, mats, lights);
     py::list kept;
-    const GatherPoints g = gather_points(points);
-    const Materials m = materials(mats);
-    const VPLs v = vpls(lights);
-    check_materials_in_range(g, m);
     py::dict px;
     px["pixel_x"] = pixel_x;
     px["pixel_y"] = pixel_y;
-    py::ssize_t n = static_cast<py::ssize_t>(g.count);
+    py::ssize_t n = static_cast<py::ssize_t>(in.g.count);
     const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
     const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
     for (py::ssize_t i = 0; i < n; ++i)
@@ -493,10 +504,10 @@ PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::
     if (block < 1) throw std::invalid_argument("block must be >= 1");
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
-        g, x, y, m, v, trees_of(trees, v, kept),
+        in.g, x, y, in.m, in.v, trees_of(trees, in.v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps);
-    return PyTile<CoherentTile>({points, pixel_x, pixel_y, mats, lights, kept}, std::move(engine), n);
+    return PyTile<CoherentTile>({in.points, pixel_x, pixel_y, in.mats, in.lights, kept}, std::move(engine), n);
 }
 
 // The methods both tile engines share.
