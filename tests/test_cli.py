@@ -132,6 +132,19 @@ def test_render_uppercase_exr_suffix(tmp_path, scene_file, capsys):
     assert film.read_exr(out).shape == (6, 8, 3)
 
 
+def test_render_verify_prints_the_report_and_writes_it_to_the_stats(tmp_path, scene_file, capsys):
+    out, stats = tmp_path / "v.exr", tmp_path / "v.json"
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--stats", str(stats), "--method", "lightcuts",
+                     "--verify", "100", "--workers", "1", "--quiet"]) == 0
+    report = json.loads(stats.read_text())["verify"]
+    expected = render(load_scene(scene_file), method="lightcuts", verify=100, workers=1).stats["verify"]
+    assert {k: v for k, v in report.items() if k != "time_s"} == {k: v for k, v in expected.items() if k != "time_s"}
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith("verified 100 pixels against brute force")
+    assert f"mean {report['mean']:.2%}" in line and f"p99 {report['p99']:.2%}" in line
+    assert f"{report['over_error']:.1%} over a = 2.00%" in line
+
+
 # ----------------------------------------------------------------------------- info
 def test_info_prints_polygons_vpls_and_materials(scene_file, capsys):
     assert cli.main(["info", str(scene_file)]) == 0

@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--png", help="also write an sRGB PNG preview")
     r.add_argument("--exposure", type=float, help="PNG exposure in stops (default: automatic)")
     r.add_argument("--stats", help="also write the statistics as JSON")
+    r.add_argument("--verify", type=int, default=0, metavar="N",
+                   help="measure the error at N pixels against brute force (stats 'verify'; default off)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     m = sub.add_parser("maps", help="coherent-region maps (Fig. 1, Fig. 3) and Table II as PNG, JSON and markdown")
@@ -117,7 +119,7 @@ def _render(args) -> None:
     scene = load_scene(args.scene, data_dir=args.data_dir)
     result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
-                    progress=not args.quiet)
+                    progress=not args.quiet, verify=args.verify)
     film.write_exr(args.out, result.image)
     if args.png:
         film.write_png(args.png, result.image, args.exposure)
@@ -126,6 +128,10 @@ def _render(args) -> None:
     s = result.stats
     print(f"{args.out}: {s['width']}x{s['height']} {s['method']}, {sum(v for k, v in s['vpls'].items() if k != 'indirect')} VPLs, "
           f"{s['shadow_rays']:,} shadow rays, {s['time_total_s']:.2f} s")
+    if "verify" in s:
+        from .verify import summary_line
+
+        print(summary_line(s["verify"]))
 
 
 def benchmarks_dir() -> Path:

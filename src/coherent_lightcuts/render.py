@@ -134,7 +134,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
            max_cut: int | None = None, block: int | None = None, seed: int | None = None,
            width: int | None = None, height: int | None = None, workers: int | None = None,
            floor_fraction: float | None = None, adaptation_luminance: float | None = None,
-           optimal: bool = False, progress: bool = False) -> RenderResult:
+           optimal: bool = False, progress: bool = False, verify: int = 0) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
     Unset settings come from the scene's ``[render]`` table. The threshold of a point of
@@ -143,13 +143,17 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     stochastic pre-pass). ``workers`` processes (default: every core; 1 renders in this
     process) share the tiles. ``optimal`` adds Table II's optimal shares and the Fig. 1
     map: for Lightcuts from its own cuts, for Coherent Lightcuts from an extra Lightcuts
-    render with the same settings.
+    render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``, the
+    measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
     """
     method = method or scene.render.method
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     _check_settings(error=error, max_cut=max_cut, block=block, seed=seed, width=width, height=height,
-                    workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance)
+                    workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance,
+                    verify=verify)
+    if verify and method == "brute":
+        raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
     seed = scene.render.seed if seed is None else seed
     error = scene.render.error if error is None else error
     max_cut = scene.render.max_cut if max_cut is None else max_cut
@@ -182,6 +186,12 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         extra["table2_optimal"] = optimal_shares(per_point)
     stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
     stats.update(seed=seed, **extra)
+    if verify:
+        from .verify import verification_report  # scipy.stats: imported only when asked for
+
+        stats["verify"] = verification_report(points, radiance, materials, vpls, tracer, scene.ray_offset, cam.width,
+                                              pixels=verify, error=error, floor_fraction=extra["floor_fraction"],
+                                              adaptation_luminance=extra["adaptation_luminance"], seed=seed)
     result = RenderResult(image, stats, _maps(cam, points, per_point))
     if optimal and method == "coherent":
         lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
@@ -240,7 +250,8 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
 def _check_settings(**values) -> None:
     rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
              "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
-             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False)}
+             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
+             "verify": (0, None, True)}
     for name, value in values.items():
         if value is None:
             continue
