@@ -51,7 +51,7 @@ FITS = [("time_s", "time (tree build included)"), ("time_cuts_s", "cuts: shading
 def with_vpls(scene, count: int):
     """A copy of the scene with its (first) area light sampled by ``count`` VPLs."""
     lights = [dataclasses.replace(scene.area_lights[0], vpls=count), *scene.area_lights[1:]]
-    return dataclasses.replace(scene, area_lights=lights, _vpl_cache={})
+    return dataclasses.replace(scene, area_lights=lights)
 
 
 def measure(base, n: int, stride: int, workers: int, seed: int) -> dict:

@@ -47,7 +47,7 @@ def with_vpls(scene, count: int):
     """A copy of the scene with its (first) area light sampled by ``count`` VPLs, and an
     empty VPL cache (the cache is keyed by seed only)."""
     lights = [dataclasses.replace(scene.area_lights[0], vpls=count), *scene.area_lights[1:]]
-    return dataclasses.replace(scene, area_lights=lights, _vpl_cache={})
+    return dataclasses.replace(scene, area_lights=lights)
 
 
 def differences(y: np.ndarray, ref: np.ndarray) -> dict:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import film
-from coherent_lightcuts.render import TILE, render
+from coherent_lightcuts.render import render
+from coherent_lightcuts.tiles import TILE
 from coherent_lightcuts.scene import load_scene
 
 WIDTH, HEIGHT = 40, 30  # two 32 x 32 tiles: enough to share between two workers

@@ -131,8 +131,11 @@ def scene_of(tmp_path: Path, text: str, name: str = "scene"):
 
 def with_vpls(scene, vpls: VPLSet):
     """The scene lit by ``vpls`` instead of its lights: render() takes scene.vpls(seed), which
-    caches the VPLs by (seed, indirect count)."""
-    return dataclasses.replace(scene, _vpl_cache={(scene.render.seed, scene.render.indirect_vpls): vpls})
+    comes from the scene's cache of derived data, keyed by (seed, indirect count); a copy
+    starts with an empty cache."""
+    copy = dataclasses.replace(scene)
+    copy._derived.get("vpls", (scene.render.seed, scene.render.indirect_vpls), lambda: vpls)
+    return copy
 
 
 def assert_oracle(result, brute, max_cut: int) -> None:

@@ -1,11 +1,13 @@
-"""Failure behaviour (issue 6): interrupted renders and dead worker processes.
+"""Failure behaviour: interrupted renders, failed tiles, dead worker processes, plain scripts.
 
 What must hold:
-* an interrupted CLI render (SIGINT, as from Ctrl-C) exits with status 130 within seconds,
-  says so in one line, and leaves every existing output file byte for byte as it was, with
-  no temporary file left beside it (outputs are written atomically, film.py);
-* a worker process that dies mid-render raises ``RenderError`` naming the tile it was
-  rendering (with its pid and pixels), promptly, and leaves no worker process behind.
+* an interrupted CLI render (SIGINT, as from Ctrl-C) exits with status 130 within about a
+  second, says so in one line, and leaves every existing output file byte for byte as it
+  was, with no temporary file left beside it (outputs are written atomically, film.py);
+* a tile that fails (an exception on a worker thread, or the death of a process executor's
+  worker) raises ``RenderError`` naming the tile's pixels and the cause, promptly;
+* a script without a ``__main__`` guard renders with the default workers (threads), from a
+  file, from stdin and in Jupyter.
 
 Every scenario runs in a subprocess with a timeout, so that a hang fails the test instead of
 stalling the suite; the process group is killed on the way out whatever happens.
@@ -20,6 +22,7 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -116,7 +119,7 @@ def _group_is_empty(pgid: int, timeout: float = 10.0) -> bool:
 
 # ----------------------------------------------------------------------------- interrupts
 @pytest.mark.parametrize("workers, to_group", [(1, False), (2, True)],
-                         ids=["in-process, SIGINT to the CLI", "2 workers, SIGINT to the process group (Ctrl-C)"])
+                         ids=["in the calling thread, SIGINT to the CLI", "2 threads, SIGINT to the process group (Ctrl-C)"])
 def test_interrupted_cli_render_leaves_existing_outputs_intact(tmp_path, slow_scene, workers, to_group):
     outputs = {"out.exr": b"the previous EXR", "out.png": b"the previous PNG", "stats.json": b"{}\n"}
     for name, content in outputs.items():
@@ -129,15 +132,18 @@ def test_interrupted_cli_render_leaves_existing_outputs_intact(tmp_path, slow_sc
     try:
         seen = _wait_for(proc, b"tile", TIMEOUT)  # the progress bar: the render has started
         if to_group:
-            time.sleep(1.0)  # let the workers start their tiles
-            os.killpg(proc.pid, signal.SIGINT)
-        else:
-            proc.send_signal(signal.SIGINT)
+            time.sleep(1.0)  # let the threads start their tiles
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT) if to_group else proc.send_signal(signal.SIGINT)
         status = proc.wait(timeout=TIMEOUT)
+        seconds = time.monotonic() - t0
         err = (seen + proc.stderr.read()).decode(errors="replace")
     finally:
         _kill_group(proc)
     assert status == 130, err
+    # "Within about a second": tiles stop between waves (brute force: chunks of pairs, each
+    # a fraction of a second); generous, as the machine may be busy.
+    assert seconds < 10, f"the render took {seconds:.1f} s to stop"
     # One line after the progress bar (which may end without a newline): no traceback, from
     # the CLI or from a worker.
     assert err.rstrip("\n").split("\n")[-1].endswith("coherent-lightcuts: interrupted; no output was changed"), err
@@ -146,6 +152,44 @@ def test_interrupted_cli_render_leaves_existing_outputs_intact(tmp_path, slow_sc
         assert (tmp_path / name).read_bytes() == content, name
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*outputs, "slow.toml"])  # no temporary files
     assert _group_is_empty(proc.pid), "worker processes outlived the interrupted render"
+
+
+#: Ctrl-C in a script rendering on two threads, each tile of which takes tens of seconds
+#: (32 x 32 points x 200,000 VPLs): the render must stop within the current wave (here a
+#: chunk of pairs, a fraction of a second), not at the end of the tiles. Prints JSON.
+INTERRUPTED_SCRIPT = r"""
+import json, os, signal, sys, threading, time
+from coherent_lightcuts import load_scene, render
+
+scene = load_scene(sys.argv[1])
+scene.area_lights[0] = type(scene.area_lights[0])(scene.area_lights[0].triangles, scene.area_lights[0].radiance, 200000)
+sent = []
+
+def interrupt():
+    time.sleep(3.0)  # both threads well inside their first tile
+    sent.append(time.monotonic())
+    os.kill(os.getpid(), signal.SIGINT)
+
+threading.Thread(target=interrupt, daemon=True).start()
+try:
+    render(scene, method="brute", width=64, height=32, workers=2)
+    outcome = "completed"
+except KeyboardInterrupt:
+    outcome = "interrupted"
+print(json.dumps({"outcome": outcome, "seconds": time.monotonic() - sent[0] if sent else None,
+                  "threads": [t.name for t in threading.enumerate() if t.name.startswith("clc-tile")]}))
+"""
+
+
+def test_ctrl_c_stops_a_threaded_render_within_a_wave(slow_scene):
+    proc = subprocess.run([sys.executable, "-c", INTERRUPTED_SCRIPT, str(slow_scene)], capture_output=True, text=True,
+                          env=_env(), timeout=TIMEOUT)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["outcome"] == "interrupted", report
+    # Without the stop flag the threads would finish their tiles: tens of seconds.
+    assert report["seconds"] < 5, report
+    assert report["threads"] == [], report
 
 
 def test_an_interrupt_while_writing_keeps_the_old_file(tmp_path, monkeypatch):
@@ -168,79 +212,133 @@ def test_an_interrupt_while_writing_keeps_the_old_file(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["keep.exr"]
 
 
-# ----------------------------------------------------------------------------- dead workers
-#: Renders with two workers and SIGKILLs one of them (a crash, as a segfault or the OOM
-#: killer would): at once (`setup`), or once the first tile has come back and the workers
-#: are busy with the next ones (`busy`; the parent's progress bar tells when). Prints JSON.
+# ----------------------------------------------------------------------------- failed tiles
+def test_a_tile_that_raises_fails_the_render_naming_the_tile_and_the_cause(monkeypatch, slow_scene):
+    """An exception in one tile (on a worker thread) is a RenderError naming that tile's pixel
+    range and the cause; the other tiles stop, and no render thread outlives the call."""
+    from coherent_lightcuts import RenderError, load_scene, reference, render
+
+    def failing(points, *args, **kwargs):
+        if points.pixel.min() % 64 >= 32:  # the tiles of the right half of each 64-pixel band
+            raise MemoryError("injected by the test")
+        return reference_brute(points, *args, **kwargs)
+
+    reference_brute = reference.brute_force
+    monkeypatch.setattr(reference, "brute_force", failing)
+    with pytest.raises(RenderError) as info:
+        render(load_scene(slow_scene), method="brute", width=64, height=32, workers=2)
+    assert re.fullmatch(r"tile 1 \(pixels x 32-63, y 0-31; \d+ gather points\) failed: "
+                        r"MemoryError: injected by the test", str(info.value)), str(info.value)
+    assert isinstance(info.value.__cause__, MemoryError)
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("clc-tile")]
+
+
+#: Renders on a process pool passed as the executor, whose worker SIGKILLs itself in the tile
+#: of pixels x >= 64 (a crash, as a segfault or the OOM killer would). The pool forks, so
+#: the patched tile function is the one the workers run. Prints JSON.
 DEAD_WORKER = r"""
-import json, multiprocessing, os, signal, sys, threading, time
-import tqdm.auto
-from coherent_lightcuts import RenderError, load_scene, render
+import json, multiprocessing, os, signal, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from coherent_lightcuts import RenderError, load_scene, render, tiles
 
-when = sys.argv[2]
-first_tile = threading.Event()
+real = tiles.render_tile
 
-class Spy(tqdm.auto.tqdm):  # the parent's progress bar, updated once per finished tile
-    def update(self, n=1):
-        first_tile.set()
-        return super().update(n)
+def crashing(shared, task):
+    if task.x[0] >= 64:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(shared, task)
 
-tqdm.auto.tqdm = Spy
-killed = []
-
-def kill_a_worker():
-    if when == "busy":
-        first_tile.wait()
-        time.sleep(0.3)  # well inside the next tiles (each takes about a second): both are busy
-    while not multiprocessing.active_children():
-        time.sleep(0.001)
-    child = multiprocessing.active_children()[0]
-    killed.append(child.pid)
-    os.kill(child.pid, signal.SIGKILL)
-
-threading.Thread(target=kill_a_worker, daemon=True).start()
+tiles.render_tile = crashing
+scene = load_scene(sys.argv[1])
 t0 = time.monotonic()
-try:
-    render(load_scene(sys.argv[1]), method="brute", width=128, height=96, workers=2)
-    error = None
-except RenderError as e:
-    error = str(e)
-seconds = time.monotonic() - t0
-deadline = time.monotonic() + 10  # reaping the ended workers may trail the exception a little
-while multiprocessing.active_children() and time.monotonic() < deadline:
-    time.sleep(0.05)
-print(json.dumps({"error": error, "killed": killed, "seconds": seconds,
+with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
+    try:
+        render(scene, method="brute", width=128, height=32, executor=pool)
+        error = None
+    except RenderError as e:
+        error = str(e)
+print(json.dumps({"error": error, "seconds": time.monotonic() - t0,
                   "alive": [p.pid for p in multiprocessing.active_children()]}))
 """
 
 
-def _dead_worker(scene: Path, when: str) -> dict:
-    proc = subprocess.Popen([sys.executable, "-c", DEAD_WORKER, str(scene), when], env=_env(),
+def test_a_worker_process_that_dies_fails_the_render_naming_a_tile(slow_scene):
+    """A process executor's worker that dies: RenderError naming a tile and the broken pool,
+    promptly, not a hang and not a partial image."""
+    proc = subprocess.Popen([sys.executable, "-c", DEAD_WORKER, str(slow_scene)], env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=TIMEOUT)
     except subprocess.TimeoutExpired:
-        _kill_group(proc)
         pytest.fail(f"the render hung after a worker died (no answer in {TIMEOUT} s)")
     finally:
         _kill_group(proc)
     assert proc.returncode == 0, err.decode(errors="replace")
-    assert _group_is_empty(proc.pid), "worker processes outlived the failed render"
-    return json.loads(out.decode().strip().splitlines()[-1])
-
-
-def test_a_worker_that_dies_mid_tile_is_reported_with_its_tile(slow_scene):
-    report = _dead_worker(slow_scene, "busy")
+    report = json.loads(out.decode().strip().splitlines()[-1])
     assert report["error"] is not None, "the render completed although a worker was killed"
-    (pid,) = report["killed"]
-    assert re.fullmatch(rf"a worker process \(pid {pid}, killed by SIGKILL\) died while rendering tile \d+ "
-                        r"\(\d+ gather points, pixels x \d+-\d+, y \d+-\d+\)", report["error"]), report["error"]
+    assert re.fullmatch(r"tile \d+ \(pixels x \d+-\d+, y \d+-\d+; \d+ gather points\) failed: "
+                        r"BrokenProcessPool: .*", report["error"]), report["error"]
     assert report["alive"] == []
 
 
-def test_a_worker_that_dies_at_once_fails_the_render_promptly(slow_scene):
-    """Killed while still starting (or just after taking its first tile): RenderError all
-    the same, not a hang and not a partial image."""
-    report = _dead_worker(slow_scene, "setup")
-    assert report["error"] is not None and report["error"].startswith("a worker process ")
-    assert report["alive"] == []
+def test_a_process_pool_executor_renders_the_same_image_as_threads():
+    """The executor seam: tiles pickled to worker processes (which build their own tracer)
+    give the bytes the thread pool gives."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from coherent_lightcuts import load_scene, render
+
+    scene = load_scene("shirley6")
+    threads = render(scene, method="lightcuts", width=80, height=40, workers=2)
+    with ProcessPoolExecutor(2) as pool:
+        processes = render(scene, method="lightcuts", width=80, height=40, executor=pool)
+    assert processes.stats["executor"] == "ProcessPoolExecutor" and threads.stats["executor"] == "threads"
+    assert processes.image.tobytes() == threads.image.tobytes()
+    for name in threads.maps:
+        assert np.array_equal(processes.maps[name], threads.maps[name]), name
+
+
+def test_executor_and_workers_are_exclusive():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from coherent_lightcuts import load_scene, render
+
+    scene = load_scene("cornell")
+    with ThreadPoolExecutor(2) as pool, pytest.raises(ValueError, match="workers or executor"):
+        render(scene, method="brute", width=8, height=6, workers=2, executor=pool)
+    with pytest.raises(ValueError, match="executor must be a concurrent.futures.Executor"):
+        render(scene, method="brute", width=8, height=6, executor="threads")
+
+
+# ----------------------------------------------------------------------------- plain scripts
+#: The plainest script a new user writes: no __main__ guard, default workers (every core).
+PLAIN_SCRIPT = """
+import coherent_lightcuts as clc
+scene = clc.load_scene("cornell")
+result = clc.render(scene, method="coherent", width=96, height=72)
+print(result.image.shape, result.stats["workers"])
+"""
+
+
+@pytest.mark.parametrize("how", ["file", "stdin"])
+def test_a_plain_script_renders_with_default_workers(tmp_path, how):
+    script = tmp_path / "render.py"
+    script.write_text(PLAIN_SCRIPT)
+    command = [sys.executable, str(script)] if how == "file" else [sys.executable, "-"]
+    proc = subprocess.run(command, input=None if how == "file" else PLAIN_SCRIPT, capture_output=True, text=True,
+                          cwd=tmp_path, env=_env(), timeout=TIMEOUT)
+    assert proc.returncode == 0, proc.stderr
+    shape, workers = proc.stdout.strip().rsplit(" ", 1)
+    assert shape == "(72, 96, 3)"
+    assert int(workers) == min(len(os.sched_getaffinity(0)), 2)  # 96 x 72: two 64-pixel tiles
+
+
+@pytest.mark.filterwarnings("ignore:Jupyter is migrating its paths:DeprecationWarning")
+def test_a_plain_script_renders_in_jupyter(tmp_path):
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(PLAIN_SCRIPT)])
+    NotebookClient(nb, timeout=TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    (output,) = nb.cells[0].outputs
+    assert output.output_type == "stream" and output.text.startswith("(72, 96, 3)"), output

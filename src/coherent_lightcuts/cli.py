@@ -79,7 +79,7 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
-    p.add_argument("--workers", type=int, help="worker processes (default: every core)")
+    p.add_argument("--workers", type=int, help="threads rendering tiles (default: every core)")
     p.add_argument("--data-dir", help="folder of external scene data (data: paths)")
 
 

@@ -11,6 +11,7 @@ or its cut holds ``max_cut`` clusters. No Python runs per point or per ray.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -18,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import _core, color, tolerances
+from .errors import Stopped
 from .gather import GatherPoints
 from .visibility import Tracer
 from .vpl import VPLSet
@@ -43,7 +45,7 @@ TABLE2_SIDES = (16, 8, 4, 2)
 
 def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
               tracer: Tracer, settings: CutSettings, return_cuts: bool = False,
-              width: int | None = None) -> tuple[np.ndarray, dict, dict]:
+              width: int | None = None, stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """Radiance (n, 3) float64 of each point, per-point arrays, and counters.
 
     Per-point arrays: ``cut_size`` (n,) int32, ``error_bound`` (n, 3) float64 (Σ over the
@@ -53,11 +55,12 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32.
     Given the image ``width``, also per point: ``common_refinements`` (n, 4) int32, the size
     of the cut common to every pixel of its aligned square of side 16, 8, 4, 2
-    (``TABLE2_SIDES``), and ``cut_hash`` (n,) uint64, equal for equal cuts.
+    (``TABLE2_SIDES``), and ``cut_hash`` (n,) uint64, equal for equal cuts. Once ``stop`` is
+    set, the next wave raises ``Stopped``.
     """
     tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
                                 track_refinements=width is not None, **_core_settings(settings))
-    radiance, per_point, counters = _run(tile, tracer, return_cuts)
+    radiance, per_point, counters = _run(tile, tracer, return_cuts, stop)
     if width is not None:
         row, col = np.divmod(points.pixel, width)
         regions = tile.regions(col.astype(np.int32), row.astype(np.int32), list(TABLE2_SIDES))
@@ -68,8 +71,8 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10, return_cuts: bool = False,
-                       cubemaps: bool = True) -> tuple[np.ndarray, dict, dict]:
+                       min_points: int = 10, return_cuts: bool = False, cubemaps: bool = True,
+                       stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
@@ -80,7 +83,7 @@ def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, tree
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
                                vpls.as_core(), [t.as_core() for t in trees], block=block, min_points=min_points,
                                cubemaps=cubemaps, **_core_settings(settings))
-    radiance, per_point, counters = _run(tile, tracer, return_cuts)
+    radiance, per_point, counters = _run(tile, tracer, return_cuts, stop)
     built = tile.built_before_split()
     per_point["built_before_split"] = built["built"]
     counters["levels"] = built["levels"]
@@ -93,11 +96,14 @@ def _core_settings(settings: CutSettings) -> dict:
                 ray_offset=settings.ray_offset, luminance=color.luminance_weights().astype(np.float32))
 
 
-def _run(tile, tracer: Tracer, return_cuts: bool = False) -> tuple[np.ndarray, dict, dict]:
+def _run(tile, tracer: Tracer, return_cuts: bool = False,
+         stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """The wave loop: trace each wave's rays in one embree call, hand the answers back."""
     trace_s, waves = 0.0, 0
     rays = tile.begin()
     while tile.active:
+        if stop is not None and stop.is_set():
+            raise Stopped
         t0 = time.perf_counter()
         occluded = tracer.occluded(rays["origin"], rays["direction"], rays["tfar"])
         trace_s += time.perf_counter() - t0

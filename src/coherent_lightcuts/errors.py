@@ -1,4 +1,4 @@
-"""Exceptions raised for bad input. Each message names the file, key or argument."""
+"""Exceptions of the package. Each message names the file, key, argument or tile at fault."""
 
 
 class SceneError(ValueError):
@@ -6,4 +6,9 @@ class SceneError(ValueError):
 
 
 class RenderError(RuntimeError):
-    """A render could not complete (e.g. a worker process died)."""
+    """A render could not complete: a tile failed (the message names it and the cause)."""
+
+
+class Stopped(Exception):
+    """A tile saw its render's stop flag and gave up (Ctrl-C, or another tile failed).
+    Internal: ``render`` never lets it escape."""

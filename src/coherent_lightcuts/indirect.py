@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .visibility import Tracer
 from .vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 from . import color
 
@@ -79,7 +78,7 @@ def indirect_vpls(scene, direct: VPLSet, count: int, rng: np.random.Generator,
                   max_bounces: int | None = None) -> VPLSet:
     """``count`` indirect oriented VPLs; ``max_bounces`` limits deposits per path (None: RR)."""
     geo = scene.geometry
-    tracer = Tracer(geo.vertices, geo.faces)
+    tracer = scene.tracer()
     albedo = np.array([m.diffuse for m in scene.materials], dtype=np.float64)[geo.face_material]
     normals = geo.face_normals
     bounces = MAX_BOUNCES if max_bounces is None else max_bounces

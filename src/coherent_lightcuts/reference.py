@@ -8,11 +8,13 @@ fixed order (VPLs ascending), so the result does not depend on tiling or worker 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 
 from . import _core, tolerances
+from .errors import Stopped
 from .gather import GatherPoints
 from .visibility import Tracer
 from .vpl import DIRECTIONAL, ORIENTED, VPLSet
@@ -22,8 +24,10 @@ PAIRS_PER_CHUNK = 1 << 20
 
 
 def brute_force(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tracer,
-                ray_offset: float, min_distance: float = 0.0) -> tuple[np.ndarray, dict]:
-    """Radiance (n, 3) float64 at each gather point, and counters (rays, seconds)."""
+                ray_offset: float, min_distance: float = 0.0,
+                stop: threading.Event | None = None) -> tuple[np.ndarray, dict]:
+    """Radiance (n, 3) float64 at each gather point, and counters (rays, seconds). Once
+    ``stop`` is set, the next chunk of pairs raises ``Stopped``."""
     n, k = len(points), len(vpls)
     radiance = np.zeros((n, 3))
     stats = {"shadow_rays": 0, "time_estimate_s": 0.0, "time_trace_s": 0.0}
@@ -31,6 +35,8 @@ def brute_force(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tra
     core_points = points.as_core()
     core_vpls = vpls.as_core()
     for begin in range(0, n, step):
+        if stop is not None and stop.is_set():
+            raise Stopped
         chunk = {key: a[begin:begin + step] for key, a in core_points.items()}
         t0 = time.perf_counter()
         pairs = _core.all_pairs(chunk, materials, core_vpls, 0, k, tolerances.MIN_COS_VIEW,

@@ -1,35 +1,28 @@
 """One entry point for the three methods: scene -> VPLs -> gather points -> tiles -> image.
 
-Tiles of pixels bound memory and are spread over worker processes (embreex holds the GIL,
-so threads would not scale). Dispatch goes through a ``concurrent.futures.Executor``; any
-executor with ``submit`` (e.g. Dask's ``Client.get_executor()``) can be passed instead.
+Tiles of pixels bound memory; they run on threads of this process by default, sharing one
+tracer, one set of light trees and the VPL and material arrays (``tiles``), or on any
+``concurrent.futures.Executor`` given. What a render derives from its scene (tracer, VPLs,
+light trees, gather points, adaptation luminance) is kept on the scene for its next render.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
-import signal
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import color
+from . import color, tiles
 from .coherence import coherence_statistics, optimal_shares
-from .cuts import CutSettings, coherent_lightcuts, lightcuts
-from .errors import RenderError
+from .cuts import CutSettings
 from .gather import GatherPoints, camera_hits
 from .scene import CORE_INT_MAX, METHODS, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
-
-#: Side of the square pixel tiles handed to workers: brute force sends more, smaller
-#: tasks; cut methods need fewer waves per pixel with larger tiles (memory: see stats).
-TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
 
 @dataclass
@@ -58,93 +51,24 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# ----------------------------------------------------------------------------- workers
-@dataclass(frozen=True)
-class _Job:
-    """What every tile of one render needs; sent once to each worker process."""
-
-    method: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    materials: dict
-    vpls: VPLSet
-    trees: list
-    cut: CutSettings | None
-    ray_offset: float
-    width: int = 0
-    block: int = 16
-    regions: bool = False
-
-
-_WORKER: dict = {}
-
-
-def _init_worker(job: _Job, tracer: Tracer | None = None, started=None) -> None:
-    """``started``: given in worker processes only, a shared (tiles,) int64 array into which
-    each worker writes its pid at the slot of every tile it starts."""
-    if started is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the parent, which ends the workers
-    _WORKER.update(job=job, tracer=tracer or Tracer(job.vertices, job.faces), started=started)
-
-
-def _render_tile(points: GatherPoints, tile: int = 0):
-    """(radiance (n, 3), per-point arrays, counters) of tile number ``tile``, in the worker."""
-    from .reference import brute_force
-
-    job, tracer = _WORKER["job"], _WORKER["tracer"]
-    if _WORKER["started"] is not None:
-        _WORKER["started"][tile] = os.getpid()
-    t0 = time.perf_counter()
-    if job.method == "brute":
-        radiance, counters = brute_force(points, job.materials, job.vpls, tracer, job.ray_offset)
-        per_point = {"cut_size": np.full(len(points), len(job.vpls), np.int32)}
-        counters["time_estimate_s"] += counters["time_trace_s"]
-    elif job.method == "lightcuts":
-        radiance, per_point, counters = lightcuts(points, job.materials, job.vpls, job.trees, tracer, job.cut,
-                                                  width=job.width if job.regions else None)
-    else:
-        radiance, per_point, counters = coherent_lightcuts(points, job.materials, job.vpls, job.trees, tracer,
-                                                           job.cut, job.width, job.block)
-    counters["time_tile_s"] = time.perf_counter() - t0
-    return radiance, per_point, counters
-
-
-def tile_side(method: str, block: int) -> int:
-    """Tiles are unions of whole blocks (Coherent Lightcuts): a multiple of ``block``."""
-    side = TILE[method]
-    return block * -(-side // block) if method == "coherent" else side
-
-
-def _tiles(points: GatherPoints, width: int, side: int) -> list[np.ndarray]:
-    """Indices of the gather points of each side x side square of pixels, in raster order.
-
-    An image without gather points (every camera ray missed) is one empty tile, so that
-    every method still returns its per-point arrays and statistics (with 0 rows).
-    """
-    row, col = np.divmod(points.pixel, width)
-    tiles_per_row = -(-width // side)
-    key = (row // side) * tiles_per_row + col // side
-    order = np.argsort(key, kind="stable")
-    bounds = np.flatnonzero(np.diff(key[order])) + 1
-    return np.split(order, bounds)
-
-
 # ----------------------------------------------------------------------------- entry point
 def render(scene: Scene, method: str | None = None, *, error: float | None = None,
            max_cut: int | None = None, block: int | None = None, seed: int | None = None,
            width: int | None = None, height: int | None = None, workers: int | None = None,
-           floor_fraction: float | None = None, adaptation_luminance: float | None = None,
-           optimal: bool = False, progress: bool = False, verify: int = 0) -> RenderResult:
+           executor: Executor | None = None, floor_fraction: float | None = None,
+           adaptation_luminance: float | None = None, optimal: bool = False,
+           progress: bool = False, verify: int = 0) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
     Unset settings come from the scene's ``[render]`` table. The threshold of a point of
     estimate L is ``error·Y(L) + floor_fraction·L_a`` (default floor_fraction = error/10),
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
-    stochastic pre-pass). ``workers`` processes (default: every core; 1 renders in this
-    process) share the tiles. ``optimal`` adds Table II's optimal shares and the Fig. 1
-    map: for Lightcuts from its own cuts, for Coherent Lightcuts from an extra Lightcuts
-    render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``, the
-    measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
+    stochastic pre-pass). Tiles run on ``workers`` threads of this process (default: every
+    core; 1 renders in the calling thread), or on ``executor``, any
+    ``concurrent.futures.Executor`` (not both). ``optimal`` adds Table II's optimal shares
+    and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
+    extra Lightcuts render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``,
+    the measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
     """
     method = method or scene.render.method
     if method not in METHODS:
@@ -154,6 +78,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
                     verify=verify)
     if verify and method == "brute":
         raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
+    _check_executor(executor, workers)
     seed = scene.render.seed if seed is None else seed
     error = scene.render.error if error is None else error
     max_cut = scene.render.max_cut if max_cut is None else max_cut
@@ -163,29 +88,33 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     vpls = scene.vpls(seed=seed)
 
     t_start = time.perf_counter()
-    geo = scene.geometry
-    tracer = Tracer(geo.vertices, geo.faces)
-    points, direct = camera_hits(scene, tracer)
+    reused = {"tracer": scene._derived.contains("tracer", None)}
+    tracer = scene.tracer()
+    extra = {"time_tracer_build_s": time.perf_counter() - t_start}
+    (points, direct), reused["gather_points"] = scene._derived.get("camera_hits", _camera_key(cam),
+                                                                   lambda: camera_hits(scene, tracer), keep=2)
     materials = material_arrays(scene)
-    trees, cut, extra = [], None, {}
+    trees, cut = [], None
     if method != "brute":
-        trees, cut, extra = _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut,
-                                          floor_fraction, adaptation_luminance)
+        trees, cut = _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
+                                   adaptation_luminance, extra, reused)
     if method == "coherent":
         extra["block"] = block
-    job = _Job(method, geo.vertices.astype(np.float32), geo.faces.astype(np.int32), materials, vpls, trees, cut,
-               scene.ray_offset, cam.width, block, regions=optimal and method == "lightcuts")
-    radiance, per_point, counters = _run_tiles(job, scene, points, tracer, workers or default_workers(), progress)
+    shared = tiles.SharedRender(method, materials, vpls, trees, cut, scene.ray_offset, cam.width, block,
+                                regions=optimal and method == "lightcuts", vertices=tracer.vertices,
+                                faces=tracer.faces, tracer=tracer)
+    radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
+                                               progress)
     image = direct.astype(np.float64)
     image[points.pixel] += radiance
     image = image.reshape(cam.height, cam.width, 3).astype(np.float32)
     total = time.perf_counter() - t_start
     if method == "coherent":
         extra.update(coherence_statistics(per_point, counters))
-    if job.regions:
+    if shared.regions:
         extra["table2_optimal"] = optimal_shares(per_point)
     stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
-    stats.update(seed=seed, **extra)
+    stats.update(seed=seed, reused=reused, **extra)
     if verify:
         from .verify import verification_report  # scipy.stats: imported only when asked for
 
@@ -194,7 +123,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
                                               adaptation_luminance=extra["adaptation_luminance"], seed=seed)
     result = RenderResult(image, stats, _maps(cam, points, per_point))
     if optimal and method == "coherent":
-        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers,
+        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers, executor=executor,
                     floor_fraction=floor_fraction, adaptation_luminance=stats["adaptation_luminance"],
                     optimal=True, progress=progress)
         stats["table2_optimal"] = lc.stats["table2_optimal"]
@@ -204,20 +133,37 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     return result
 
 
-def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
-                  adaptation_luminance):
-    """Light trees, the threshold's floor (from L_a) and the cut settings of the cut methods."""
-    from .light_tree import build_light_trees
+def _camera_key(cam) -> tuple:
+    return (cam.position.tobytes(), cam.look_at.tobytes(), cam.up.tobytes(), cam.fov_deg, cam.width, cam.height)
 
+
+def _check_executor(executor, workers) -> None:
+    if executor is None:
+        return
+    if not callable(getattr(executor, "submit", None)):
+        raise ValueError(f"executor must be a concurrent.futures.Executor (with submit), got {type(executor).__name__}")
+    if workers is not None:
+        raise ValueError("pass workers or executor, not both: the executor decides how many workers run tiles")
+
+
+def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
+                  adaptation_luminance, extra: dict, reused: dict):
+    """Light trees and the cut settings (the threshold's floor f·L_a) of the cut methods;
+    their statistics go into ``extra``, and what came from the scene's cache into ``reused``."""
     t0 = time.perf_counter()
-    trees = build_light_trees(vpls, seed=seed)
-    extra = {"time_tree_build_s": time.perf_counter() - t0}
+    reused["trees"] = scene._derived.contains("trees", scene._vpl_key(seed, None))
+    trees = scene.light_trees(seed)
+    extra["time_tree_build_s"] = time.perf_counter() - t0
     if adaptation_luminance is None:
-        adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed)
+        key = (_camera_key(scene.camera), scene._vpl_key(seed, None),
+               *(a.tobytes() for a in materials.values()))
+        adaptation_luminance, reused["adaptation_luminance"] = scene._derived.get(
+            "adaptation_luminance", key,
+            lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed), keep=8)
     f = error / 10 if floor_fraction is None else floor_fraction
     cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
     extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
-    return trees, cut, extra
+    return trees, cut
 
 
 def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut) -> dict:
@@ -244,6 +190,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "max_cut_pixels": int(np.sum(cut_size >= max_cut)) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
         "workers": counters["workers"],
+        "executor": counters["executor"],
     }
 
 
@@ -312,11 +259,12 @@ def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: V
     return float(np.exp(np.mean(np.log(lit)))) if lit.size else 0.0
 
 
-def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
-    """Render every tile, in this process (workers == 1) or in a pool of processes."""
+def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, workers: int,
+               executor: Executor | None, progress: bool):
+    """Every tile's results, gathered into per-point arrays and summed counters."""
     from tqdm.auto import tqdm
 
-    tiles = _tiles(points, scene.camera.width, tile_side(job.method, job.block))
+    tasks, indices = tiles.make_tasks(points, scene.camera.width, scene.camera.height, tiles.tile_side(shared.method, shared.block))
     radiance = np.zeros((len(points), 3))
     per_point: dict = {}
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
@@ -324,9 +272,11 @@ def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
                 "blocks_split": 0, "block_memory_bytes": 0}
     maxima = ("memory_bytes", "block_memory_bytes")
     summed = [k for k in counters if k not in maxima]
+    workers = min(workers, len(tasks))
     t0 = time.perf_counter()
-    with tqdm(total=len(tiles), desc=f"{job.method} {scene.name}", unit="tile", disable=not progress) as bar:
-        for index, (value, arrays, stats) in _tile_results(job, points, tracer, tiles, workers):
+    with tqdm(total=len(tasks), desc=f"{shared.method} {scene.name}", unit="tile", disable=not progress) as bar:
+        for k, value, arrays, stats in tiles.run(shared, tasks, workers, executor):
+            index = indices[k]
             radiance[index] = value
             for name, a in arrays.items():
                 if name not in per_point:
@@ -340,97 +290,6 @@ def _run_tiles(job: _Job, scene, points, tracer, workers, progress):
                 counters["levels"] = stats["levels"]
             bar.update()
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
-    counters["workers"] = 1 if workers == 1 or len(tiles) <= 1 else workers
+    counters["workers"] = workers if executor is None else getattr(executor, "_max_workers", None)
+    counters["executor"] = "threads" if executor is None else type(executor).__name__
     return radiance, per_point, counters
-
-
-def _tile_results(job: _Job, points, tracer, tiles, workers):
-    """Yields (gather-point indices, tile result) as tiles finish."""
-    if workers == 1 or len(tiles) <= 1:
-        _init_worker(job, tracer)
-        for index in tiles:
-            yield index, _render_tile(points.subset(index))
-        return
-    context = multiprocessing.get_context("spawn")
-    # The pid of the worker that started each tile: when one dies, the executor fails every
-    # pending future alike, and this tells which tile it was rendering.
-    started = context.RawArray("q", len(tiles))
-    others = set(multiprocessing.active_children())
-    executor: Executor = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                                             initargs=(job, None, started), mp_context=context)
-    pool: set = set()  # the workers' Process objects, for their exit codes
-    finished: set[int] = set()
-    starting = True
-    try:
-        with executor:
-            try:
-                futures = {}
-                for k, index in enumerate(tiles):
-                    # The workers start during the first submits: one may die (and break the pool)
-                    # already here. Each is kept as soon as it exists, for its exit code.
-                    futures[executor.submit(_render_tile, points.subset(index), k)] = (k, index)
-                    if len(pool) < workers:
-                        pool |= set(multiprocessing.active_children()) - others
-                starting = False
-                for future in as_completed(futures):
-                    k, index = futures[future]
-                    result = future.result()
-                    finished.add(k)
-                    yield index, result
-            except BaseException:  # a dead worker, an error in a tile, Ctrl-C, or the caller gave up
-                executor.shutdown(wait=False, cancel_futures=True)
-                # End the workers rather than wait for their tiles (shutdown runs the ones already
-                # queued to completion). This also ends a worker the executor missed, one spawned
-                # while another died (CPython 3.11): shutdown would have waited for it forever.
-                pool |= set(multiprocessing.active_children()) - others
-                for process in pool:
-                    process.terminate()
-                raise
-    except Exception as e:  # every worker has been told to end
-        dead = {pid: code for pid, code in _exit_codes(pool).items() if code not in (None, -signal.SIGTERM)}
-        if isinstance(e, BrokenProcessPool) or dead or starting:
-            # (a pool that breaks while starting a worker may raise other errors from submit,
-            # e.g. ValueError "bad value(s) in fds_to_keep")
-            raise RenderError(_worker_died(started, finished, tiles, points, job.width, dead, e)) from e
-        raise
-
-
-def _exit_codes(processes: set, timeout: float = 5.0) -> dict:
-    """pid -> exit code of each ended process (None if still running after ``timeout`` s).
-    Polled: the executor's own thread may be the one that reaps them."""
-    deadline = time.monotonic() + timeout
-    while any(p.exitcode is None for p in processes) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return {p.pid: p.exitcode for p in processes}
-
-
-def _worker_died(started, finished: set, tiles: list, points: GatherPoints, width: int, dead: dict,
-                 error: BaseException) -> str:
-    """The message for a dead worker: its pid, how it ended and the tile it was rendering.
-
-    ``dead`` maps the pids of the workers that did not end by our SIGTERM to their exit codes.
-    Unless exactly one did, every tile in flight (started, not finished) is named instead.
-    """
-    def tile(k: int) -> str:
-        row, col = np.divmod(points.pixel[tiles[k]], width)
-        return (f"tile {k} ({len(tiles[k])} gather points, pixels x {col.min()}-{col.max()}, "
-                f"y {row.min()}-{row.max()})")
-
-    def how(code: int) -> str:
-        if code >= 0:
-            return f"exit status {code}"
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-
-    running = {started[k]: k for k in range(len(tiles)) if started[k] and k not in finished}
-    if len(dead) == 1:
-        ((pid, code),) = dead.items()
-        who = f"a worker process (pid {pid}, {how(code)}) died"
-        return f"{who} while rendering {tile(running[pid])}" if pid in running else \
-            f"{who} while it was not rendering a tile (setting up, or between two tiles)"
-    if not running:
-        return f"a worker process died or could not start, before any tile was rendered ({type(error).__name__}: {error})"
-    return "a worker process died; the tiles in flight were " + ", ".join(
-        f"{tile(k)} in worker pid {pid}" for pid, k in running.items())

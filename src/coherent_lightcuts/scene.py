@@ -19,6 +19,7 @@ import numpy as np
 
 from . import color, shapes, tolerances
 from .data import ENV_VAR, builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
+from .derived import DerivedCache
 from .errors import SceneError
 
 METHODS = ("brute", "lightcuts", "coherent")
@@ -303,7 +304,12 @@ class Geometry:
 
 @dataclass
 class Scene:
-    """A loaded scene: what the renderer needs, and nothing it does not."""
+    """A loaded scene: what the renderer needs, and nothing it does not.
+
+    Treated as immutable once loaded: what its renders derive from it (the tracer, VPLs,
+    light trees, gather points) is kept in ``_derived`` and reused. ``with_resolution``
+    shares it; a copy by ``dataclasses.replace`` (other lights, say) starts afresh.
+    """
 
     name: str
     path: Path | None
@@ -316,7 +322,7 @@ class Scene:
     envmaps: list[EnvironmentMap]
     render: RenderSettings
     data_dir: Path | None = None
-    _vpl_cache: dict = field(default_factory=dict, repr=False)
+    _derived: DerivedCache = field(default_factory=DerivedCache, init=False, repr=False, compare=False)
 
     @property
     def polygons(self) -> int:
@@ -339,19 +345,37 @@ class Scene:
         return tolerances.RAY_OFFSET_RELATIVE * self.diagonal
 
     def with_resolution(self, width: int | None = None, height: int | None = None) -> Scene:
+        """The same scene seen at another resolution; it shares what renders derived."""
         cam = replace(self.camera, width=width or self.camera.width, height=height or self.camera.height)
-        return replace(self, camera=cam, _vpl_cache=self._vpl_cache)
+        other = replace(self, camera=cam)
+        other._derived = self._derived
+        return other
+
+    def tracer(self):
+        """The scene's ``visibility.Tracer`` (one embree BVH over every triangle), built once."""
+        from .visibility import Tracer
+
+        geo = self.geometry
+        return self._derived.get("tracer", None, lambda: Tracer(geo.vertices, geo.faces))[0]
 
     def vpls(self, seed: int | None = None, indirect_vpls: int | None = None):
         """The scene's VPLs (``vpl.VPLSet``), generated once per (seed, indirect count)."""
         from .vpl import generate_vpls
 
-        seed = self.render.seed if seed is None else seed
-        indirect = self.render.indirect_vpls if indirect_vpls is None else indirect_vpls
-        key = (seed, indirect)
-        if key not in self._vpl_cache:
-            self._vpl_cache[key] = generate_vpls(self, seed=seed, indirect_vpls=indirect)
-        return self._vpl_cache[key]
+        key = self._vpl_key(seed, indirect_vpls)
+        return self._derived.get("vpls", key, lambda: generate_vpls(self, seed=key[0], indirect_vpls=key[1]))[0]
+
+    def light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> list:
+        """The light trees (``light_tree.LightTree``) of ``vpls(seed, indirect_vpls)``, one per
+        VPL kind present, built once (the tree's representatives are drawn with ``seed``)."""
+        from .light_tree import build_light_trees
+
+        key = self._vpl_key(seed, indirect_vpls)
+        return self._derived.get("trees", key, lambda: build_light_trees(self.vpls(*key), seed=key[0]))[0]
+
+    def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
+        return (self.render.seed if seed is None else seed,
+                self.render.indirect_vpls if indirect_vpls is None else indirect_vpls)
 
     def info(self) -> dict:
         """Polygons, VPLs per kind (before generation: the requested counts) and materials."""

@@ -42,8 +42,11 @@ def _rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
 class Tracer:
     """An embree scene over one triangle mesh (the whole scene, emitters included).
 
-    vertices : (v, 3) float, world space, metres
-    faces : (f, 3) int, indices into vertices
+    vertices : (v, 3) float, world space, metres (kept as float32, the copy embree reads)
+    faces : (f, 3) int, indices into vertices (kept as int32)
+
+    Thread-safe: any number of threads may trace through one tracer at once (embreex keeps
+    no state per call in the scene and releases the GIL while it traces).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
@@ -58,7 +61,10 @@ class Tracer:
         if f.min() < 0 or f.max() >= len(v):
             raise ValueError("faces index outside the vertex array")
         self._mesh = TriangleMesh(self._scene, v, f)  # keep a reference: embree shares the buffers
-        self._buffers = (v, f)
+        self.vertices, self.faces = v, f
+        # embree builds the BVH at the first query, in whichever call comes first and holding
+        # the GIL: build it here, where its cost belongs.
+        self._scene.run(np.zeros((1, 3), _EMBREE_DTYPE), np.array([[0, 0, 1]], _EMBREE_DTYPE), query="OCCLUDED")
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Closest hit of each ray (directions need not be unit; t is in their units)."""

@@ -1,0 +1,201 @@
+"""Tiles of pixels and their dispatch over a ``concurrent.futures.Executor``.
+
+A render is split into square tiles of gather points (memory per tile stays bounded). What
+a tile needs is one small picklable ``TileTask`` (its gather points and pixel range) plus
+the ``SharedRender`` every tile of the render reads: the method and its settings, the
+VPLs, light trees, materials and the tracer (one embree BVH).
+
+By default the tiles run on a pool of threads in this process, all sharing one
+``SharedRender``: embreex releases the GIL while it traces and the core releases it in
+every entry point, so threads scale and nothing is copied per worker. Any other executor
+works too (a process pool, a cluster's): the shared part is then pickled without its
+tracer, which each worker process builds once per scene and keeps (``_TRACERS``).
+
+Threads stop between waves once the render's stop flag is set (Ctrl-C, a failed tile), so
+an interrupted render returns within a wave.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cuts import CutSettings, coherent_lightcuts, lightcuts
+from .errors import RenderError, Stopped
+from .gather import GatherPoints
+from .visibility import Tracer
+from .vpl import VPLSet
+
+#: Side of the square pixel tiles: brute force sends more, smaller tasks; the cut methods
+#: need fewer waves per pixel with larger tiles (memory: ``tile_memory_bytes_max``).
+TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
+
+#: Seconds between two looks at the futures while waiting (how soon Ctrl-C is seen).
+_POLL_S = 0.1
+
+
+@dataclass(frozen=True)
+class TileTask:
+    """One tile: its number, its gather points and its square of pixels."""
+
+    index: int
+    points: GatherPoints
+    x: tuple[int, int]  # first and last pixel column of the square
+    y: tuple[int, int]  # first and last pixel row
+
+    def describe(self) -> str:
+        return (f"tile {self.index} (pixels x {self.x[0]}-{self.x[1]}, y {self.y[0]}-{self.y[1]}; "
+                f"{len(self.points)} gather points)")
+
+
+@dataclass
+class SharedRender:
+    """What every tile of one render reads. Picklable: the tracer and the stop flag stay in
+    the process that made them; another process rebuilds the tracer from ``vertices`` and
+    ``faces`` once per ``token`` (one scene geometry)."""
+
+    method: str
+    materials: dict
+    vpls: VPLSet
+    trees: list
+    cut: CutSettings | None
+    ray_offset: float
+    width: int
+    block: int
+    regions: bool
+    vertices: np.ndarray  # (v, 3) float32, metres: the tracer's triangles
+    faces: np.ndarray  # (f, 3) int32
+    token: str = field(default_factory=lambda: uuid.uuid4().hex)
+    tracer: Tracer | None = None
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["tracer"] = None
+        del state["stop"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state, stop=threading.Event())
+
+    def get_tracer(self) -> Tracer:
+        if self.tracer is None:
+            self.tracer = _process_tracer(self.token, self.vertices, self.faces)
+        return self.tracer
+
+
+#: Tracers built in this process for shared renders that arrived pickled, by token: a
+#: worker process of a process pool builds the BVH of a scene once, not once per tile.
+_TRACERS: dict[str, Tracer] = {}
+_TRACERS_LOCK = threading.Lock()
+_TRACERS_KEPT = 2
+
+
+def _process_tracer(token: str, vertices: np.ndarray, faces: np.ndarray) -> Tracer:
+    with _TRACERS_LOCK:
+        if token not in _TRACERS:
+            while len(_TRACERS) >= _TRACERS_KEPT:
+                _TRACERS.pop(next(iter(_TRACERS)))
+            _TRACERS[token] = Tracer(vertices, faces)
+        return _TRACERS[token]
+
+
+def tile_side(method: str, block: int) -> int:
+    """Tiles are unions of whole blocks (Coherent Lightcuts): a multiple of ``block``."""
+    side = TILE[method]
+    return block * -(-side // block) if method == "coherent" else side
+
+
+def make_tasks(points: GatherPoints, width: int, height: int, side: int) -> tuple[list[TileTask], list[np.ndarray]]:
+    """The side x side squares of pixels that hold gather points, in raster order, and the
+    indices of each one's gather points in ``points``.
+
+    An image without gather points (every camera ray missed) is one empty tile, so that
+    every method still returns its per-point arrays and statistics (with 0 rows).
+    """
+    row, col = np.divmod(points.pixel, width)
+    tiles_per_row = -(-width // side)
+    key = (row // side) * tiles_per_row + col // side
+    order = np.argsort(key, kind="stable")
+    bounds = np.flatnonzero(np.diff(key[order])) + 1
+    indices = np.split(order, bounds)
+    tasks = []
+    for k, index in enumerate(indices):
+        ty, tx = divmod(int(key[index[0]]), tiles_per_row) if len(index) else (0, 0)
+        x0, y0 = tx * side, ty * side
+        tasks.append(TileTask(k, points.subset(index), (x0, min(x0 + side, width) - 1),
+                              (y0, min(y0 + side, height) - 1)))
+    return tasks, indices
+
+
+def render_tile(shared: SharedRender, task: TileTask):
+    """(tile number, radiance (n, 3), per-point arrays, counters) of one tile."""
+    from .reference import brute_force
+
+    stop = shared.stop
+    tracer = shared.get_tracer()
+    points = task.points
+    t0 = time.perf_counter()
+    if stop.is_set():
+        raise Stopped
+    if shared.method == "brute":
+        radiance, counters = brute_force(points, shared.materials, shared.vpls, tracer, shared.ray_offset, stop=stop)
+        per_point = {"cut_size": np.full(len(points), len(shared.vpls), np.int32)}
+        counters["time_estimate_s"] += counters["time_trace_s"]
+    elif shared.method == "lightcuts":
+        radiance, per_point, counters = lightcuts(points, shared.materials, shared.vpls, shared.trees, tracer,
+                                                  shared.cut, width=shared.width if shared.regions else None,
+                                                  stop=stop)
+    else:
+        radiance, per_point, counters = coherent_lightcuts(points, shared.materials, shared.vpls, shared.trees,
+                                                           tracer, shared.cut, shared.width, shared.block,
+                                                           stop=stop)
+    counters["time_tile_s"] = time.perf_counter() - t0
+    return task.index, radiance, per_point, counters
+
+
+def run(shared: SharedRender, tasks: list[TileTask], workers: int, executor: Executor | None = None):
+    """Yields each tile's result as it finishes.
+
+    ``executor`` None: ``workers`` threads of a pool owned by this call (1: in this thread).
+    A failed tile raises ``RenderError`` naming it and its cause; the other tiles stop.
+    On Ctrl-C (or the caller closing the generator) the tiles stop within a wave.
+    """
+    if executor is None and (workers == 1 or len(tasks) <= 1):
+        for task in tasks:
+            yield _checked(lambda t=task: render_tile(shared, t), task)
+        return
+    own = executor is None
+    if own:
+        executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="clc-tile")
+    futures: dict[Future, TileTask] = {}
+    try:
+        for task in tasks:
+            futures[executor.submit(render_tile, shared, task)] = task
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            for future in sorted(done, key=lambda f: futures[f].index):
+                yield _checked(future.result, futures[future])
+    finally:  # a failed tile, Ctrl-C, or the caller gave up: stop the other tiles
+        shared.stop.set()
+        for future in futures:
+            future.cancel()
+        if own:
+            executor.shutdown(wait=True)  # threads see the stop flag within a wave
+        else:
+            wait(futures, timeout=5.0)  # a foreign executor's running tiles: do not wait for ever
+
+
+def _checked(call, task: TileTask):
+    try:
+        return call()
+    except Stopped:
+        raise
+    except Exception as e:  # noqa: BLE001 - any failure in a tile fails the render, naming the tile
+        raise RenderError(f"{task.describe()} failed: {type(e).__name__}: {e}") from e
