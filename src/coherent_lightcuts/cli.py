@@ -63,7 +63,8 @@ def _parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
     i.add_argument("scene")
-    i.add_argument("--data-dir")
+    i.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+    i.add_argument("--no-cache", action="store_true", help="parse mesh files even if the mesh cache holds them")
     i.add_argument("--json", action="store_true", help="print JSON")
     return p
 
@@ -81,6 +82,7 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
     p.add_argument("--workers", type=int, help="threads rendering tiles (default: every core)")
     p.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+    p.add_argument("--no-cache", action="store_true", help="parse mesh files even if the mesh cache holds them")
 
 
 def _maps(args) -> None:
@@ -91,7 +93,7 @@ def _maps(args) -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scene = load_scene(args.scene, data_dir=args.data_dir)
+    scene = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache)
     result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
                     optimal=True, progress=not args.quiet)
@@ -116,7 +118,7 @@ def _render(args) -> None:
     for option, path in (("--out", args.out), ("--png", args.png), ("--stats", args.stats)):
         if path is not None and not Path(path).parent.is_dir():  # fail before a long render
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
-    scene = load_scene(args.scene, data_dir=args.data_dir)
+    scene = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache)
     result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
                     progress=not args.quiet, verify=args.verify)
@@ -180,7 +182,7 @@ def _bench(args) -> None:
 def _info(args) -> None:
     from .scene import load_scene
 
-    info = load_scene(args.scene, data_dir=args.data_dir).info()
+    info = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache).info()
     if args.json:
         print(json.dumps(info, indent=2))
         return

@@ -399,8 +399,12 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- loading
-def load_scene(scene: str | Path, data_dir: str | Path | None = None) -> Scene:
-    """Load a scene file, or a built-in scene by name (``cornell``, ``conference``, ...)."""
+def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: bool = True) -> Scene:
+    """Load a scene file, or a built-in scene by name (``cornell``, ``conference``, ...).
+
+    ``cache``: keep parsed mesh files in the on-disk mesh cache (``mesh_cache``) and read
+    them from it when unchanged; False parses every file.
+    """
     path = Path(scene)
     if not path.suffix and not path.exists():
         candidate = builtin_scenes_dir() / f"{scene}.toml"
@@ -414,12 +418,13 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None) -> Scene:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
-    return _SceneBuilder(path, find_data_dir(data_dir)).build(raw)
+    return _SceneBuilder(path, find_data_dir(data_dir), cache).build(raw)
 
 
 class _SceneBuilder:
-    def __init__(self, path: Path, data: Path | None):
+    def __init__(self, path: Path, data: Path | None, cache: bool = True):
         self.path, self.data = path, data
+        self.cache = cache
         self.materials: list[Material] = []
         self.material_index: dict[str, int] = {}
         self.parts: list[tuple] = []  # (vertices, faces, material ids, smooth, emission)
@@ -514,7 +519,7 @@ class _SceneBuilder:
                 result = self._primitive(fallback)
                 fallback.finish()
                 return result
-            return _load_mesh_file(file, member, t)
+            return _load_mesh_file(file, member, t, self.cache)
         return self._primitive(t)
 
     def _primitive(self, t: _Table):
@@ -718,8 +723,24 @@ def _array_of_tables(t: _Table, key: str) -> list:
 
 
 # --------------------------------------------------------------------------- files
-def _load_mesh_file(file: Path, member: str | None, t: _Table):
-    """Vertices, faces and (for OBJ) the MTL materials of each face, through trimesh."""
+def _load_mesh_file(file: Path, member: str | None, t: _Table, cache: bool = True):
+    """Vertices, faces and (for OBJ) the MTL materials of each face, through trimesh, or
+    from the mesh cache when the file is unchanged since it was last parsed."""
+    from .mesh_cache import MeshCache
+
+    store = MeshCache() if cache else None
+    key = store.key(file, member, options={}) if store else None
+    hit = store.get(key) if store else None
+    if hit is not None:
+        return hit
+    result, depends = _parse_mesh_file(file, member, t)
+    if store:
+        store.put(key, result, depends)
+    return result
+
+
+def _parse_mesh_file(file: Path, member: str | None, t: _Table):
+    """The loader's result, and the other files it read (an OBJ's MTL libraries)."""
     import trimesh
     from trimesh.exchange import obj as trimesh_obj
 
@@ -731,11 +752,12 @@ def _load_mesh_file(file: Path, member: str | None, t: _Table):
             if member not in archive:
                 raise t.error("member", f"{member!r} is not in {file} (has: {', '.join(sorted(archive))})")
             data, kind = archive[member].read(), Path(member).suffix.lower().lstrip(".")
-            resolver = trimesh.resolvers.ZipResolver(archive)
+            resolver, resolver_is_folder = trimesh.resolvers.ZipResolver(archive), False
         else:
             if member is not None:
                 raise t.error("member", "only applies to .zip files")
             data, resolver = file.read_bytes(), trimesh.resolvers.FilePathResolver(str(file))
+            resolver_is_folder = True
             kind = file.suffix.lower().lstrip(".")
             if kind == "gz":
                 data, kind = gzip.decompress(data), Path(file.stem).suffix.lower().lstrip(".")
@@ -757,7 +779,9 @@ def _load_mesh_file(file: Path, member: str | None, t: _Table):
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise t.error("file", f"{file}: face indices must lie in [0, {len(vertices)}) (the vertex count), "
                       f"got [{faces.min()}, {faces.max()}]")
-    return vertices, faces, mtl
+    # A plain OBJ's MTL libraries are files of their own (a zip's are inside the archive).
+    depends = [file.parent / name for name in _mtllibs(data)] if kind == "obj" and resolver_is_folder else []
+    return (vertices, faces, mtl), depends
 
 
 def _load_obj(data: bytes, resolver, trimesh_obj):
