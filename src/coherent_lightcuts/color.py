@@ -29,11 +29,17 @@ def _colour():
     return colour
 
 
-@functools.cache
+#: Y = weights · RGB for linear Rec. 709: the middle row of colour-science's
+#: ``RGB_COLOURSPACES["ITU-R BT.709"].matrix_RGB_to_XYZ``, to the last bit (tests/test_color.py
+#: checks). Written out because every render needs them and importing colour-science takes
+#: seconds (it imports its plotting, and matplotlib with it); the spectral conversions and the
+#: sRGB encoding below still import it, when used.
+_LUMINANCE_WEIGHTS = (0.2126390058715103, 0.7151686787677559, 0.07219231536073371)
+
+
 def luminance_weights() -> np.ndarray:
     """(3,) float64: Y = weights · RGB for linear Rec. 709."""
-    colour = _colour()
-    return np.asarray(colour.RGB_COLOURSPACES[_SPACE].matrix_RGB_to_XYZ[1], dtype=np.float64)
+    return np.array(_LUMINANCE_WEIGHTS, dtype=np.float64)
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:

@@ -1,0 +1,55 @@
+"""Colour conventions (color.py) against colour-science itself."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+
+from coherent_lightcuts import color
+
+
+def test_luminance_weights_are_colour_sciences_bit_for_bit():
+    import colour
+
+    expected = np.asarray(colour.RGB_COLOURSPACES["ITU-R BT.709"].matrix_RGB_to_XYZ[1], dtype=np.float64)
+    assert color.luminance_weights().tobytes() == expected.tobytes()
+    assert abs(color.luminance_weights().sum() - 1.0) < 1e-12  # white has luminance 1
+
+
+SCENE = """
+[camera]
+position = [0, -2, 2]
+look_at = [0, 0, 0]
+up = [0, 0, 1]
+width = 16
+height = 12
+
+[materials.grey]
+diffuse = [0.5, 0.4, 0.3]
+
+[[meshes]]
+shape = "quad"
+corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+material = "grey"
+
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-0.2, -0.2, 1], [-0.2, 0.2, 1], [0.2, 0.2, 1], [0.2, -0.2, 1]]
+radiance = 5
+vpls = 64
+"""
+
+
+def test_a_render_does_not_import_colour_science(tmp_path):
+    """Importing colour-science costs seconds (it imports matplotlib); a scene without spectra,
+    rendered to EXR, needs none of it."""
+    (tmp_path / "s.toml").write_text(SCENE)
+    script = ("import sys; import coherent_lightcuts as clc; "
+              f"clc.write_exr({str(tmp_path / 'o.exr')!r}, "
+              f"clc.render(clc.load_scene({str(tmp_path / 's.toml')!r}), method='coherent').image); "
+              "print(sorted(m for m in ('colour', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
