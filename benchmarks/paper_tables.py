@@ -74,7 +74,7 @@ def write(rows: list[dict], args) -> None:
             w.writeheader()
             w.writerows(rows)
     setting = (f"{args.width}x{args.height}, error 2%, max cut 1000, {args.block}x{args.block} initial blocks, "
-               f"{args.workers} worker process(es); times are wall seconds of the render (scene and VPLs excluded).")
+               f"{args.workers} thread(s); times are wall seconds of the render (scene and VPLs excluded).")
     t1 = [f"Table I. {setting}", "",
           "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | cubemaps | MB/block |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

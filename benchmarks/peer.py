@@ -12,7 +12,7 @@ extrapolates at the Monte Carlo rate, time ∝ error⁻² (marked ≈): below th
 Error: relative RMSE of the luminance from the VPLs over the gather points,
 ``sqrt(mean((Y − Y_ref)²)) / mean(Y_ref)``, plus the mean and 99th percentile of the
 per-point relative error as in ``tradeoff.py``. Times: wall seconds of the render in one
-process, with ``--workers`` worker processes for ours and as many Dr.Jit threads for
+process, with ``--workers`` threads for ours and as many Dr.Jit threads for
 Mitsuba (default 1 each, the paper's single-core setting); Mitsuba's kernels are compiled
 once in a warm-up before the timed renders (``time_compile_s``: that warm-up), and its
 scene load (BVH build) is reported apart, as our scene loading is excluded.
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     study_arguments(p, SCENES, quick="a tiny run: 64x48, errors 2%% and 8%%",
-                    workers="our worker processes and Mitsuba's threads")
+                    workers="our threads and Mitsuba's threads")
     p.add_argument("--max-samples", type=int, default=1 << 14, help="Mitsuba's largest light-sample count")
     p.add_argument("--mismatch-vpls", type=int, default=8, help="VPLs rendered alone for the mismatch floor")
     p.add_argument("--summary", type=Path, metavar="CSV",

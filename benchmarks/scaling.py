@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
         w = csv.DictWriter(f, fieldnames=FIELDS)
         w.writeheader()
         w.writerows(rows)
-    lines = [f"Lightcuts {ERROR:.0%} on {args.scene}, {width}x{height}, {args.workers} worker process(es); "
+    lines = [f"Lightcuts {ERROR:.0%} on {args.scene}, {width}x{height}, {args.workers} thread(s); "
              f"times in wall seconds (VPL generation excluded).", "",
              "| VPLs | time (s) | tree build (s) | cuts (s) | cut mean | shadow rays | rel. err. (checked) |",
              "|---|---|---|---|---|---|---|"]

@@ -22,7 +22,7 @@ pixel's estimate has the distribution of an independent per-pixel draw, and the 
 shows up as noise, not as blocks. It is checked for bias (batch means of Y − Y_ref, a t
 statistic, |t| ≤ 8) before its row is reported.
 
-Everything runs in one worker process by default (``--workers 1``), as the paper's
+Everything runs on one thread by default (``--workers 1``), as the paper's
 single-core times; ``time_vs_lightcuts`` is the ratio to the Lightcuts time at the same
 a, measured in the same run. Times are wall seconds of the render (scene loading and VPL
 generation excluded; the embree scene, camera rays, light trees and the L_a pre-pass
@@ -310,7 +310,7 @@ def log_ticks(ax) -> None:
         axis.set_minor_formatter(ticker.FuncFormatter(some))
 
 
-def study_arguments(p: argparse.ArgumentParser, scenes, quick: str, workers: str = "worker processes") -> None:
+def study_arguments(p: argparse.ArgumentParser, scenes, quick: str, workers: str = "threads") -> None:
     """The options of the studies at 320×240 over error settings (this script, peer.py)."""
     p.add_argument("--scenes", nargs="+", default=scenes)
     p.add_argument("--width", type=int, help="default 320 (--quick: 64)")

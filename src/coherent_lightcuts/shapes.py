@@ -54,5 +54,7 @@ def rotation_matrix(rotate_deg) -> np.ndarray:
 
 def transform(vertices: np.ndarray, scale=1.0, rotate_deg=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)):
     """Scale (scalar or per axis), then rotate, then translate."""
-    scaled = np.asarray(vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
-    return scaled @ rotation_matrix(rotate_deg).T + np.asarray(translate, dtype=np.float64)
+    placed = np.asarray(vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
+    if np.any(np.asarray(rotate_deg) != 0):  # no rotation, no matrix product (BLAS's threads
+        placed = placed @ rotation_matrix(rotate_deg).T  # start slowly on a busy machine)
+    return placed + np.asarray(translate, dtype=np.float64)
