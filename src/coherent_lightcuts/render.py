@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import uuid
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
@@ -102,7 +103,8 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         extra["block"] = block
     shared = tiles.SharedRender(method, materials, vpls, trees, cut, scene.ray_offset, cam.width, block,
                                 regions=optimal and method == "lightcuts", vertices=tracer.vertices,
-                                faces=tracer.faces, tracer=tracer)
+                                faces=tracer.faces, token=scene._derived.get("geometry_token", None, _token)[0],
+                                tracer=tracer)
     radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
                                                progress)
     image = direct.astype(np.float64)
@@ -131,6 +133,11 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
         result.maps["fig1_regions"] = lc.maps["fig1_regions"]
     return result
+
+
+def _token() -> str:
+    """Names a scene's geometry: a process given tiles of its renders builds one tracer for all."""
+    return uuid.uuid4().hex
 
 
 def _camera_key(cam) -> tuple:

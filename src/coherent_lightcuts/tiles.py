@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import threading
 import time
-import uuid
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
@@ -57,7 +56,8 @@ class TileTask:
 class SharedRender:
     """What every tile of one render reads. Picklable: the tracer and the stop flag stay in
     the process that made them; another process rebuilds the tracer from ``vertices`` and
-    ``faces`` once per ``token`` (one scene geometry)."""
+    ``faces`` once per ``token``, which names the scene's geometry (the same for every
+    render of one loaded scene)."""
 
     method: str
     materials: dict
@@ -70,7 +70,7 @@ class SharedRender:
     regions: bool
     vertices: np.ndarray  # (v, 3) float32, metres: the tracer's triangles
     faces: np.ndarray  # (f, 3) int32
-    token: str = field(default_factory=lambda: uuid.uuid4().hex)
+    token: str
     tracer: Tracer | None = None
     stop: threading.Event = field(default_factory=threading.Event)
 
