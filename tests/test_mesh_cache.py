@@ -12,7 +12,7 @@ import warnings
 import numpy as np
 import pytest
 
-from coherent_lightcuts import cli, load_scene, scene as scene_module
+from coherent_lightcuts import assets, cli, load_scene
 from coherent_lightcuts.mesh_cache import ENV_VAR, CacheWarning, MeshCache
 
 OBJ = """mtllib two.mtl
@@ -60,13 +60,13 @@ def folder(tmp_path, monkeypatch):
 def parses(monkeypatch):
     """Counts the real parses (cache misses)."""
     calls = []
-    real = scene_module._parse_mesh_file
+    real = assets._parse_mesh_file
 
     def counting(*args, **kwargs):
         calls.append(args[0])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(scene_module, "_parse_mesh_file", counting)
+    monkeypatch.setattr(assets, "_parse_mesh_file", counting)
     return calls
 
 
@@ -123,7 +123,7 @@ def test_a_corrupt_entry_is_ignored_and_rewritten(folder, parses, damage):
         other = folder / "other.obj"
         other.write_text("v 0 0 0\nv 2 0 0\nv 0 2 0\nf 1 2 3\n")
         store = MeshCache()
-        value, _ = scene_module._parse_mesh_file(other, None, None)
+        value, _ = assets._parse_mesh_file(other, None)
         store.put(store.key(other, None, {}), value)
         (other_entry,) = set(entries(folder)) - {name}
         os.replace(folder / "cache" / "meshes" / other_entry, path)
