@@ -271,7 +271,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     """Every tile's results, gathered into per-point arrays and summed counters."""
     from tqdm.auto import tqdm
 
-    tasks, indices = tiles.make_tasks(points, scene.camera.width, scene.camera.height, tiles.tile_side(shared.method, shared.block))
+    planned = tiles.plan(points, scene.camera.width, scene.camera.height, tiles.tile_side(shared.method, shared.block))
     radiance = np.zeros((len(points), 3))
     per_point: dict = {}
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
@@ -279,11 +279,13 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
                 "blocks_split": 0, "block_memory_bytes": 0}
     maxima = ("memory_bytes", "block_memory_bytes")
     summed = [k for k in counters if k not in maxima]
-    workers = min(workers, len(tasks))
+    if executor is not None:  # how many tasks to keep in flight
+        workers = getattr(executor, "_max_workers", None) or workers
+    workers = min(workers, len(planned))
     t0 = time.perf_counter()
-    with tqdm(total=len(tasks), desc=f"{shared.method} {scene.name}", unit="tile", disable=not progress) as bar:
-        for k, value, arrays, stats in tiles.run(shared, tasks, workers, executor):
-            index = indices[k]
+    with tqdm(total=len(planned), desc=f"{shared.method} {scene.name}", unit="tile", disable=not progress) as bar:
+        for k, value, arrays, stats in tiles.run(shared, planned, points, workers, executor):
+            index = planned[k].gather
             radiance[index] = value
             for name, a in arrays.items():
                 if name not in per_point:
@@ -297,6 +299,6 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
                 counters["levels"] = stats["levels"]
             bar.update()
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
-    counters["workers"] = workers if executor is None else getattr(executor, "_max_workers", None)
+    counters["workers"] = workers
     counters["executor"] = "threads" if executor is None else type(executor).__name__
     return radiance, per_point, counters

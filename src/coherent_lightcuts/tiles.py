@@ -1,7 +1,7 @@
 """Tiles of pixels and their dispatch over a ``concurrent.futures.Executor``.
 
 A render is split into square tiles of gather points (memory per tile stays bounded). What
-a tile needs is one small picklable ``TileTask`` (its gather points and pixel range) plus
+a tile needs is one small picklable ``TileTask`` (its gather points and pixel square) plus
 the ``SharedRender`` every tile of the render reads: the method and its settings, the
 VPLs, light trees, materials and the tracer (one embree BVH).
 
@@ -17,6 +17,7 @@ an interrupted render returns within a wave.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
@@ -37,19 +38,38 @@ TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 #: Seconds between two looks at the futures while waiting (how soon Ctrl-C is seen).
 _POLL_S = 0.1
 
+#: Tasks handed to the executor per worker at a time: enough that no worker waits for the
+#: next, few enough that the tiles not yet running hold no copies of their gather points.
+IN_FLIGHT = 2
+
 
 @dataclass(frozen=True)
-class TileTask:
-    """One tile: its number, its gather points and its square of pixels."""
+class Tile:
+    """A square of the image's pixels and the render's gather points in it (``gather``:
+    indices into them). Tiles are planned up front; each becomes a ``TileTask`` only when
+    it is handed to the executor, so only the tiles in flight hold copies of their points."""
 
     index: int
-    points: GatherPoints
+    gather: np.ndarray
     x: tuple[int, int]  # first and last pixel column of the square
     y: tuple[int, int]  # first and last pixel row
 
+    def task(self, points: GatherPoints) -> TileTask:
+        return TileTask(self.index, points.subset(self.gather), self.x, self.y)
+
     def describe(self) -> str:
         return (f"tile {self.index} (pixels x {self.x[0]}-{self.x[1]}, y {self.y[0]}-{self.y[1]}; "
-                f"{len(self.points)} gather points)")
+                f"{len(self.gather)} gather points)")
+
+
+@dataclass(frozen=True)
+class TileTask:
+    """What one tile sends to wherever it runs: its number, gather points and square."""
+
+    index: int
+    points: GatherPoints
+    x: tuple[int, int]
+    y: tuple[int, int]
 
 
 @dataclass
@@ -111,9 +131,8 @@ def tile_side(method: str, block: int) -> int:
     return block * -(-side // block) if method == "coherent" else side
 
 
-def make_tasks(points: GatherPoints, width: int, height: int, side: int) -> tuple[list[TileTask], list[np.ndarray]]:
-    """The side x side squares of pixels that hold gather points, in raster order, and the
-    indices of each one's gather points in ``points``.
+def plan(points: GatherPoints, width: int, height: int, side: int) -> list[Tile]:
+    """The side x side squares of pixels that hold gather points, in raster order.
 
     An image without gather points (every camera ray missed) is one empty tile, so that
     every method still returns its per-point arrays and statistics (with 0 rows).
@@ -123,14 +142,12 @@ def make_tasks(points: GatherPoints, width: int, height: int, side: int) -> tupl
     key = (row // side) * tiles_per_row + col // side
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
-    indices = np.split(order, bounds)
-    tasks = []
-    for k, index in enumerate(indices):
-        ty, tx = divmod(int(key[index[0]]), tiles_per_row) if len(index) else (0, 0)
+    tiles = []
+    for k, gather in enumerate(np.split(order, bounds)):
+        ty, tx = divmod(int(key[gather[0]]), tiles_per_row) if len(gather) else (0, 0)
         x0, y0 = tx * side, ty * side
-        tasks.append(TileTask(k, points.subset(index), (x0, min(x0 + side, width) - 1),
-                              (y0, min(y0 + side, height) - 1)))
-    return tasks, indices
+        tiles.append(Tile(k, gather, (x0, min(x0 + side, width) - 1), (y0, min(y0 + side, height) - 1)))
+    return tiles
 
 
 def render_tile(shared: SharedRender, task: TileTask):
@@ -159,29 +176,37 @@ def render_tile(shared: SharedRender, task: TileTask):
     return task.index, radiance, per_point, counters
 
 
-def run(shared: SharedRender, tasks: list[TileTask], workers: int, executor: Executor | None = None):
+def run(shared: SharedRender, tiles: list[Tile], points: GatherPoints, workers: int,
+        executor: Executor | None = None):
     """Yields each tile's result as it finishes.
 
     ``executor`` None: ``workers`` threads of a pool owned by this call (1: in this thread).
-    A failed tile raises ``RenderError`` naming it and its cause; the other tiles stop.
-    On Ctrl-C (or the caller closing the generator) the tiles stop within a wave.
+    At most ``IN_FLIGHT`` tasks per worker are handed out at a time. A failed tile raises
+    ``RenderError`` naming it and its cause; the other tiles stop. On Ctrl-C (or the caller
+    closing the generator) the tiles stop within a wave.
     """
-    if executor is None and (workers == 1 or len(tasks) <= 1):
-        for task in tasks:
-            yield _checked(lambda t=task: render_tile(shared, t), task)
+    if executor is None and (workers == 1 or len(tiles) <= 1):
+        for tile in tiles:
+            yield _checked(lambda t=tile: render_tile(shared, t.task(points)), tile)
         return
     own = executor is None
     if own:
         executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="clc-tile")
-    futures: dict[Future, TileTask] = {}
+    futures: dict[Future, Tile] = {}
+    queue = iter(tiles)
     try:
-        for task in tasks:
-            futures[executor.submit(render_tile, shared, task)] = task
+        for tile in itertools.islice(queue, IN_FLIGHT * workers):
+            futures[executor.submit(render_tile, shared, tile.task(points))] = tile
         pending = set(futures)
         while pending:
             done, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
             for future in sorted(done, key=lambda f: futures[f].index):
-                yield _checked(future.result, futures[future])
+                result = _checked(future.result, futures.pop(future))
+                for tile in itertools.islice(queue, 1):  # keep the executor fed
+                    future = executor.submit(render_tile, shared, tile.task(points))
+                    futures[future] = tile
+                    pending.add(future)
+                yield result
     finally:  # a failed tile, Ctrl-C, or the caller gave up: stop the other tiles
         shared.stop.set()
         for future in futures:
@@ -192,10 +217,10 @@ def run(shared: SharedRender, tasks: list[TileTask], workers: int, executor: Exe
             wait(futures, timeout=5.0)  # a foreign executor's running tiles: do not wait for ever
 
 
-def _checked(call, task: TileTask):
+def _checked(call, tile: Tile):
     try:
         return call()
     except Stopped:
         raise
     except Exception as e:  # noqa: BLE001 - any failure in a tile fails the render, naming the tile
-        raise RenderError(f"{task.describe()} failed: {type(e).__name__}: {e}") from e
+        raise RenderError(f"{tile.describe()} failed: {type(e).__name__}: {e}") from e
