@@ -102,7 +102,7 @@ inline bool overlaps(const Box& a, const Box& b) {
 
 // The glossy bound of every cell, over the block's glossy points: 216 bound evaluations.
 inline void build_cubemap(Cubemap& cube, const BlockGeometry& g) {
-    const Vec3 slack{8e-7f, 8e-7f, 8e-7f};  // as kUnitSlack in bounds.hpp
+    const Vec3 slack{kUnitSlack, kUnitSlack, kUnitSlack};  // as material_bound's H
     const float scale = 1.f / (4.f * g.cos_view_min);
     for (int k = 0; k < Cubemap::kCells; ++k) {
         const Box& cell = cube_cells()[k];
@@ -127,7 +127,7 @@ inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g,
             const Vec3 zero{0.f, 0.f, 0.f};
             unit = normalized_box(w, std::sqrt(box_distance2(w, zero)), box_max_distance(w, zero));
         }
-        const Vec3 slack{8e-7f, 8e-7f, 8e-7f};
+        const Vec3 slack{kUnitSlack, kUnitSlack, kUnitSlack};  // as material_bound's H
         Box h{unit.lo + g.wo.lo - slack, unit.hi + g.wo.hi + slack};
         const float cos_h = (everywhere || contains_origin(h)) ? 1.f : cone_box_cos_bound(h, g.normal_axis, g.normal_cos);
         Vec3 direct = g.specular_max * (blinn_max(cos_h, g.exponent_min, g.exponent_max) / (4.f * g.cos_view_min));
