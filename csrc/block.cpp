@@ -4,6 +4,8 @@
 #include <chrono>
 #include <cmath>
 #include <map>
+#include <stdexcept>
+#include <string>
 #include <utility>
 
 #include "block_bounds.hpp"
@@ -297,7 +299,13 @@ void CoherentTile::refine(Block& b) {
     b.heap.pop_back();
     const Tree& t = cuts_.trees()[b.parent.tree];
     const int32_t left = t.left[b.parent.node], right = t.right[b.parent.node];
-    b.share = t.rep[left] == t.rep[b.parent.node] ? left : right;
+    // The child that shares the parent's representative, left or right (the tree's layout
+    // guarantees one does: the binding checks it; LightcutsTile::select tests both alike).
+    const int32_t rep = t.rep[b.parent.node];
+    if (t.rep[left] != rep && t.rep[right] != rep)
+        throw std::invalid_argument("tree " + std::to_string(b.parent.tree) + ", node " +
+                                    std::to_string(b.parent.node) + ": neither child shares its representative");
+    b.share = t.rep[left] == rep ? left : right;
     b.other = b.share == left ? right : left;
     b.other_slot = new_slot(b);
     const std::size_t n = b.pts.size();

@@ -19,7 +19,7 @@ struct Tree {
     VPLKind kind;
     const int32_t* left;       // (m,) -1 at leaves
     const int32_t* right;      // (m,)
-    const int32_t* rep;        // (m,) representative VPL (global index)
+    const int32_t* rep;        // (m,) representative VPL (global index), one of the children's
     const float* intensity;    // (m, 3)
     const float* box_min;      // (m, 3)
     const float* box_max;      // (m, 3)

@@ -214,20 +214,39 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
     t.cone_cos = field<float>(d, name.c_str(), "cone_cos", {-1}, m);
     t.count = static_cast<std::size_t>(m);
     if (m < 1) throw std::invalid_argument(name + " has no nodes");
+    // The layout of light_tree.py: leaves first, children before their parent, one parent
+    // for every node but the root (the last node), and each internal node's representative
+    // one of its children's (so a leaf below it): the engines reuse that child's estimate.
+    std::vector<uint8_t> parents(static_cast<std::size_t>(m), 0);
+    py::ssize_t first_internal = -1;
+    const auto node = [&name](py::ssize_t k) { return name + ": node " + std::to_string(k); };  // for messages
     for (py::ssize_t k = 0; k < m; ++k) {
         const bool leaf = t.left[k] < 0;
         const bool ok = leaf ? (t.left[k] == -1 && t.right[k] == -1)
                              : (t.left[k] < k && t.right[k] >= 0 && t.right[k] < k);
-        if (!ok) throw std::invalid_argument(name + ": node " + std::to_string(k) + " has invalid children");
+        if (!ok) throw std::invalid_argument(node(k) + " has invalid children");
+        if (leaf && first_internal >= 0)
+            throw std::invalid_argument(node(k) + " is a leaf after the internal node " + std::to_string(first_internal) +
+                                        " (leaves come first)");
+        if (!leaf && first_internal < 0) first_internal = k;
         if (t.rep[k] < 0 || static_cast<std::size_t>(t.rep[k]) >= v.count)
-            throw std::invalid_argument(name + ": node " + std::to_string(k) + " has representative " +
-                                        std::to_string(t.rep[k]) + " outside the VPLs");
-    }
-    check_values(t.intensity, t.count, 3, name + "['intensity']", true);
-    t.kind = static_cast<VPLKind>(v.kind[t.rep[0]]);
-    for (py::ssize_t k = 0; k < m; ++k)
+            throw std::invalid_argument(node(k) + " has representative " + std::to_string(t.rep[k]) + " outside the VPLs");
+        if (k == 0) t.kind = static_cast<VPLKind>(v.kind[t.rep[0]]);
         if (v.kind[t.rep[k]] != t.kind)
             throw std::invalid_argument(name + " mixes VPL kinds (node " + std::to_string(k) + ")");
+        if (leaf) continue;
+        for (const int32_t child : {t.left[k], t.right[k]})
+            if (++parents[child] > 1)
+                throw std::invalid_argument(node(child) + " has more than one parent");
+        if (t.rep[k] != t.rep[t.left[k]] && t.rep[k] != t.rep[t.right[k]])
+            throw std::invalid_argument(node(k) + " has representative " + std::to_string(t.rep[k]) +
+                                        ", neither child's (" + std::to_string(t.rep[t.left[k]]) + ", " +
+                                        std::to_string(t.rep[t.right[k]]) + ")");
+    }
+    for (py::ssize_t k = 0; k + 1 < m; ++k)
+        if (!parents[k])
+            throw std::invalid_argument(node(k) + " has no parent (the root is the last node, the only one without a parent)");
+    check_values(t.intensity, t.count, 3, name + "['intensity']", true);
     return t;
 }
 

@@ -74,3 +74,85 @@ def test_grazing_glossy_block_bound_is_not_below_the_per_point_bound():
         left = tile.remaining()
         assert len(left["node"]) == 0, (engine, left)  # the root was refined at every point
         np.testing.assert_array_equal(result["cut_size"], 2)
+
+
+# ----------------------------------------------------------------------------- representatives
+def lit_floor(n: int = 4):
+    """n diffuse points on z = 0 facing up, in a 2 x 2 block, and 3 omni VPLs above them."""
+    px, py = square(2)
+    up = np.tile([0, 0, 1.0], (n, 1))
+    points = {"position": f32(np.c_[0.3 * px, 0.3 * py, np.zeros(n)]), "normal": f32(up), "geo_normal": f32(up),
+              "wo": f32(up), "material": np.zeros(n, np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3]]), "specular": f32([[0, 0, 0]]), "exponent": f32([1])}
+    position = f32([[-0.5, 0.1, 1.0], [0.6, -0.2, 1.5], [0.2, 0.9, 0.8]])
+    intensity = f32([[1, 2, 3], [3, 1, 1], [0.5, 0.5, 2]])
+    vpls = {"kind": np.zeros(3, np.uint8), "position": position, "normal": f32(np.zeros((3, 3))),
+            "intensity": intensity}
+    # Brute force in float64: rho / pi * cos / d^2 * I summed over the VPLs (no occluders).
+    d = position[None].astype(np.float64) - points["position"][:, None]
+    dist2 = np.einsum("pkj,pkj->pk", d, d)
+    cosine = d[..., 2] / np.sqrt(dist2)
+    exact = (materials["diffuse"][0] / np.pi) * np.einsum("pk,kc->pc", cosine / dist2, intensity.astype(np.float64))
+    return points, materials, vpls, px, py, exact
+
+
+def hand_built_tree(rep: list[int], vpls: dict) -> dict:
+    """Leaves 0, 1, 2 (VPLs 0, 1, 2); node 3 = (0, 1); root 4 = (3, 2); `rep` of nodes 3, 4."""
+    position, intensity = vpls["position"], vpls["intensity"]
+    below = [[0], [1], [2], [0, 1], [0, 1, 2]]
+    return {"left": np.array([-1, -1, -1, 0, 3], np.int32), "right": np.array([-1, -1, -1, 1, 2], np.int32),
+            "rep": np.array([0, 1, 2, *rep], np.int32),
+            "intensity": f32([intensity[b].sum(axis=0) for b in below]),
+            "box_min": f32([position[b].min(axis=0) for b in below]),
+            "box_max": f32([position[b].max(axis=0) for b in below]),
+            "cone_axis": f32(np.zeros((5, 3))), "cone_cos": f32(np.full(5, -1))}
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("rep", [[0, 0], [1, 1], [1, 2], [0, 2]], ids=["left-left", "right-left", "right-right",
+                                                                      "left-right"])
+def test_either_child_may_share_the_representative(engine, rep):
+    """Refined to its leaves (a = 0, no floor) the cut is the exact sum whichever child of
+    each node shares its representative: a child that does not share it needs its own
+    estimate, and one reusing the parent's would count the wrong VPL."""
+    points, materials, vpls, px, py, exact = lit_floor()
+    tile = make_tile(engine, points, materials, vpls, [hand_built_tree(rep, vpls)], px, py, error=0.0, floor=0.0)
+    result = run_tile(tile)
+    np.testing.assert_array_equal(result["cut_size"], 3)
+    np.testing.assert_allclose(result["radiance"], exact, rtol=1e-5)
+    if engine == "coherent":  # the block engine did the refining, not per-point Lightcuts
+        assert tile.counters()["blocks_refined"] == 2 and tile.counters()["points_handed_off"] == 0
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("rep, message", [
+    ([0, 1], r"trees\[0\]: node 4 has representative 1, neither child's \(0, 2\)"),  # VPL 1 is below, not a child's
+    ([2, 2], r"trees\[0\]: node 3 has representative 2, neither child's \(0, 1\)"),  # not below node 3 at all
+])
+def test_a_representative_neither_child_shares_is_a_value_error(engine, rep, message):
+    """The block engine took the right child for the sharer whenever the left was not, and
+    reused the parent's estimate for it: such a tree rendered a wrong image."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    with pytest.raises(ValueError, match=message):
+        make_tile(engine, points, materials, vpls, [hand_built_tree(rep, vpls)], px, py)
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("left, right, message", [
+    ([-1, -1, 0, -1, 2], [-1, -1, 1, -1, 3], r"node 3 is a leaf after the internal node 2 \(leaves come first\)"),
+    ([-1, -1, -1, 0, 0], [-1, -1, -1, 1, 2], r"node 0 has more than one parent"),
+    ([-1, -1, -1, 0, 3], [-1, -1, -1, 1, 3], r"node 3 has more than one parent"),
+    ([-1, -1, -1, 0, 1], [-1, -1, -1, 1, 0], r"node 1 has more than one parent"),
+    ([-1, -1, -1, 0, 0], [-1, -1, -1, 2, 1], r"node 0 has more than one parent"),
+    ([-1, -1, -1, -1, 0], [-1, -1, -1, -1, 1], r"node 2 has no parent \(the root is the last node"),
+])
+def test_tree_layouts_other_than_leaves_first_root_last_are_value_errors(engine, left, right, message):
+    """Memory-safe before too (indices in range, children before parents), but not trees: a
+    VPL below two parents counts twice, one below none never."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    tree = hand_built_tree([0, 0], vpls)
+    tree["left"], tree["right"] = np.array(left, np.int32), np.array(right, np.int32)
+    for node in np.flatnonzero(tree["left"] >= 0):  # representatives valid for this layout
+        tree["rep"][node] = tree["rep"][tree["left"][node]]
+    with pytest.raises(ValueError, match=r"trees\[0\]: " + message):
+        make_tile(engine, points, materials, vpls, [tree], px, py)

@@ -681,13 +681,13 @@ def test_trees_with_invalid_children_or_representatives(engine, field, node, val
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
-def test_a_child_shared_by_two_parents_is_not_a_crash(engine):
-    """Not a valid tree (the VPLs below the shared child count twice), but memory-safe: the
-    check is that indices stay in range and children precede parents, so it runs."""
+def test_a_child_shared_by_two_parents_is_a_value_error(engine):
+    """Memory-safe, but not a tree (the VPLs below the shared child would count twice): it
+    used to run; the layout check now gives every node but the root exactly one parent."""
     setup, tree = _tree_with("right", -1, 0)
     tree["left"][-1] = 0
-    result = run_tile(make_tile(engine, *setup))
-    assert np.all(np.isfinite(result["radiance"]))
+    with pytest.raises(ValueError, match=r"trees\[0\]: node 0 has more than one parent"):
+        make_tile(engine, *setup)
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)

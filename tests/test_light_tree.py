@@ -370,6 +370,25 @@ def test_light_tree_validates_arrays():
         LightTree(kind=7, **fields)
 
 
+@pytest.mark.parametrize("field, node, value, message", [
+    ("left", 0, 1, r"node 0 must be a leaf"),                              # leaves come first
+    ("left", 4, 4, r"node 4 has invalid children"),                        # a child after its parent
+    ("right", 4, -1, r"node 4 has invalid children"),
+    ("right", 4, 0, r"node 0 has 2 parents"),                              # a child of two nodes
+    ("rep", 4, 99, r"node 4 has representative 99, neither child's"),      # not a leaf below it
+    ("rep", -1, -1, r"node 4 has a negative representative"),
+])
+def test_light_tree_validates_its_layout(field, node, value, message):
+    """Leaves first, children before parents, one parent each, the root last, and every
+    representative one of its children's: what the core relies on (it checks the same)."""
+    tree = build_tree(VPLSet.make(OMNI, np.eye(3), intensity=np.ones((3, 3))), [0, 1, 2])
+    fields = {k: v.copy() for k, v in tree.as_core().items()}
+    LightTree(kind=OMNI, **fields)
+    fields[field][node] = value
+    with pytest.raises(ValueError, match=r"LightTree: " + message):
+        LightTree(kind=OMNI, **fields)
+
+
 # ----------------------------------------------------------------------------- quality
 def _benchmark():
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "tree_build.py"

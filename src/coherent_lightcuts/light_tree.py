@@ -120,6 +120,36 @@ class LightTree:
                 raise ValueError(f"LightTree.{name}: expected C-contiguous {np.dtype(dtype)} {shape}, got {got}")
         if self.kind not in KIND_NAMES:
             raise ValueError(f"LightTree.kind: expected one of {sorted(KIND_NAMES)}, got {self.kind!r}")
+        self._check_layout()
+
+    def _check_layout(self) -> None:
+        """The node layout the core relies on (it checks the same): leaves first, both children
+        of a node before it, one parent for every node but the root, and the representative of
+        an internal node one of its children's (so a leaf below it)."""
+        m, k = len(self.left), self.leaf_count
+        node = np.arange(m)
+        leaf = node < k
+        if not (np.all(self.left[leaf] == -1) and np.all(self.right[leaf] == -1)):
+            bad = int(np.argmax((self.left[leaf] != -1) | (self.right[leaf] != -1)))
+            raise ValueError(f"LightTree: node {bad} must be a leaf (left = right = -1): the {k} leaves come first")
+        inner = node[~leaf]
+        left, right = self.left[inner], self.right[inner]
+        bad = ~((left >= 0) & (left < inner) & (right >= 0) & (right < inner))
+        if bad.any():
+            raise ValueError(f"LightTree: node {int(inner[np.argmax(bad)])} has invalid children "
+                             "(internal nodes have two children of smaller index)")
+        parents = np.bincount(np.concatenate([left, right]), minlength=m)
+        if parents[-1] or np.any(parents[:-1] != 1):
+            bad = int(np.argmax(parents[:-1] != 1)) if np.any(parents[:-1] != 1) else m - 1
+            raise ValueError(f"LightTree: node {bad} has {parents[bad]} parents (every node but the root, the last, "
+                             "has exactly one)")
+        if np.any(self.rep < 0):
+            raise ValueError(f"LightTree: node {int(np.argmax(self.rep < 0))} has a negative representative")
+        bad = (self.rep[inner] != self.rep[left]) & (self.rep[inner] != self.rep[right])
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"LightTree: node {int(inner[i])} has representative {int(self.rep[inner[i]])}, "
+                             f"neither child's ({int(self.rep[left[i]])}, {int(self.rep[right[i]])})")
 
     def __len__(self) -> int:
         return len(self.left)
