@@ -17,14 +17,14 @@ except ImportError as e:  # pragma: no cover - depends on the installation
         "package with `pip install .` from the repository root, which compiles it"
     ) from e
 
-from .errors import RenderError, SceneError
+from .errors import RenderError, SceneError, SceneWarning
 from .film import write_exr, write_png, write_stats
 from .render import RenderResult, render
 from .scene import Scene, load_scene
 from .vpl import VPLSet
 
 __all__ = [
-    "RenderError", "RenderResult", "Scene", "SceneError", "VPLSet", "load_scene", "render",
+    "RenderError", "RenderResult", "Scene", "SceneError", "SceneWarning", "VPLSet", "load_scene", "render",
     "write_exr", "write_png", "write_stats",
 ]
 __version__ = "0.1.0"

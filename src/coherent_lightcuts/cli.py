@@ -9,9 +9,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
-from .errors import RenderError, SceneError
+from .errors import RenderError, SceneError, SceneWarning
 
 
 PROG = "coherent-lightcuts"
@@ -63,14 +64,36 @@ def _parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
     i.add_argument("scene")
-    i.add_argument("--data-dir", help="folder of external scene data (data: paths)")
-    i.add_argument("--no-cache", action="store_true", help="parse mesh files even if the mesh cache holds them")
+    _scene_options(i)
     i.add_argument("--json", action="store_true", help="print JSON")
     return p
 
 
+def _scene_options(p: argparse.ArgumentParser) -> None:
+    """How a scene is loaded (``load_scene``'s arguments)."""
+    p.add_argument("--data-dir", help="folder of external scene data (data: paths)")
+    p.add_argument("--no-cache", action="store_true", help="parse mesh files even if the mesh cache holds them")
+    p.add_argument("-D", dest="defines", action="append", default=[], metavar="NAME=VALUE",
+                   help="Mitsuba scenes: set the parameter $NAME (overrides its <default>); repeatable")
+    p.add_argument("--area-vpls", type=int, help="Mitsuba scenes: VPLs of all area lights together (default 1000)")
+    p.add_argument("--envmap-vpls", type=int, help="Mitsuba scenes: VPLs of each environment map (default 4000)")
+
+
+def _load(args):
+    from .scene import load_scene
+
+    defines = {}
+    for item in args.defines:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"-D {item}: expected NAME=VALUE")
+        defines[name] = value
+    return load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache, defines=defines or None,
+                      area_vpls=args.area_vpls, envmap_vpls=args.envmap_vpls)
+
+
 def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
-    p.add_argument("scene", help="a scene file (.toml) or a built-in name, e.g. cornell")
+    p.add_argument("scene", help="a scene file (.toml, or Mitsuba 3 .xml) or a built-in name, e.g. cornell")
     if method:
         p.add_argument("--method", choices=["brute", "lightcuts", "coherent"],
                        help="default: the scene's [render] method")
@@ -81,19 +104,17 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
     p.add_argument("--workers", type=int, help="threads rendering tiles (default: every core)")
-    p.add_argument("--data-dir", help="folder of external scene data (data: paths)")
-    p.add_argument("--no-cache", action="store_true", help="parse mesh files even if the mesh cache holds them")
+    _scene_options(p)
 
 
 def _maps(args) -> None:
     from . import film
     from .coherence import region_colours, table2_markdown
     from .render import render
-    from .scene import load_scene
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scene = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache)
+    scene = _load(args)
     result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
                     optimal=True, progress=not args.quiet)
@@ -111,14 +132,13 @@ def _maps(args) -> None:
 def _render(args) -> None:
     from . import film
     from .render import render
-    from .scene import load_scene
 
     if not args.out.lower().endswith(".exr"):
         raise ValueError(f"--out must name an .exr file, got {args.out!r}")
     for option, path in (("--out", args.out), ("--png", args.png), ("--stats", args.stats)):
         if path is not None and not Path(path).parent.is_dir():  # fail before a long render
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
-    scene = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache)
+    scene = _load(args)
     result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
                     seed=args.seed, width=args.width, height=args.height, workers=args.workers,
                     progress=not args.quiet, verify=args.verify)
@@ -180,9 +200,8 @@ def _bench(args) -> None:
 
 
 def _info(args) -> None:
-    from .scene import load_scene
 
-    info = load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache).info()
+    info = _load(args).info()
     if args.json:
         print(json.dumps(info, indent=2))
         return
@@ -194,6 +213,14 @@ def _info(args) -> None:
         print(f"  {name}: diffuse {m['diffuse']}{gloss}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings about the scene (which name their own file and line) on one line each."""
+    if issubclass(category, SceneWarning):
+        print(f"{PROG}: warning: {message}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     script_args: list[str] = []
@@ -202,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         argv, script_args = argv[:k], argv[k + 1:]
     args = _parser().parse_args(argv)
     args.script_args = script_args
+    warnings.showwarning = _show_warning
     try:
         {"render": _render, "maps": _maps, "info": _info, "bench": _bench}[args.command](args)
     except KeyboardInterrupt:

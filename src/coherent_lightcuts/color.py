@@ -7,8 +7,9 @@ Spectra given in a scene file are converted here:
 * a reflectance spectrum becomes the RGB albedo of that surface under D65, so a perfect
   white reflector maps to (1, 1, 1);
 * an emission spectrum (W m^-2 sr^-1 nm^-1) becomes the RGB radiance whose XYZ is
-  ``∫ s x̄, ∫ s ȳ, ∫ s z̄`` divided by ``∫ ȳ`` (so a flat spectrum of value v maps to an
-  achromatic colour of luminance v), the convention of Mitsuba 3 and pbrt.
+  ``∫ s x̄, ∫ s ȳ, ∫ s z̄`` divided by ``∫ ȳ``, the convention of Mitsuba 3 and pbrt. A flat
+  spectrum of value v has luminance v and XYZ ≈ (v, v, v), equal-energy white, which in
+  Rec. 709 (white point D65) is the faintly pink (1.20, 0.95, 0.91)·v, as in Mitsuba 3.
 """
 
 from __future__ import annotations
@@ -40,6 +41,14 @@ _LUMINANCE_WEIGHTS = (0.2126390058715103, 0.7151686787677559, 0.0721923153607337
 def luminance_weights() -> np.ndarray:
     """(3,) float64: Y = weights · RGB for linear Rec. 709."""
     return np.array(_LUMINANCE_WEIGHTS, dtype=np.float64)
+
+
+def xyz_to_rgb(xyz) -> np.ndarray:
+    """Linear Rec. 709 RGB of CIE XYZ (..., 3), no chromatic adaptation (as Mitsuba's xyz_to_srgb)."""
+    colour = _colour()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return np.asarray(colour.XYZ_to_RGB(np.asarray(xyz, dtype=np.float64), _SPACE), dtype=np.float64)
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:

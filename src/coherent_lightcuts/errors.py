@@ -5,6 +5,11 @@ class SceneError(ValueError):
     """A scene file, or a file it refers to, is malformed, missing or unsupported."""
 
 
+class SceneWarning(UserWarning):
+    """Part of a scene file is ignored because it cannot change the image here (a Mitsuba
+    integrator or sampler, say); the message names it, its file and its line."""
+
+
 class RenderError(RuntimeError):
     """A render could not complete: a tile failed (the message names it and the cause)."""
 

@@ -278,11 +278,17 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- loading
-def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: bool = True) -> Scene:
+def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: bool = True, *,
+               defines: dict[str, str] | None = None, area_vpls: int | None = None,
+               envmap_vpls: int | None = None) -> Scene:
     """Load a scene file, or a built-in scene by name (``cornell``, ``conference``, ...).
 
-    ``cache``: keep parsed mesh files in the on-disk mesh cache (``mesh_cache``) and read
-    them from it when unchanged; False parses every file.
+    A ``.xml`` file is a Mitsuba 3 scene (``mitsuba_xml``), anything else this project's
+    TOML (``toml_scene``). ``cache``: keep parsed mesh files in the on-disk mesh cache
+    (``mesh_cache``) and read them from it when unchanged; False parses every file.
+    Mitsuba scenes only: ``defines`` {name: value} override their ``<default>`` parameters
+    (Mitsuba's ``-D``); ``area_vpls`` VPLs for all area lights together (default 1000),
+    ``envmap_vpls`` for each environment map (default 4000).
     """
     path = Path(scene)
     if not path.suffix and not path.exists():
@@ -293,6 +299,14 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: boo
         path = candidate
     if not path.is_file():
         raise SceneError(f"{path}: scene file not found")
+    if path.suffix.lower() == ".xml":
+        from .mitsuba_xml import read_mitsuba_scene
+
+        return read_mitsuba_scene(path, find_data_dir(data_dir), cache=cache, defines=defines,
+                                  area_vpls=area_vpls, envmap_vpls=envmap_vpls)
+    given = [k for k, v in (("defines", defines), ("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls)) if v]
+    if given:
+        raise ValueError(f"{', '.join(given)} only apply to Mitsuba scenes (.xml); {path} states its own")
     from .toml_scene import read_toml_scene
 
     return read_toml_scene(path, find_data_dir(data_dir), cache)
