@@ -679,7 +679,7 @@ def _mitsuba_lobe(mi, bsdf: dict, view, lights) -> np.ndarray:
 
 ETA, K = [0.2, 0.92, 1.1], [3.9, 2.45, 2.14]  # a gold-like conductor, RGB
 #: (BSDF, views up to this angle, the largest albedo error and L1 error of the lobe over
-#: the hemisphere allowed): the measured errors of the mapping, rounded up (see README).
+#: the hemisphere allowed): the measured errors of the mapping, rounded up (scenes/README.md).
 LOBES = [
     ({"type": "roughconductor", "alpha": 0.1}, 60, 0.01, 0.015),
     ({"type": "roughconductor", "alpha": 0.2}, 60, 0.02, 0.04),

@@ -1,4 +1,4 @@
-"""The command line: ``coherent-lightcuts render|maps|info|bench``.
+"""The command line: ``coherent-lightcuts render|maps|info|convert|bench``.
 
 Errors in the input print one line on stderr and exit with status 2; an interrupted
 render exits with 130 and leaves existing output files untouched.
@@ -66,6 +66,11 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("scene")
     _scene_options(i)
     i.add_argument("--json", action="store_true", help="print JSON")
+
+    c = sub.add_parser("convert", help="write a scene (a Mitsuba 3 .xml, say) as this project's TOML scene file")
+    c.add_argument("scene")
+    c.add_argument("out", help="the .toml file to write (its mesh files named relative to it)")
+    _scene_options(c)
     return p
 
 
@@ -213,6 +218,15 @@ def _info(args) -> None:
         print(f"  {name}: diffuse {m['diffuse']}{gloss}")
 
 
+def _convert(args) -> None:
+    if not args.out.lower().endswith(".toml"):
+        raise ValueError(f"the output must be a .toml file, got {args.out!r}")
+    scene = _load(args)
+    scene.to_toml(args.out)
+    print(f"{args.out}: {scene.name}, {scene.polygons:,} polygons, {len(scene.materials)} materials, "
+          f"{len(scene.point_lights) + len(scene.directional_lights) + len(scene.area_lights) + len(scene.envmaps)} lights")
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     """Warnings about the scene (which name their own file and line) on one line each."""
     if issubclass(category, SceneWarning):
@@ -231,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     args.script_args = script_args
     warnings.showwarning = _show_warning
     try:
-        {"render": _render, "maps": _maps, "info": _info, "bench": _bench}[args.command](args)
+        {"render": _render, "maps": _maps, "info": _info, "bench": _bench, "convert": _convert}[args.command](args)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130

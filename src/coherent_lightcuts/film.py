@@ -127,3 +127,9 @@ def write_stats(path, stats: dict) -> None:
 
     with _atomic(path, ".json") as tmp:
         Path(tmp).write_text(json.dumps(stats, indent=2, sort_keys=True, default=plain) + "\n")
+
+
+def write_text(path, text: str) -> None:
+    """A text file (a scene file, say), UTF-8, written atomically as every output is."""
+    with _atomic(path, Path(path).suffix or ".txt") as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")

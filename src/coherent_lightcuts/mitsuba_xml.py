@@ -54,7 +54,7 @@ from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .errors import SceneError, SceneWarning
 from .scene import (MAX_VPLS, AreaLight, Camera, DirectionalLight, EnvironmentMap, Material, PointLight,
-                    RenderSettings, Scene, SceneParts)
+                    RenderSettings, Scene, SceneParts, constant_environment)
 
 #: Roughness α standing for the delta lobe of a smooth ``conductor`` or ``plastic``: a Blinn
 #: lobe of exponent 2/α² − 2 = 19998. (A VPL's reflection in a perfect mirror is a point of
@@ -591,11 +591,6 @@ def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.array([b, sign + n[1] ** 2 * a, -n[1]]))
 
 
-def _apply(m: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    with np.errstate(over="ignore", invalid="ignore"):
-        return np.asarray(vertices, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]
-
-
 # --------------------------------------------------------------------------- materials
 def blinn_exponent(alpha: float) -> float:
     """Blinn exponent e of a Beckmann roughness α: e = 2/α² − 2 (Walter et al. 2007, eq. 28).
@@ -715,7 +710,7 @@ class _Builder:
         return Scene(name=self.path.stem, path=self.path, camera=camera, materials=self.out.materials,
                      geometry=self.out.geometry(), point_lights=self.lights["point"], area_lights=area_lights,
                      directional_lights=self.lights["directional"], envmaps=self.lights["envmap"],
-                     render=RenderSettings(), data_dir=self.data)
+                     render=RenderSettings(), data_dir=self.data, sources=self.out.sources)
 
     def _warn(self, obj: _Object, message: str, key=None) -> None:
         """One warning per kind of thing ignored, per scene."""
@@ -854,7 +849,7 @@ class _Builder:
         m = self._transform(obj)
         m = np.eye(4) if m is None else m
         rot = m[:3, :3]
-        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5):
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=tolerances.ROTATION):
             raise obj.error("to_world must be a rotation and a translation (Mitsuba refuses scale factors too)")
         if np.linalg.det(rot) < 0:
             raise obj.error("to_world mirrors the image (its determinant is negative): not supported")
@@ -868,8 +863,9 @@ class _Builder:
                                                                          "shutter_close"),
                      warn=("near_clip", "far_clip"))
         position = m[:3, 3].copy()
-        return Camera(position=position, look_at=position + rot[:, 2], up=rot[:, 1].copy(), fov_deg=fov_y,
-                      width=width, height=height)
+        up = rot[:, 1] / np.abs(rot[:, 1]).max()  # as the TOML reader stores it: to_toml round-trips
+        return Camera(position=position, look_at=position + rot[:, 2], up=up, fov_deg=fov_y, width=width,
+                      height=height)
 
     def _fov_x(self, obj: _Object, aspect: float) -> float:
         """Horizontal field of view in degrees (Mitsuba's ``parse_fov``, src/render/sensor.cpp)."""
@@ -923,7 +919,7 @@ class _Builder:
         m = self._transform(obj)
         m = np.eye(4) if m is None else m
         flip = self._bool(obj, "flip_normals", False)
-        smooth = False
+        smooth, file = False, None
         if obj.type in ("obj", "ply"):
             file = self._file(obj)
             smooth = not self._bool(obj, "face_normals", False)
@@ -952,10 +948,17 @@ class _Builder:
         else:
             raise obj.error(f'shape type "{obj.type}" is not supported '
                             "(obj, ply, rectangle, cube, sphere, disk are)")
-        vertices = _apply(m, vertices)
+        with np.errstate(over="ignore", invalid="ignore"):
+            vertices = shapes.apply_matrix(vertices, m)
         faces = np.asarray(faces, dtype=np.int64)
         if (np.linalg.det(m[:3, :3]) < 0) != flip:  # Mitsuba: a mirror or flip_normals reverses the winding
-            faces = faces[:, ::-1].copy()
+            faces = np.ascontiguousarray(faces[:, ::-1])
+        if file is not None:  # the TOML reader applies the same matrix and winding rule
+            source = {"file": file} if np.array_equal(m, np.eye(4)) else {"file": file, "transform": {"matrix": m.tolist()}}
+            if flip:
+                source["flip_normals"] = True
+        else:
+            source = {"shape": "triangles", "vertices": vertices.tolist(), "faces": faces.tolist()}
         if not np.all(np.isfinite(vertices)) or (len(vertices) and np.abs(vertices).max() > tolerances.MAX_COORDINATE):
             raise obj.error(f"vertices must be finite and within ±{tolerances.MAX_COORDINATE:g} after to_world")
         bsdfs, emitters = self._nested(obj, "bsdf"), self._nested(obj, "emitter")
@@ -966,26 +969,27 @@ class _Builder:
         self._finish(obj, allowed_children=("bsdf", "emitter"), silent=(*silent, "silhouette_sampling_weight"))
         material = self._material(bsdfs[0] if bsdfs else None)
         ids = np.full(len(faces), material, np.int32)
+        source.update(material=self.out.materials[material].name, smooth=smooth)
         if emitters:
             emitter = emitters[0]
             if emitter.type != "area":
                 raise emitter.error(f'a shape\'s emitter must be "area", not "{emitter.type}"')
             radiance = self._colour(emitter, "radiance", 1.0, "emission")
             self._finish(emitter, silent=("sampling_weight",))
-            self.emitting.append((vertices, faces, ids, smooth, radiance, obj))
+            self.emitting.append((vertices, faces, ids, smooth, radiance, obj, source))
         else:
-            self.out.add(vertices, faces, ids, smooth, None)
+            self.out.add(vertices, faces, ids, smooth, None, source)
 
     def _area_lights(self) -> list[AreaLight]:
         """The emitting shapes, added after every other shape (the order a TOML file gives
         its meshes and lights), with ``area_vpls`` VPLs shared in proportion to power."""
         lights, power = [], []
-        for vertices, faces, ids, smooth, radiance, obj in self.emitting:
+        for vertices, faces, ids, smooth, radiance, obj, source in self.emitting:
             tri = vertices[faces]
             area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
             if not np.any(area > 0):
                 raise obj.error("the emitter has zero area")
-            self.out.add(vertices, faces, ids, smooth, radiance)
+            self.out.add(vertices, faces, ids, smooth, radiance, source)
             lights.append((tri[area > 0], radiance))
             power.append(float(color.luminance(radiance)) * area.sum())
         if not lights:
@@ -1103,26 +1107,33 @@ class _Builder:
         the two differ by a half turn about y, folded into the rotation."""
         m = self._transform(obj)
         rot = np.eye(3) if m is None else m[:3, :3]
-        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5) or np.linalg.det(rot) < 0:
+        if not _is_rotation(rot):
             raise obj.error("to_world of an environment must be a rotation")
+        rotation = rot @ np.diag([-1.0, 1.0, -1.0])
         if obj.type == "constant":
-            radiance = self._colour(obj, "radiance", 1.0, "emission").astype(np.float32)
-            image, name = np.broadcast_to(radiance, (16, 32, 3)).copy(), "constant"
-        else:
-            if "bitmap" in obj.props:
-                raise obj.props["bitmap"].element.error("a bitmap object is not supported (give filename)")
-            file = self._file(obj)
-            scale = self._number(obj, "scale", 1.0, lo=0.0)
-            try:
-                image = read_radiance_image(file)
-            except AssetError as e:
-                raise obj.props["filename"].element.error(str(e)) from None
-            with np.errstate(over="ignore"):
-                image = image * np.float32(scale)
-            if not np.all(np.isfinite(image)):
-                raise obj.props["scale"].element.error(f"scale {scale} takes the radiance beyond float32")
-            name = file.stem
-        return EnvironmentMap(image, rot @ np.diag([-1.0, 1.0, -1.0]), "y-up", self.envmap_vpls, name)
+            radiance = self._colour(obj, "radiance", 1.0, "emission")
+            self.out.sources["envmap"].append({"radiance": radiance.tolist(), "layout": "y-up",
+                                               "rotation": rotation.tolist()})
+            return constant_environment(radiance, rotation, "y-up", self.envmap_vpls)
+        if "bitmap" in obj.props:
+            raise obj.props["bitmap"].element.error("a bitmap object is not supported (give filename)")
+        file = self._file(obj)
+        scale = self._number(obj, "scale", 1.0, lo=0.0)
+        try:
+            image = read_radiance_image(file)
+        except AssetError as e:
+            raise obj.props["filename"].element.error(str(e)) from None
+        with np.errstate(over="ignore"):
+            image = image * np.float32(scale)
+        if not np.all(np.isfinite(image)):
+            raise obj.props["scale"].element.error(f"scale {scale} takes the radiance beyond float32")
+        self.out.sources["envmap"].append({"file": file, "scale": float(scale), "layout": "y-up",
+                                           "rotation": rotation.tolist()})
+        return EnvironmentMap(image, rotation, "y-up", self.envmap_vpls, file.stem)
+
+
+def _is_rotation(m: np.ndarray) -> bool:
+    return bool(np.allclose(m.T @ m, np.eye(3), atol=tolerances.ROTATION) and np.linalg.det(m) > 0)
 
 
 def _material_name(obj: _Object) -> str:

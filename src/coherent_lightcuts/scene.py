@@ -130,6 +130,13 @@ class EnvironmentMap:
         return self.radiance[row, col]
 
 
+def constant_environment(radiance: np.ndarray, rotation: np.ndarray, layout: str, vpls: int) -> EnvironmentMap:
+    """A uniform environment of ``radiance`` (3,) as a small constant lat-long map (its VPLs
+    spread evenly over the sphere; ``rotation`` turns their pattern)."""
+    image = np.broadcast_to(np.asarray(radiance, dtype=np.float32), (16, 32, 3)).copy()
+    return EnvironmentMap(image, np.asarray(rotation, dtype=np.float64), layout, vpls, "constant")
+
+
 def _latlong_to_map(theta, u, layout):
     if layout == "pbrt":
         phi = 2 * np.pi * u
@@ -200,6 +207,9 @@ class Scene:
     envmaps: list[EnvironmentMap]
     render: RenderSettings
     data_dir: Path | None = None
+    #: Where the meshes, area lights and environment maps came from: per kind ("meshes",
+    #: "area", "envmap"), one TOML table each that rebuilds it (``to_toml`` writes them).
+    sources: dict | None = field(default=None, repr=False, compare=False)
     _derived: DerivedCache = field(default_factory=DerivedCache, init=False, repr=False, compare=False)
 
     @property
@@ -254,6 +264,14 @@ class Scene:
     def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
         return (self.render.seed if seed is None else seed,
                 self.render.indirect_vpls if indirect_vpls is None else indirect_vpls)
+
+    def to_toml(self, path: str | Path | None = None) -> str:
+        """The scene in this project's TOML format (``scenes/README.md``): it loads to the
+        same triangles, materials, lights and camera. Written to ``path`` if given (its
+        file names relative to that file's folder, else absolute); returned either way."""
+        from .toml_scene import scene_to_toml
+
+        return scene_to_toml(self, None if path is None else Path(path))
 
     def info(self) -> dict:
         """Polygons, VPLs per kind (before generation: the requested counts) and materials."""
@@ -321,6 +339,7 @@ class SceneParts:
         self.materials: list[Material] = []
         self.material_index: dict[str, int] = {}
         self.parts: list[tuple] = []  # (vertices, faces, material ids, smooth, emission)
+        self.sources: dict[str, list] = {"meshes": [], "area": [], "envmap": []}
 
     def register(self, mat: Material) -> int:
         """Index of ``mat`` in the table; a name already there keeps its first definition."""
@@ -331,10 +350,14 @@ class SceneParts:
         return self.material_index[mat.name]
 
     def add(self, vertices: np.ndarray, faces: np.ndarray, material_ids: np.ndarray, smooth: bool,
-            emission: np.ndarray | None) -> None:
+            emission: np.ndarray | None, source: dict) -> None:
         """One mesh: ``vertices (v, 3)`` metres, ``faces (f, 3)``, ``material_ids (f,)``;
-        ``emission (3,)``: its radiance if it is an emitter."""
+        ``emission (3,)``: its radiance if it is an emitter; ``source``: the TOML table that
+        rebuilds it (``Scene.sources``). Meshes come before emitters, as in a TOML file."""
+        if emission is None and self.sources["area"]:
+            raise ValueError("SceneParts: every mesh must be added before the emitters")
         self.parts.append((vertices, faces, material_ids, smooth, emission))
+        self.sources["meshes" if emission is None else "area"].append(source)
 
     def geometry(self) -> Geometry:
         """Every part in one ``Geometry``; degenerate triangles (relative to the diagonal) dropped."""

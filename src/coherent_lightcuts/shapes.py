@@ -52,6 +52,12 @@ def rotation_matrix(rotate_deg) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def apply_matrix(vertices: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Vertices (v, 3) through the affine (4, 4) ``matrix`` (row-major, last row 0 0 0 1)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return np.asarray(vertices, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
 def transform(vertices: np.ndarray, scale=1.0, rotate_deg=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)):
     """Scale (scalar or per axis), then rotate, then translate."""
     placed = np.asarray(vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)

@@ -34,5 +34,9 @@ CONE_MARGIN = 1e-6
 #: points, and from ~1e19 m squared distances overflow float32.
 MAX_COORDINATE = 1e12
 
+#: A 3x3 matrix is taken as a rotation when each entry of RᵀR is within this of the identity's:
+#: room for matrices written out with six or seven significant digits (scene files).
+ROTATION = 1e-5
+
 #: Largest float32 (colours and intensities are stored as float32: beyond, they become inf).
 FLOAT32_MAX = 3.4028234663852886e38

@@ -5,6 +5,9 @@ Every table rejects keys it does not know, naming the key and the file.
 
 from __future__ import annotations
 
+import json
+import os
+import re
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -16,7 +19,7 @@ from .assets import AssetError, load_mesh_file, read_radiance_image
 from .data import ENV_VAR
 from .errors import SceneError
 from .scene import (CORE_INT_MAX, MAX_VPLS, METHODS, AreaLight, Camera, DirectionalLight, EnvironmentMap,
-                    Material, PointLight, RenderSettings, Scene, SceneParts)
+                    Material, PointLight, RenderSettings, Scene, SceneParts, constant_environment)
 
 
 def read_toml_scene(path: Path, data: Path | None, cache: bool = True) -> Scene:
@@ -175,7 +178,7 @@ class _SceneBuilder:
             name=self.path.stem, path=self.path, camera=camera, materials=self.out.materials,
             geometry=geometry, point_lights=lights["point"], area_lights=lights["area"],
             directional_lights=lights["directional"], envmaps=lights["envmap"], render=render,
-            data_dir=self.data,
+            data_dir=self.data, sources=self.out.sources,
         )
 
     # -- tables
@@ -254,6 +257,16 @@ class _SceneBuilder:
             if np.any(hi <= lo):
                 raise t.error("max", "must exceed min on every axis")
             return (*shapes.box(lo, hi), None)
+        if kind == "triangles":
+            vertices = t.vector("vertices", required=True, shape=(-1, 3))
+            faces = t.get("faces", required=True)
+            if (not isinstance(faces, list) or not all(isinstance(f, list) and len(f) == 3 for f in faces)
+                    or not all(isinstance(i, int) and not isinstance(i, bool) for f in faces for i in f)):
+                raise t.error("faces", "must be a list of [i, j, k] vertex indices (integers)")
+            faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+            if len(faces) == 0 or faces.min() < 0 or faces.max() >= len(vertices):
+                raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), at least one face")
+            return vertices, faces, None
         if kind == "sphere":
             c = t.vector("center", required=True)
             r = t.number("radius", required=True, lo=0.0)
@@ -261,7 +274,7 @@ class _SceneBuilder:
             if r <= 0:
                 raise t.error("radius", "must be > 0")
             return (*shapes.sphere(c, r, sub), None)
-        raise t.error("shape", f"must be quad, quads, box or sphere, got {kind!r}")
+        raise t.error("shape", f"must be quad, quads, box, sphere or triangles, got {kind!r}")
 
     def _resolve(self, t: _Table, name) -> Path | None:
         if not isinstance(name, str):
@@ -288,7 +301,21 @@ class _SceneBuilder:
     def _placed(self, t: _Table):
         vertices, faces, mtl = self._shape(t)
         tr = t.table("transform")
-        if tr is not None:
+        if tr is not None and tr.has("matrix"):
+            if any(tr.has(k) for k in ("scale", "rotate_deg", "translate")):
+                raise tr.error("matrix", "excludes scale, rotate_deg and translate")
+            m = tr.vector("matrix", shape=(4, 4))
+            if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+                raise tr.error("matrix", f"must be affine (last row 0, 0, 0, 1), got {m[3].tolist()}")
+            det = np.linalg.det(m[:3, :3])
+            if not abs(det) > 0:
+                raise tr.error("matrix", "must be invertible")
+            with np.errstate(over="ignore", invalid="ignore"):
+                vertices = shapes.apply_matrix(vertices, m)
+            tr.finish()
+            if det < 0:  # mirrored: keep normals outward
+                faces = faces[:, ::-1]
+        elif tr is not None:
             scale = tr.get("scale", 1.0)
             if isinstance(scale, list):
                 scale = tr.vector("scale")
@@ -309,17 +336,22 @@ class _SceneBuilder:
             bad = int(np.flatnonzero(np.abs(vertices).max(axis=1) > tolerances.MAX_COORDINATE)[0])
             raise t.error("file" if t.has("file") else "shape",
                           f"vertex {bad} lies outside ±{tolerances.MAX_COORDINATE:g} m: {vertices[bad].tolist()}")
-        return vertices, np.asarray(faces, dtype=np.int64), mtl
+        if _flag(t, "flip_normals"):
+            faces = faces[:, ::-1]
+        return vertices, np.ascontiguousarray(faces, dtype=np.int64), mtl
+
+    def _source(self, t: _Table) -> dict:
+        """The table, with a plain file name made absolute (``data:`` names stay as they are)."""
+        table = dict(t.raw)
+        if isinstance(table.get("file"), str) and not table["file"].startswith("data:"):
+            table["file"] = (self.path.parent / table["file"]).resolve()
+        return table
 
     def _mesh(self, t: _Table) -> None:
         vertices, faces, mtl = self._placed(t)
         name = _material_name(t)
-        smooth = t.get("smooth", False)
-        if not isinstance(smooth, bool):
-            raise t.error("smooth", f"must be true or false, got {smooth!r}")
-        diffuse_only = t.get("diffuse_only", False)
-        if not isinstance(diffuse_only, bool):
-            raise t.error("diffuse_only", f"must be true or false, got {diffuse_only!r}")
+        smooth = _flag(t, "smooth")
+        diffuse_only = _flag(t, "diffuse_only")
 
         def shaded(mat: Material) -> int:
             """Index of ``mat`` as this mesh shades it: with ``diffuse_only``, a glossy
@@ -342,7 +374,7 @@ class _SceneBuilder:
         else:
             raise t.error("material", "is required (the mesh has no MTL materials)")
         t.finish()
-        self.out.add(vertices, faces, ids, smooth, None)
+        self.out.add(vertices, faces, ids, smooth, None, self._source(t))
 
     def _light(self, t: _Table, lights: dict) -> None:
         kind = t.get("type", required=True)
@@ -365,7 +397,8 @@ class _SceneBuilder:
             if not np.any(area > 0):
                 raise t.error("shape" if t.has("shape") else "file", "the emitter has zero area")
             lights["area"].append(AreaLight(tri[area > 0], radiance, vpls))
-            self.out.add(vertices, faces, np.full(len(faces), mat, np.int32), False, radiance)
+            self.out.add(vertices, faces, np.full(len(faces), mat, np.int32), _flag(t, "smooth"), radiance,
+                         self._source(t))
         elif kind == "envmap":
             lights["envmap"].append(self._envmap(t))
         else:
@@ -373,12 +406,26 @@ class _SceneBuilder:
         t.finish()
 
     def _envmap(self, t: _Table) -> EnvironmentMap:
-        file = self._resolve(t, t.get("file", required=True))
-        if file is None:
-            raise self._missing_data(t, t.raw["file"])
         layout = t.get("layout", "pbrt")
         if layout not in ("pbrt", "y-up"):
             raise t.error("layout", f"must be 'pbrt' or 'y-up', got {layout!r}")
+        if t.has("rotation") and t.has("rotate_deg"):
+            raise t.error("rotation", "excludes rotate_deg")
+        if t.has("rotation"):
+            rotation = t.vector("rotation", shape=(3, 3))
+            if not np.allclose(rotation.T @ rotation, np.eye(3), atol=tolerances.ROTATION) or np.linalg.det(rotation) <= 0:
+                raise t.error("rotation", "must be a rotation matrix (orthonormal, determinant 1)")
+        else:
+            rotation = shapes.rotation_matrix(t.vector("rotate_deg", [0.0, 0.0, 0.0]))
+        vpls = t.number("vpls", 4000, integer=True, lo=1, hi=MAX_VPLS)
+        self.out.sources["envmap"].append(self._source(t))
+        if t.has("radiance") == t.has("file"):
+            raise t.error(None, "needs exactly one of `file` (a map) or `radiance` (a constant environment)")
+        if t.has("radiance"):
+            return constant_environment(t.colour("radiance", emission=True), rotation, layout, vpls)
+        file = self._resolve(t, t.get("file", required=True))
+        if file is None:
+            raise self._missing_data(t, t.raw["file"])
         scale = t.number("scale", 1.0, lo=0.0, hi=tolerances.FLOAT32_MAX)
         with np.errstate(over="ignore"):  # caught as non-finite below
             try:
@@ -387,8 +434,14 @@ class _SceneBuilder:
                 raise t.error(e.key, str(e)) from None
         if not np.all(np.isfinite(image)):
             raise t.error("scale", f"{scale!r} takes the map's radiance beyond float32")
-        return EnvironmentMap(image, shapes.rotation_matrix(t.vector("rotate_deg", [0.0, 0.0, 0.0])),
-                              layout, t.number("vpls", 4000, integer=True, lo=1, hi=MAX_VPLS), file.stem)
+        return EnvironmentMap(image, rotation, layout, vpls, file.stem)
+
+
+def _flag(t: _Table, key: str) -> bool:
+    value = t.get(key, False)
+    if not isinstance(value, bool):
+        raise t.error(key, f"must be true or false, got {value!r}")
+    return value
 
 
 def _missing(t: _Table, key: str):
@@ -409,3 +462,88 @@ def _array_of_tables(t: _Table, key: str) -> list:
     return value
 
 
+
+
+# --------------------------------------------------------------------------- writing
+def scene_to_toml(scene: Scene, path: Path | None = None) -> str:
+    """``scene`` as a TOML scene file that loads to the same triangles, materials, lights
+    and camera (``Scene.to_toml``): the meshes, area lights and environment maps from the
+    tables recorded when it was read (``Scene.sources``), the rest from the scene itself.
+    File names are written relative to ``path``'s folder (absolute if ``path`` is None)."""
+    if scene.sources is None:
+        raise ValueError(f"{scene.name}: the scene records no sources (it was not read from a file)")
+    folder = None if path is None else path.resolve().parent
+    cam = scene.camera
+    out = [f"# {scene.name}, written by coherent_lightcuts (Scene.to_toml) from {scene.path}.",
+           "# Units and keys: scenes/README.md.", "",
+           _table("camera", {"position": cam.position, "look_at": cam.look_at, "up": cam.up,
+                             "fov_deg": cam.fov_deg, "width": cam.width, "height": cam.height}, folder)]
+    for m in scene.materials:
+        out.append(_table(f"materials.{_key(m.name)}", {"diffuse": m.diffuse, "specular": m.specular,
+                                                         "exponent": m.exponent}, folder))
+    for source in scene.sources["meshes"]:
+        out.append(_table("[meshes]", source, folder))
+    for p in scene.point_lights:
+        out.append(_table("[lights]", {"type": "point", "position": p.position, "intensity": p.intensity}, folder))
+    for d in scene.directional_lights:
+        out.append(_table("[lights]", {"type": "directional", "direction": d.direction,
+                                       "irradiance": d.irradiance}, folder))
+    for light, source in zip(scene.area_lights, scene.sources["area"]):
+        table = {"type": "area", **{k: v for k, v in source.items() if k not in ("type", "radiance", "vpls")},
+                 "radiance": light.radiance, "vpls": light.vpls}
+        out.append(_table("[lights]", table, folder))
+    for env, source in zip(scene.envmaps, scene.sources["envmap"]):
+        table = {"type": "envmap", **{k: v for k, v in source.items() if k not in ("type", "vpls")}, "vpls": env.vpls}
+        out.append(_table("[lights]", table, folder))
+    out.append(_table("render", {f: getattr(scene.render, f) for f in scene.render.__dataclass_fields__}, folder))
+    text = "\n".join(out)
+    if path is not None:
+        from .film import write_text
+
+        write_text(path, text)
+    return text
+
+
+def _table(header: str, values: dict, folder: Path | None) -> str:
+    lines = [f"[{header}]"]
+    for key, value in values.items():
+        lines.append(f"{_key(key)} = {_value(value, folder, top=True)}")
+    return "\n".join(lines) + "\n"
+
+
+def _key(name: str) -> str:
+    return name if re.fullmatch(r"[A-Za-z0-9_-]+", name) else json.dumps(name)
+
+
+def _value(value, folder: Path | None, top: bool = False) -> str:
+    """One TOML value: a JSON string is a TOML basic string; floats by ``repr`` (exact);
+    long arrays of arrays one row per line."""
+    if isinstance(value, Path):
+        value = str(value if folder is None else _relative(value, folder))
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_value(v, folder)}" for k, v in value.items()) + " }"
+    if isinstance(value, (list, tuple)):
+        items = [_value(v, folder) for v in value]
+        if top and len(items) > 4 and all(isinstance(v, (list, tuple, np.ndarray)) for v in value):
+            return "[\n" + "".join(f"  {item},\n" for item in items) + "]"
+        return "[" + ", ".join(items) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def _relative(file: Path, folder: Path) -> Path:
+    """``file`` relative to ``folder`` if it lies inside it, else as it is (absolute)."""
+    try:
+        relative = Path(os.path.relpath(file, folder))
+    except ValueError:  # another drive (Windows)
+        return file
+    return file if relative.parts[:1] == ("..",) else relative
