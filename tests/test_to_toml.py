@@ -237,7 +237,8 @@ def test_bad_triangles(tmp_path, faces, message):
     ('radiance = 1\nrotation = [[1, 0, 0], [0, 2, 0], [0, 0, 1]]', "rotation", "rotation matrix"),
     ('radiance = 1\nrotation = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]', "rotation", "rotation matrix"),
     ('radiance = 1\nrotation = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\nrotate_deg = [0, 0, 0]', "rotation", "excludes"),
-    ('file = "sky.exr"\nradiance = 1', None, "exactly one of"),
+    ('file = "sky.exr"\nradiance = 1', "radiance", "excludes `file`"),
+    ("vpls = 3", "file", "is required"),
 ])
 def test_bad_environment(tmp_path, env, key, message):
     at = rf"lights\[0\]\.{key}" if key else r"lights\[0\]"

@@ -419,8 +419,10 @@ class _SceneBuilder:
             rotation = shapes.rotation_matrix(t.vector("rotate_deg", [0.0, 0.0, 0.0]))
         vpls = t.number("vpls", 4000, integer=True, lo=1, hi=MAX_VPLS)
         self.out.sources["envmap"].append(self._source(t))
-        if t.has("radiance") == t.has("file"):
-            raise t.error(None, "needs exactly one of `file` (a map) or `radiance` (a constant environment)")
+        if t.has("radiance") and t.has("file"):
+            raise t.error("radiance", "excludes `file` (a uniform environment, or a map)")
+        if not t.has("radiance") and not t.has("file"):
+            raise t.error("file", "is required (or `radiance`, for a uniform environment)")
         if t.has("radiance"):
             return constant_environment(t.colour("radiance", emission=True), rotation, layout, vpls)
         file = self._resolve(t, t.get("file", required=True))
