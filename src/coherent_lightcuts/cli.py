@@ -7,6 +7,7 @@ render exits with 130 and leaves existing output files untouched.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import warnings
@@ -109,6 +110,9 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
     p.add_argument("--workers", type=int, help="threads rendering tiles (default: every core)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="render the tiles on the Dask cluster of this scheduler, e.g. tcp://10.0.0.5:8786 "
+                        "(the `distributed` extra; not with --workers)")
     _scene_options(p)
 
 
@@ -120,9 +124,10 @@ def _maps(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = _load(args)
-    result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
-                    seed=args.seed, width=args.width, height=args.height, workers=args.workers,
-                    optimal=True, progress=not args.quiet)
+    with _executor(args) as executor:
+        result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
+                        seed=args.seed, width=args.width, height=args.height, workers=args.workers,
+                        executor=executor, optimal=True, progress=not args.quiet)
     film.write_png(out / "image.png", result.image)
     film.write_png(out / "fig1_regions.png", region_colours(result.maps["fig1_regions"]), exposure=0.0)
     film.write_png(out / "fig3_share.png", result.maps["fig3_share"][..., None].repeat(3, axis=2), exposure=0.0)
@@ -144,9 +149,10 @@ def _render(args) -> None:
         if path is not None and not Path(path).parent.is_dir():  # fail before a long render
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
     scene = _load(args)
-    result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
-                    seed=args.seed, width=args.width, height=args.height, workers=args.workers,
-                    progress=not args.quiet, verify=args.verify)
+    with _executor(args) as executor:
+        result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
+                        seed=args.seed, width=args.width, height=args.height, workers=args.workers,
+                        executor=executor, progress=not args.quiet, verify=args.verify)
     film.write_exr(args.out, result.image)
     if args.png:
         film.write_png(args.png, result.image, args.exposure)
@@ -159,6 +165,23 @@ def _render(args) -> None:
         from .verify import summary_line
 
         print(summary_line(s["verify"]))
+
+
+@contextlib.contextmanager
+def _executor(args):
+    """None (threads of this process), or a Dask client of ``--scheduler`` (closed after)."""
+    if args.scheduler is None:
+        yield None
+        return
+    if args.workers is not None:
+        raise ValueError("pass --workers or --scheduler, not both: the cluster's workers render the tiles")
+    from .cluster import connect
+
+    client = connect(args.scheduler)
+    try:
+        yield client
+    finally:
+        client.close()
 
 
 def benchmarks_dir() -> Path:

@@ -66,7 +66,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
     stochastic pre-pass). Tiles run on ``workers`` threads of this process (default: every
     core; 1 renders in the calling thread), or on ``executor``, any
-    ``concurrent.futures.Executor`` (not both). ``optimal`` adds Table II's optimal shares
+    ``concurrent.futures.Executor`` or a ``dask.distributed.Client`` (``cluster.py``; not both). ``optimal`` adds Table II's optimal shares
     and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
     extra Lightcuts render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``,
     the measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
@@ -198,6 +198,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "tile_memory_bytes_max": counters["memory_bytes"],
         "workers": counters["workers"],
         "executor": counters["executor"],
+        **({"cluster": counters["cluster"]} if "cluster" in counters else {}),
     }
 
 
@@ -283,8 +284,9 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
         workers = getattr(executor, "_max_workers", None) or workers
     workers = min(workers, len(planned))
     t0 = time.perf_counter()
+    report: dict = {}  # what a cluster's dispatch adds: workers used, data shipped
     with tqdm(total=len(planned), desc=f"{shared.method} {scene.name}", unit="tile", disable=not progress) as bar:
-        for k, value, arrays, stats in tiles.run(shared, planned, points, workers, executor):
+        for k, value, arrays, stats in tiles.run(shared, planned, points, workers, executor, report):
             index = planned[k].gather
             radiance[index] = value
             for name, a in arrays.items():
@@ -301,4 +303,5 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = workers
     counters["executor"] = "threads" if executor is None else type(executor).__name__
+    counters.update(report)
     return radiance, per_point, counters

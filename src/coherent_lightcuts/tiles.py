@@ -177,14 +177,21 @@ def render_tile(shared: SharedRender, task: TileTask):
 
 
 def run(shared: SharedRender, tiles: list[Tile], points: GatherPoints, workers: int,
-        executor: Executor | None = None):
+        executor: Executor | None = None, report: dict | None = None):
     """Yields each tile's result as it finishes.
 
-    ``executor`` None: ``workers`` threads of a pool owned by this call (1: in this thread).
+    ``executor`` None: ``workers`` threads of a pool owned by this call (1: in this thread);
+    a ``dask.distributed.Client``: the tiles are tasks on its cluster (``cluster.py``), which
+    puts what the statistics add into ``report``.
     At most ``IN_FLIGHT`` tasks per worker are handed out at a time. A failed tile raises
     ``RenderError`` naming it and its cause; the other tiles stop. On Ctrl-C (or the caller
     closing the generator) the tiles stop within a wave.
     """
+    from . import cluster
+
+    if cluster.is_client(executor):
+        yield from cluster.run(executor, shared, tiles, points, {} if report is None else report)
+        return
     if executor is None and (workers == 1 or len(tiles) <= 1):
         for tile in tiles:
             yield _checked(lambda t=tile: render_tile(shared, t.task(points)), tile)

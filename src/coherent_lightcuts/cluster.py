@@ -1,0 +1,397 @@
+"""Tiles on a Dask cluster: ``render(scene, executor=client)`` with a ``dask.distributed.Client``.
+
+A Client is not a ``concurrent.futures.Executor`` (its futures live on a scheduler, its
+workers are other processes, perhaps other machines), so it has this dispatch of its own.
+``distributed`` is imported only here, and this module only when a Client is given.
+
+What goes over the network for one render (measured: ``stats["cluster"]``):
+
+- the scene's triangles (vertices, faces: 24 B per triangle and 12 B per vertex), scattered
+  to every worker once per loaded scene and client, and kept there for its next renders
+  while this process holds them (the ``KEPT`` most recent);
+- the VPLs and light trees, likewise once per scene and seed (keyed by their content);
+- per tile, its ``tiles.TileTask`` (the tile's gather points, about 60 B per pixel) and the
+  render's settings (method, materials, cut settings: under 1 KB); back, the tile's radiance
+  and per-point arrays.
+
+Each worker process builds the embree BVH once per scene (``tiles._TRACERS``) and keeps it
+and the trees across the tiles of a render and across renders of the scene. Workers read
+nothing from disk: they need the same version of this package (checked before the first
+render), not the scene's data directory. Shipping the scene is much cheaper than having
+every worker load it and build the VPLs and trees again (``benchmarks/distributed.py``
+measures both).
+
+Faults: a worker that dies has its tiles rerun elsewhere by the scheduler (and the tiles
+whose results it held); a scene part lost with the last worker that held it is scattered
+again. Tiles are deterministic, so the image is the same. A scheduler that cannot be reached,
+or one without workers, fails within Dask's connect timeout
+(``distributed.comm.timeouts.connect``, default 30 s; e.g. the environment variable
+``DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=120s``). Ctrl-C (or any failure) cancels the
+render's tasks on the scheduler and sets its stop flag on every worker, so running tiles
+stop within a wave of shadow rays.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import pickle
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from . import tiles
+from .errors import RenderError
+
+#: Scene parts (triangles; VPLs and trees) this process keeps on each cluster for later
+#: renders, per kind: a turntable or a settings sweep of one scene ships it once.
+KEPT = 2
+
+#: The SharedRender fields that travel as scene parts; every other field (but the tracer
+#: and the stop flag, which stay in their process) is the render's small settings.
+_GEOMETRY = ("token", "vertices", "faces")
+_LIGHTS = ("vpls", "trees")
+_LOCAL = ("tracer", "stop")
+
+#: Prefix of the keys of a render's tile tasks on the scheduler (its dashboard shows them).
+KEY_PREFIX = "coherent-lightcuts-tile"
+
+
+def is_client(executor) -> bool:
+    """Is ``executor`` a ``distributed.Client``? (Without importing distributed: a Client
+    exists only if distributed was imported.)"""
+    import sys
+
+    module = sys.modules.get("distributed")
+    return module is not None and isinstance(executor, module.Client)
+
+
+def connect(address: str, timeout: float | None = None):
+    """A ``distributed.Client`` of the scheduler at ``address`` (e.g. ``tcp://10.0.0.5:8786``),
+    or a ``RenderError`` in one line if it cannot be reached within ``timeout`` seconds
+    (default: Dask's ``distributed.comm.timeouts.connect``)."""
+    import asyncio
+
+    distributed = _import_distributed()
+    timeout = _connect_timeout() if timeout is None else timeout
+
+    async def probe():  # a Client that fails to connect prints tracebacks when collected: look first
+        comm = await distributed.comm.connect(address, timeout=timeout)
+        await comm.close()
+
+    try:
+        asyncio.run(probe())
+        return distributed.Client(address, timeout=timeout, set_as_default=False)
+    except ValueError as e:
+        raise RenderError(f"{address!r} is not a Dask scheduler address: {_one_line(e)}") from e
+    except (OSError, TimeoutError) as e:
+        raise RenderError(f"no Dask scheduler answered at {address} within {timeout:g} s (start one with "
+                          f"`dask scheduler`; wait longer with DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=60s)") from e
+
+
+# ----------------------------------------------------------------------------- the workers' side
+@dataclass(frozen=True)
+class _Geometry:
+    token: str
+    vertices: np.ndarray  # (v, 3) float32, metres
+    faces: np.ndarray  # (f, 3) int32
+
+
+@dataclass(frozen=True)
+class _Lights:
+    vpls: object  # vpl.VPLSet
+    trees: list
+
+
+#: Stop flags of the renders whose tiles this worker process ran, by render id (the most
+#: recent ``_STOPS_KEPT``): set by ``_stop`` through ``Client.run``.
+_STOPS: OrderedDict[str, threading.Event] = OrderedDict()
+_STOPS_LOCK = threading.Lock()
+_STOPS_KEPT = 64
+
+
+def _stop_flag(render_id: str) -> threading.Event:
+    with _STOPS_LOCK:
+        if render_id not in _STOPS:
+            _STOPS[render_id] = threading.Event()
+            while len(_STOPS) > _STOPS_KEPT:
+                _STOPS.popitem(last=False)
+        return _STOPS[render_id]
+
+
+def _stop(render_id: str) -> None:
+    _stop_flag(render_id).set()
+
+
+def _tile(geometry: _Geometry, lights: _Lights, settings: dict, task: tiles.TileTask, render_id: str,
+          code: str):
+    """The task a worker runs: one tile, with the scene parts it holds. Returns the tile's
+    result (``tiles.render_tile``) and the worker's address. ``code``: the client's
+    ``fingerprint()`` (a worker that joined after the check runs the same code, or fails)."""
+    from distributed import get_worker
+
+    if code != fingerprint():
+        raise RuntimeError(f"this worker runs coherent_lightcuts {fingerprint()}, the client {code}: "
+                           f"install the same version on every machine")
+    shared = tiles.SharedRender(**settings, vertices=geometry.vertices, faces=geometry.faces,
+                                token=geometry.token, vpls=lights.vpls, trees=lights.trees,
+                                stop=_stop_flag(render_id))
+    return tiles.render_tile(shared, task), get_worker().address
+
+
+def fingerprint() -> str:
+    """This package's version and a digest of its code (Python sources and the compiled
+    core): workers and the client must run the same, or images could differ silently."""
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        from . import __version__, _core
+
+        digest = hashlib.sha256()
+        package = Path(__file__).parent
+        for path in sorted(package.glob("*.py")) + [Path(_core.__file__)]:
+            digest.update(path.name.encode() + b"\0" + path.read_bytes())
+        _FINGERPRINT = f"{__version__} ({digest.hexdigest()[:12]})"
+    return _FINGERPRINT
+
+
+_FINGERPRINT: str | None = None
+
+
+def _prepare_worker() -> str:
+    """Run on each worker before its first tile: import what tiles unpickle and run (so that
+    the imports are not counted as shipping), and say which code the worker runs."""
+    from . import light_tree, reference  # noqa: F401
+
+    return fingerprint()
+
+
+# ----------------------------------------------------------------------------- the client's side
+#: How often the scene parts may be shipped again within one render (each time the last
+#: worker holding one died) before the render gives up.
+_RESHIPS = 3
+
+
+def run(client, shared: tiles.SharedRender, planned: list[tiles.Tile], points, report: dict):
+    """Yields each tile's result as it finishes on the cluster of ``client``, like
+    ``tiles.run``; fills ``report`` with what the statistics add (``workers``, ``executor``,
+    ``cluster``: the workers used, the time and bytes shipped)."""
+    t0 = time.perf_counter()
+    _check_workers(client)
+    dispatch = _Dispatch(client, shared, points)
+    dispatch.time_check = time.perf_counter() - t0
+    yield from dispatch.run(planned)
+    report.update(workers=len(dispatch.workers_used), executor="dask", cluster=dispatch.figures())
+
+
+class _Dispatch:
+    """One render's tiles on the cluster: at most ``tiles.IN_FLIGHT`` tasks per worker thread
+    at a time (only those hold copies of their gather points, here and on the scheduler)."""
+
+    def __init__(self, client, shared: tiles.SharedRender, points):
+        self.client, self.points = client, points
+        self.render_id = uuid.uuid4().hex[:16]
+        self.parts = _Parts(client, shared)
+        self.settings = {f.name: getattr(shared, f.name) for f in fields(shared)
+                         if f.name not in _GEOMETRY + _LIGHTS + _LOCAL}
+        self.code = fingerprint()
+        self.futures: dict = {}  # future -> (tile, the scene-part futures it reads)
+        self.workers_used: set[str] = set()
+        self.time_check = self.time_submit = self.time_fetch = 0.0
+        self.tiles = self.bytes_tiles = self.bytes_results = self.resubmitted = 0
+        self._threads, self._threads_at = 1, -float("inf")
+
+    def run(self, planned: list[tiles.Tile]):
+        from distributed import as_completed
+
+        self.tiles = len(planned)
+        queue = iter(planned)
+        finished = False
+        try:
+            pending = as_completed([self.submit(t) for t in itertools.islice(queue, self.in_flight())],
+                                   loop=self.client.loop)
+            for future in pending:
+                result = self.result(future, pending)
+                for tile in itertools.islice(queue, max(0, self.in_flight() - len(self.futures))):
+                    pending.add(self.submit(tile))  # keep the workers fed
+                if result is not None:
+                    yield result
+            finished = True
+        finally:
+            if not finished:  # Ctrl-C, a failed tile, or the caller gave up: stop the rest on the cluster
+                _cancel(self.client, list(self.futures), self.render_id)
+
+    def submit(self, tile: tiles.Tile):
+        t0 = time.perf_counter()
+        task = tile.task(self.points)
+        used = (self.parts.geometry, self.parts.lights)
+        future = self.client.submit(_tile, *used, self.settings, task, self.render_id, self.code, pure=False,
+                                    key=f"{KEY_PREFIX}-{self.render_id}-{tile.index}-{self.parts.version}")
+        self.futures[future] = tile, used
+        self.bytes_tiles += _pickled_size((self.settings, task))
+        self.time_submit += time.perf_counter() - t0
+        return future
+
+    def result(self, future, pending):
+        """The tile's result; None if it was submitted again (its scene part was lost)."""
+        tile, used = self.futures.pop(future)
+        t0 = time.perf_counter()
+        try:
+            result, worker = future.result()
+        except Exception as e:  # noqa: BLE001 - a failed tile fails the render, naming the tile
+            if any(p.status != "finished" for p in used) and self.parts.version < _RESHIPS:
+                self.parts.ship_lost()  # a scene part died with the last worker holding it
+                pending.add(self.submit(tile))
+                self.resubmitted += 1
+                return None
+            raise RenderError(f"{tile.describe()} failed on the Dask cluster: {type(e).__name__}: "
+                              f"{_one_line(e)}") from e
+        finally:
+            future.release()  # the result may leave the worker's memory
+        self.time_fetch += time.perf_counter() - t0
+        self.workers_used.add(worker)
+        self.bytes_results += _pickled_size(result)
+        return result
+
+    def in_flight(self) -> int:
+        """Tasks to keep on the cluster: ``IN_FLIGHT`` per worker thread (asked every 2 s:
+        workers come and go)."""
+        if time.monotonic() - self._threads_at > 2.0:
+            self._threads = max(1, sum(self.client.nthreads().values()))
+            self._threads_at = time.monotonic()
+        return tiles.IN_FLIGHT * self._threads
+
+    def figures(self) -> dict:
+        return {
+            "scheduler": self.client.scheduler.address,
+            "workers_used": sorted(self.workers_used),
+            "tiles": self.tiles,
+            "tiles_resubmitted": self.resubmitted,
+            "time_check_s": self.time_check,
+            "time_ship_s": self.parts.time_s + self.time_submit,
+            "time_fetch_s": self.time_fetch,
+            "bytes_shipped": {"scene": self.parts.bytes, "tiles": self.bytes_tiles, "results": self.bytes_results},
+            "scene_reused": self.parts.reused,
+        }
+
+
+def _cancel(client, futures: list, render_id: str) -> None:
+    """Forget the render's tasks on the scheduler, and stop its running tiles (a running task
+    cannot be cancelled in Dask: its worker sets the render's stop flag, seen within a wave)."""
+    try:
+        client.cancel(futures)
+        client.run(_stop, render_id, on_error="ignore")
+    except Exception:  # noqa: BLE001 - the scheduler is gone: nothing is left running there
+        pass
+
+
+class _Parts:
+    """The futures of the scene parts that tiles of this render read, scattered to every
+    worker unless this process already holds them on this cluster."""
+
+    def __init__(self, client, shared: tiles.SharedRender):
+        self._client = client
+        self._values = {
+            "geometry": (shared.token, _Geometry(*(getattr(shared, n) for n in _GEOMETRY))),
+            "lights": (None, _Lights(*(getattr(shared, n) for n in _LIGHTS))),
+        }
+        self.time_s, self.bytes, self.reused = 0.0, 0, {}
+        self.version = 0  # how often parts were shipped again in this render
+        self._futures = {kind: self._get(kind) for kind in self._values}
+
+    @property
+    def geometry(self):
+        return self._futures["geometry"]
+
+    @property
+    def lights(self):
+        return self._futures["lights"]
+
+    def ship_lost(self) -> None:
+        """Scatter again the parts whose every replica was lost (their workers died)."""
+        if any(f.status != "finished" for f in self._futures.values()):
+            self.version += 1
+        for kind, future in self._futures.items():
+            if future.status != "finished":
+                _shipped(self._client).pop(future.key, None)
+                self._futures[kind] = self._get(kind)
+
+    def _get(self, kind: str):
+        from dask.base import tokenize
+
+        t0 = time.perf_counter()
+        name, value = self._values[kind]
+        key = f"coherent-lightcuts-{kind}-{name or tokenize(value)}" + (f"-{self.version}" if self.version else "")
+        kept = _shipped(self._client)
+        future = kept.get(key)
+        self.reused[kind] = future is not None and future.status == "finished"
+        if self.reused[kind]:
+            kept.move_to_end(key)
+        else:
+            future = self._client.scatter({key: value}, broadcast=True, hash=False)[key]
+            kept[key] = future
+            same_kind = [k for k in kept if k.startswith(f"coherent-lightcuts-{kind}-")]
+            for old in same_kind[:-KEPT]:
+                kept.pop(old).release()
+            self.bytes += _pickled_size(value) * len(self._client.scheduler_info(n_workers=-1)["workers"])
+        self.time_s += time.perf_counter() - t0
+        return future
+
+
+#: Scene parts on each cluster, by client id: key -> future (holding it keeps it there).
+_SHIPPED: dict[str, OrderedDict] = {}
+
+
+def _shipped(client) -> OrderedDict:
+    return _SHIPPED.setdefault(client.id, OrderedDict())
+
+
+def _check_workers(client) -> None:
+    """At least one worker within the connect timeout, each running this package's code."""
+    distributed = _import_distributed()
+    timeout = _connect_timeout()
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except (TimeoutError, distributed.TimeoutError, OSError) as e:
+        raise RenderError(f"the Dask scheduler at {client.scheduler.address} has no workers after {timeout:g} s "
+                          f"(start some with `dask worker {client.scheduler.address}`; wait longer with "
+                          f"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=60s)") from e
+    mine = fingerprint()
+    theirs = client.run(_prepare_worker, on_error="return")
+    wrong = {w: v for w, v in theirs.items() if v != mine}
+    if wrong:
+        worker, value = next(iter(wrong.items()))
+        found = f"{type(value).__name__}: {_one_line(value)}" if isinstance(value, BaseException) else value
+        raise RenderError(f"Dask worker {worker} (and {len(wrong) - 1} more) does not run this process's "
+                          f"coherent_lightcuts {mine}: it has {found}; install the same version on every machine")
+
+
+def _pickled_size(obj) -> int:
+    """Bytes of ``obj`` pickled as Dask sends it (protocol 5, arrays out of band, not copied)."""
+    buffers: list[pickle.PickleBuffer] = []
+    head = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    return len(head) + sum(b.raw().nbytes for b in buffers)
+
+
+def _connect_timeout() -> float:
+    import dask.config
+    from dask.utils import parse_timedelta
+
+    return float(parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), default="s"))
+
+
+def _import_distributed():
+    try:
+        import distributed
+    except ImportError as e:
+        raise RenderError('rendering on a Dask cluster needs Dask\'s distributed: '
+                          'pip install "coherent_lightcuts[distributed]"') from e
+    return distributed
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split())

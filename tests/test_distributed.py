@@ -1,0 +1,212 @@
+"""Tiles on a Dask cluster (``cluster.py``): one ``distributed.LocalCluster`` of two worker
+processes for the module (it takes seconds to start), against renders on local threads.
+
+What must hold: the image, maps and statistics are the local render's, bit for bit (times
+and the dispatch's own figures aside), also when a worker dies in the middle of a render;
+each worker keeps one tracer per scene across tiles and renders, and a second render ships
+no scene data; Ctrl-C cancels the render's tasks on the scheduler and stops its running
+tiles; an unreachable scheduler, one without workers, and a missing ``distributed`` each
+give one clear line (the CLI: exit status 2).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import RenderError, cli, cluster, load_scene, render, tiles
+
+#: Statistics that may differ between a cluster render and a local one: times, and what
+#: ran the tiles.
+DISPATCH = {"workers", "executor", "cluster", "reused", "shadow_rays_per_s_per_core"}
+
+
+@pytest.fixture(scope="module")
+def client():
+    distributed = pytest.importorskip("distributed", reason="the `distributed` extra is not installed "
+                                                            '(pip install ".[distributed]")')
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  silence_logs=40) as local, distributed.Client(local, set_as_default=False) as c:
+        yield c
+
+
+@pytest.fixture
+def two_workers(client):
+    """The module's client once both workers are up (a test may have killed one)."""
+    client.wait_for_workers(2, timeout=120)
+    return client
+
+
+def assert_same_render(remote, local):
+    assert remote.image.tobytes() == local.image.tobytes()
+    assert remote.maps.keys() == local.maps.keys()
+    for name in local.maps:
+        assert remote.maps[name].tobytes() == local.maps[name].tobytes(), name
+    same = {k for k in local.stats if "time_" not in k and k not in DISPATCH}
+    assert {k: remote.stats[k] for k in same} == {k: local.stats[k] for k in same}
+
+
+def test_a_cluster_render_is_the_local_render_and_ships_the_scene_once(two_workers):
+    """Coherent Lightcuts with the optimal Table II figures (a second, Lightcuts render with
+    per-pixel regions, also on the cluster); then again: nothing of the scene is shipped,
+    and each worker still has the one tracer it built for the scene."""
+    scene = load_scene("cornell")
+    settings = dict(method="coherent", width=128, height=64, optimal=True)
+    local = render(scene, workers=1, **settings)
+    first = render(scene, executor=two_workers, **settings)
+    assert_same_render(first, local)
+    info = first.stats["cluster"]
+    assert first.stats["executor"] == "dask"
+    assert set(info["workers_used"]) <= set(two_workers.scheduler_info()["workers"]) and first.stats["workers"] >= 1
+    geometry = scene.geometry.vertices.nbytes + scene.geometry.faces.nbytes
+    assert info["bytes_shipped"]["scene"] >= 2 * geometry  # broadcast: a copy on each worker
+    tracers = two_workers.run(lambda: {t: id(v) for t, v in tiles._TRACERS.items()})
+
+    again = render(scene, executor=two_workers, **settings)
+    assert_same_render(again, local)
+    assert again.stats["cluster"]["bytes_shipped"]["scene"] == 0
+    assert again.stats["cluster"]["scene_reused"] == {"geometry": True, "lights": True}
+    assert two_workers.run(lambda: {t: id(v) for t, v in tiles._TRACERS.items()}) == tracers
+    token = scene._derived.get("geometry_token", None, lambda: None)[0]
+    assert all(token in tracers[w] for w in info["workers_used"]), (token, tracers)
+
+
+def test_brute_force_on_the_cluster_is_the_local_brute_force(two_workers):
+    scene = load_scene("shirley6")
+    local = render(scene, method="brute", width=64, height=48, workers=2)
+    assert_same_render(render(scene, method="brute", width=64, height=48, executor=two_workers), local)
+
+
+def _dies_once(real, marker: str, geometry, lights, settings, task, *rest):
+    """The tile task, but the worker running tile 1 first exits its process (as a crash or
+    the OOM killer would); ``marker`` makes it happen once."""
+    if task.index == 1 and not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(1)
+    return real(geometry, lights, settings, task, *rest)
+
+
+def test_a_worker_that_dies_mid_render_has_its_tiles_rerun_and_the_image_is_the_same(two_workers, tmp_path,
+                                                                                   monkeypatch):
+    import cloudpickle
+
+    scene = load_scene("cornell")
+    local = render(scene, method="lightcuts", width=160, height=120, workers=1)
+    marker = tmp_path / "died"
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this file
+    try:
+        monkeypatch.setattr(cluster, "_tile", functools.partial(_dies_once, cluster._tile, str(marker)))
+        remote = render(scene, method="lightcuts", width=160, height=120, executor=two_workers)
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    assert marker.exists(), "no worker died: the test tested nothing"
+    assert_same_render(remote, local)
+
+
+def test_ctrl_c_cancels_the_render_on_the_cluster_and_stops_its_running_tiles(two_workers, monkeypatch):
+    """A real SIGINT, 0.2 s after the first tile came back, of a render of 24 tiles."""
+    scene = load_scene("shirley6")
+    two_workers.run(lambda: cluster._STOPS.clear())
+    real_run = cluster.run
+
+    def interrupted_after_one_tile(*args):
+        for k, result in enumerate(real_run(*args)):
+            if k == 0:
+                threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT)).start()
+            yield result
+
+    monkeypatch.setattr(cluster, "run", interrupted_after_one_tile)
+    with pytest.raises(KeyboardInterrupt):
+        render(scene, method="brute", width=192, height=128, executor=two_workers)
+        time.sleep(5)  # the render ended before the signal: fail below, not in the next test
+
+    def tile_tasks(dask_scheduler):
+        return [str(k) for k in dask_scheduler.tasks if str(k).startswith(cluster.KEY_PREFIX)]
+
+    def busy(dask_worker):
+        return len(dask_worker.state.executing)
+
+    deadline = time.monotonic() + 30
+    while (two_workers.run_on_scheduler(tile_tasks) or any(two_workers.run(busy).values())) \
+            and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert two_workers.run_on_scheduler(tile_tasks) == []
+    assert not any(two_workers.run(busy).values())
+    flags = two_workers.run(lambda: [e.is_set() for e in cluster._STOPS.values()])
+    assert any(flags.values()) and all(all(f) for f in flags.values()), flags
+
+
+def test_a_scheduler_without_workers_is_one_clear_error(client):
+    import dask
+    import distributed
+
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as empty, \
+            distributed.Client(empty, set_as_default=False) as c, \
+            dask.config.set({"distributed.comm.timeouts.connect": "1s"}), \
+            pytest.raises(RenderError, match=r"^the Dask scheduler at \S+ has no workers after 1 s \(start some "
+                                             r"with `dask worker \S+`"):
+        render(load_scene("cornell"), method="brute", width=8, height=6, executor=c)
+
+
+def _unused_address() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+def test_an_unreachable_scheduler_is_one_line_and_exit_status_2(client, tmp_path, capsys):
+    import dask
+
+    address = _unused_address()
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        with pytest.raises(RenderError, match=f"^no Dask scheduler answered at {address} within 1 s"):
+            cluster.connect(address)
+        capsys.readouterr()
+        status = cli.main(["render", "cornell", "--width", "8", "--height", "6", "--scheduler", address,
+                           "--out", str(tmp_path / "out.exr"), "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert err.startswith(f"coherent-lightcuts: error: no Dask scheduler answered at {address} within 1 s")
+    assert err.count("\n") == 1, err
+    assert not (tmp_path / "out.exr").exists()
+    assert cli.main(["render", "cornell", "--scheduler", "127.0.0.1", "--out", str(tmp_path / "o.exr")]) == 2
+    assert "'127.0.0.1' is not a Dask scheduler address: missing port number" in capsys.readouterr().err
+
+
+def test_the_command_line_renders_on_the_cluster(two_workers, tmp_path, capsys):
+    from coherent_lightcuts import film
+
+    args = ["render", "cornell", "--method", "lightcuts", "--width", "64", "--height", "48", "--quiet"]
+    assert cli.main([*args, "--out", str(tmp_path / "local.exr"), "--workers", "1"]) == 0
+    address = two_workers.scheduler.address
+    assert cli.main([*args, "--out", str(tmp_path / "remote.exr"), "--scheduler", address]) == 0
+    assert film.read_exr(tmp_path / "remote.exr").tobytes() == film.read_exr(tmp_path / "local.exr").tobytes()
+    capsys.readouterr()
+    assert cli.main([*args, "--out", str(tmp_path / "x.exr"), "--scheduler", address, "--workers", "2"]) == 2
+    assert "pass --workers or --scheduler, not both" in capsys.readouterr().err
+
+
+def test_without_the_distributed_extra_the_error_says_what_to_install(monkeypatch, tmp_path, capsys):
+    """Runs whether or not the extra is installed: an import of ``distributed`` that fails."""
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(RenderError, match=r'needs Dask\'s distributed: pip install "coherent_lightcuts\[distributed\]"'):
+        cluster.connect("tcp://127.0.0.1:8786")
+    assert cli.main(["render", "cornell", "--scheduler", "tcp://127.0.0.1:8786",
+                     "--out", str(tmp_path / "o.exr")]) == 2
+    assert "pip install" in capsys.readouterr().err
+    assert not cluster.is_client(object())
+
+
+def test_a_worker_running_other_code_is_refused_by_name(two_workers, monkeypatch):
+    monkeypatch.setattr(cluster, "_FINGERPRINT", "0.0.0 (not-this-one)")
+    with pytest.raises(RenderError, match=r"^Dask worker tcp://\S+ \(and 1 more\) does not run this process's "
+                                          r"coherent_lightcuts 0.0.0 \(not-this-one\): it has \d"):
+        render(load_scene("cornell"), method="brute", width=8, height=6, executor=two_workers)
