@@ -111,6 +111,39 @@ def test_a_worker_that_dies_mid_render_has_its_tiles_rerun_and_the_image_is_the_
     assert_same_render(remote, local)
 
 
+def _every_worker_dies_once(real, folder: str, deaths: int, geometry, lights, settings, task, *rest):
+    """The tile task, but each worker process exits on its first tile until ``deaths`` have:
+    with two workers, both die at once and the scene parts scattered to them are lost."""
+    first = os.path.join(folder, f"seen-{os.getpid()}")
+    if not os.path.exists(first):
+        open(first, "w").close()
+        for k in range(deaths):
+            try:
+                os.close(os.open(os.path.join(folder, f"death-{k}"), os.O_CREAT | os.O_EXCL))
+            except FileExistsError:
+                continue
+            os._exit(1)
+    return real(geometry, lights, settings, task, *rest)
+
+
+def test_when_every_worker_dies_the_scene_is_shipped_again_and_the_image_is_the_same(two_workers, tmp_path,
+                                                                                    monkeypatch):
+    import cloudpickle
+
+    scene = load_scene("cornell")
+    local = render(scene, method="lightcuts", width=128, height=64, workers=1)
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        monkeypatch.setattr(cluster, "_tile", functools.partial(_every_worker_dies_once, cluster._tile,
+                                                                str(tmp_path), 2))
+        remote = render(scene, method="lightcuts", width=128, height=64, executor=two_workers)
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    assert sorted(p.name for p in tmp_path.glob("death-*")) == ["death-0", "death-1"]
+    assert remote.stats["cluster"]["tiles_resubmitted"] >= 1
+    assert_same_render(remote, local)
+
+
 def test_ctrl_c_cancels_the_render_on_the_cluster_and_stops_its_running_tiles(two_workers, monkeypatch):
     """A real SIGINT, 0.2 s after the first tile came back, of a render of 24 tiles."""
     scene = load_scene("shirley6")
