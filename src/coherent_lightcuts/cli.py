@@ -19,7 +19,8 @@ from .errors import RenderError, SceneError, SceneWarning
 PROG = "coherent-lightcuts"
 #: ``bench`` names and the scripts of the repository's ``benchmarks/`` folder they run.
 BENCHMARKS = {"table1": "paper_tables.py", "table2": "paper_tables.py", "tradeoff": "tradeoff.py",
-              "scaling": "scaling.py", "convergence": "vpl_convergence.py", "peer": "peer.py"}
+              "scaling": "scaling.py", "convergence": "vpl_convergence.py", "peer": "peer.py",
+              "distributed": "distributed.py"}
 #: Scripts that plot (matplotlib: the ``notebooks`` extra).
 PLOTTING = {"tradeoff.py", "scaling.py", "vpl_convergence.py", "peer.py"}
 
@@ -215,6 +216,9 @@ def _bench(args) -> None:
     if script.name in PLOTTING and importlib.util.find_spec("matplotlib") is None:
         raise FileNotFoundError(f"{script.name} plots with matplotlib, which is not installed: "
                                 f"pip install \"coherent_lightcuts[notebooks]\" (or matplotlib)")
+    if script.name == "distributed.py" and importlib.util.find_spec("distributed") is None:
+        raise FileNotFoundError(f"{script.name} runs a Dask cluster, and Dask's distributed is not installed: "
+                                f"pip install \"coherent_lightcuts[distributed]\"")
     argv = [str(script), *(["--out", args.out] if args.out else []), *(["--quick"] if args.quick else []),
             *(["--quiet"] if args.quiet else []), *args.script_args]
     saved = sys.argv

@@ -66,8 +66,8 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
     stochastic pre-pass). Tiles run on ``workers`` threads of this process (default: every
     core; 1 renders in the calling thread), or on ``executor``, any
-    ``concurrent.futures.Executor`` or a ``dask.distributed.Client`` (``cluster.py``; not both). ``optimal`` adds Table II's optimal shares
-    and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
+    ``concurrent.futures.Executor`` or a ``dask.distributed.Client`` (``cluster.py``; not
+    both). ``optimal`` adds Table II's optimal shares and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
     extra Lightcuts render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``,
     the measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
     """
