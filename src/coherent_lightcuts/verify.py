@@ -21,17 +21,19 @@ The sample is spread over the image: the gather points, ordered along a Z-order 
 their pixel coordinates (so that a run of the order is a compact patch of the image) and
 rotated by a random offset, are cut into as many runs of (nearly) equal length as pixels
 are asked for, and one point is drawn uniformly from each run. Every gather point is drawn
-with the same probability (the random rotation evens out the runs' lengths), so the sample
-mean, share and quantiles estimate the image's without bias.
+with the same probability (the random rotation evens out the runs' lengths), so the
+sample's mean and share estimate the image's without bias (and its percentiles the image's
+percentiles).
 
 The 95% confidence intervals treat the sample as independent draws: the bias-corrected and
 accelerated (BCa) bootstrap for the mean (e is skewed, a long tail of few large errors, and
-Student's t then covers too rarely at a hundred pixels), Wilson's score interval for the share over a, and the distribution-free interval of
-order statistics (``scipy.stats.quantile_test``) for the 99th percentile; an upper bound
-the sample cannot give is None (JSON null). Stratification
-and drawing without replacement only reduce the true spread, so they err on the wide side
-(markedly only when the sample is a sizeable share of the image). When the sample is the
-whole image, the figures are exact and each interval is its figure.
+Student's t then covers too rarely at a hundred pixels), Wilson's score interval for the
+share over a, and the distribution-free interval of order statistics
+(``scipy.stats.quantile_test``) for the 99th percentile; an upper end the sample cannot
+give is None (JSON null). Stratification and drawing without replacement only reduce the
+true spread, so the intervals err on the wide side (markedly only when the sample is a
+sizeable share of the image). When the sample is the whole image, the figures are exact
+and each interval is its figure.
 """
 
 from __future__ import annotations
