@@ -8,7 +8,7 @@ pixels with L_brute > 0. Results go to OUT/lightcuts.{md,csv} (``--out``, defaul
 benchmarks/results).
 
     python benchmarks/lightcuts.py                       # 640x480, all scenes
-    python benchmarks/lightcuts.py cornell --width 160 --height 120
+    python benchmarks/lightcuts.py cornell-direct --width 160 --height 120
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from coherent_lightcuts.reference import brute_force
 from coherent_lightcuts.render import material_arrays
 from coherent_lightcuts.visibility import Tracer
 
-SCENES = ["cornell", "shirley6", "conference", "conference-diffuse", "statues", "statues-diffuse"]
+SCENES = ["cornell-direct", "shirley6", "conference", "conference-diffuse", "statues", "statues-diffuse"]
 RESULTS = Path(__file__).parent / "results"
 
 

@@ -9,8 +9,8 @@ measured in the same run. Before reporting, both images are checked against each
 (they must agree within the threshold on 99% of the pixels).
 
     python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
-    python benchmarks/paper_tables.py cornell --width 320 --height 240
-    python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell and shirley6
+    python benchmarks/paper_tables.py cornell-direct --width 320 --height 240
+    python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell-direct and shirley6
 
 Writes OUT/table1.{md,csv} and OUT/table2.{md,csv} (OUT: benchmarks/results by default).
 """
@@ -26,10 +26,10 @@ import numpy as np
 from coherent_lightcuts import color, load_scene, render
 
 SCENES = ["shirley6", "conference", "conference-diffuse", "conference-diffuse-gi", "statues",
-          "statues-diffuse", "cornell"]
+          "statues-diffuse", "cornell-direct"]
 RESULTS = Path(__file__).parent / "results"
 SIDES = (16, 8, 4, 2)
-QUICK = {"scenes": ["cornell", "shirley6"], "width": 64, "height": 48}
+QUICK = {"scenes": ["cornell-direct", "shirley6"], "width": 64, "height": 48}
 
 
 def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
@@ -99,12 +99,12 @@ def main(argv: list[str] | None = None) -> None:
     from tqdm.auto import tqdm
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenes", nargs="*", help="default: all seven variants (--quick: cornell shirley6)")
+    p.add_argument("scenes", nargs="*", help="default: all seven variants (--quick: cornell-direct shirley6)")
     p.add_argument("--width", type=int, help="default 640 (--quick: 64)")
     p.add_argument("--height", type=int, help="default 480 (--quick: 48)")
     p.add_argument("--block", type=int, default=16)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell and shirley6")
+    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell-direct and shirley6")
     p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)

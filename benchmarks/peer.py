@@ -27,7 +27,7 @@ rays grazing edges), not noise.
 
     python benchmarks/peer.py                      # conference-diffuse, statues-diffuse, 320x240
     python benchmarks/peer.py --quick              # 64x48, two error settings
-    python benchmarks/peer.py --scenes cornell --width 160 --height 120 --out /tmp/peer
+    python benchmarks/peer.py --scenes cornell-direct --width 160 --height 120 --out /tmp/peer
 
 Needs the ``peers`` extra (``pip install "coherent_lightcuts[peers]"``) and LLVM >= 16
 (Debian: ``apt install libllvm19``). Writes OUT/peer.csv, OUT/peer.md (the summary) and

@@ -32,7 +32,7 @@ scene is both at least as fast and at least as accurate (p99, resp. mean) and be
 
     python benchmarks/tradeoff.py                        # 320x240, three scenes
     python benchmarks/tradeoff.py --quick                # a tiny run (64x48, 2 errors, 2 blocks)
-    python benchmarks/tradeoff.py --scenes cornell --width 160 --height 120 --out /tmp/trade
+    python benchmarks/tradeoff.py --scenes cornell-direct --width 160 --height 120 --out /tmp/trade
 
 Writes OUT/tradeoff.csv and OUT/tradeoff_<scene>.png (OUT: benchmarks/results by default).
 """
@@ -54,7 +54,7 @@ from coherent_lightcuts.render import material_arrays
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import VPLSet
 
-SCENES = ["cornell", "conference-diffuse", "statues-diffuse"]
+SCENES = ["cornell-direct", "conference-diffuse", "statues-diffuse"]
 ERRORS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)
 BLOCKS = (4, 8, 16, 32, 64)
 QUICK = {"width": 64, "height": 48, "errors": (0.02, 0.08), "blocks": (8, 16)}

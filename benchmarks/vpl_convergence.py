@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> None:
     from tqdm.auto import tqdm
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scene", default="cornell")
+    p.add_argument("--scene", default="cornell-direct")
     p.add_argument("--width", type=int, help="default 64 (--quick: 32)")
     p.add_argument("--height", type=int, help="default 48 (--quick: 24)")
     p.add_argument("--counts", type=int, nargs="+", help="VPL counts (default 100 1000 10000 100000)")

@@ -9,7 +9,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from coherent_lightcuts import data, load_scene, render
+from coherent_lightcuts import color, data, load_scene, render
 
 CBOX = "cornell-box/mitsuba-cbox"
 
@@ -66,7 +66,7 @@ def test_cornell_builds_itself_without_data(cornell_fallback):
     (light,) = scene.area_lights
     assert light.vpls == 1000
     np.testing.assert_allclose(light.triangles[..., 1], 0.5483, atol=1e-12)  # 0.5 mm down
-    vpls = scene.vpls()
+    vpls = scene.vpls(indirect_vpls=0)  # the luminaire's (cornell adds 20,000 indirect ones)
     assert vpls.counts()["oriented"] == 1000
     np.testing.assert_allclose(vpls.normal, np.tile([0.0, -1.0, 0.0], (1000, 1)), atol=1e-6)
 
@@ -163,7 +163,7 @@ def test_shirley6_counts():
 
 
 # --------------------------------------------------------------------------- rendering
-@pytest.mark.parametrize("name", ["cornell", "shirley6"])
+@pytest.mark.parametrize("name", ["cornell-direct", "shirley6"])
 def test_small_render(name, no_data_dir):
     result = render(load_scene(name), method="brute", width=32, height=24, workers=1)
     image = result.image
@@ -175,3 +175,46 @@ def test_small_render(name, no_data_dir):
     seen = result.stats["gather_points"]
     assert lit > 0.5 * image.shape[0] * image.shape[1], f"only {lit} pixels are lit"
     assert lit > 0.65 * seen, f"only {lit} of the {seen} pixels that see a surface are lit"
+
+
+# --------------------------------------------------------------------------- cornell with indirect light
+def test_cornell_renders_coherent_with_indirect_light_and_cornell_direct_without():
+    gi, direct = load_scene("cornell"), load_scene("cornell-direct")
+    assert (gi.render.method, gi.render.indirect_vpls, gi.render.min_distance) == ("coherent", 20000, 0.03)
+    assert (direct.render.method, direct.render.indirect_vpls, direct.render.min_distance) == ("coherent", 0, 0.0)
+    assert direct.name == "cornell-direct" and direct.polygons == gi.polygons  # the same box (extends)
+    np.testing.assert_array_equal(direct.geometry.vertices, gi.geometry.vertices)
+    counts = gi.vpls().counts()
+    assert counts["oriented"] == 21000 and counts["indirect"] == 20000
+
+
+def test_cornell_indirect_light_is_smooth_thanks_to_the_clamp():
+    """The ceiling is lit, and smoothly: instant radiosity's artefact is the change of the
+    image from one set of VPLs to another (splotches where a VPL sits near a surface).
+    Between two seeds the clamped image changes by at most 9% of its mean (measured), the
+    unclamped one by 44%, in single pixels near the edges of the box."""
+    scene = load_scene("cornell")
+    direct = render(load_scene("cornell-direct"), width=64, height=48, workers=1).image
+    ceiling = (slice(1, 6), slice(20, 44))  # above the luminaire's rows
+    assert color.luminance(direct)[ceiling].max() == 0  # direct light never reaches it
+    change = {}
+    for min_distance in (0.03, 0.0):
+        y0, y1 = (color.luminance(render(scene, width=64, height=48, workers=1, seed=seed,
+                                         min_distance=min_distance).image) for seed in (0, 1))
+        assert y0[ceiling].min() > 0
+        lit = y0 > 0
+        change[min_distance] = float(np.abs(y0 - y1)[lit].max() / y0[lit].mean())
+    assert change[0.03] < 0.15 and change[0.0] > 2 * change[0.03], change
+
+
+def test_clamped_cuts_stay_within_their_bounds_of_the_clamped_brute_force():
+    """min_distance is applied alike in brute force, estimates and bounds: each pixel's
+    Lightcuts error against the clamped brute force is within its summed cluster bounds."""
+    scene = load_scene("cornell")
+    brute = render(scene, "brute", width=16, height=12, workers=1)
+    cuts = render(scene, "lightcuts", width=16, height=12, workers=1)
+    bound = cuts.maps["error_bound"]
+    assert np.all(np.abs(cuts.image.astype(np.float64) - brute.image) <= bound + 1e-5 * brute.image + 1e-9)
+    unclamped = render(scene, "brute", width=16, height=12, workers=1, min_distance=0.0)
+    assert np.abs(unclamped.image - brute.image).max() > 1e-3 * brute.image.max()  # the clamp changes the sum
+

@@ -94,7 +94,7 @@ def test_render_writes_exr_png_and_stats_matching_the_api(tmp_path, scene_file):
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""  # --quiet: no progress bar
 
-    expected = render(load_scene(scene_file), method="brute", width=40, height=30, workers=1, seed=3)
+    expected = render(load_scene(scene_file), width=40, height=30, workers=1, seed=3)  # the default method
     image = film.read_exr(out)
     assert image.shape == (30, 40, 3)
     assert image.max() > 0
@@ -107,7 +107,7 @@ def test_render_writes_exr_png_and_stats_matching_the_api(tmp_path, scene_file):
 
     s = json.loads(stats.read_text())
     assert DESIGN_KEYS <= set(s), DESIGN_KEYS - set(s)
-    assert (s["method"], s["width"], s["height"], s["polygons"]) == ("brute", 40, 30, 16)
+    assert (s["method"], s["width"], s["height"], s["polygons"]) == ("coherent", 40, 30, 16)
     assert s["vpls"]["omni"] == 1 and s["vpls"]["oriented"] == 64 and s["vpls"]["directional"] == 1
     for key in ("time_total_s", "time_estimate_s", "time_error_s", "time_rest_s"):
         assert isinstance(s[key], float) and s[key] >= 0, key
@@ -335,7 +335,7 @@ def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_pa
 
     out = tmp_path / "bench"
     assert cli.main(["bench", "tradeoff", "--quick", "--quiet", "--out", str(out), "--",
-                     "--scenes", "cornell", "--width", "16", "--height", "12", "--errors", "0.08",
+                     "--scenes", "cornell-direct", "--width", "16", "--height", "12", "--errors", "0.08",
                      "--blocks", "8"]) == 0
     with open(out / "tradeoff.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -343,7 +343,7 @@ def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_pa
     assert all(r["width"] == "16" and r["height"] == "12" for r in rows)
     assert float(rows[0]["rel_err_p99"]) == 0.0 and rows[0]["pareto_p99"] == "True"  # brute force: the reference
     assert rows[3]["samples"] == str(round(float(rows[1]["cut_mean"])))  # equal budget: Lightcuts' mean cut
-    assert (out / "tradeoff_cornell.png").stat().st_size > 0
+    assert (out / "tradeoff_cornell-direct.png").stat().st_size > 0
     assert "tradeoff.csv" in capsys.readouterr().out
 
 

@@ -33,7 +33,7 @@ def _has_data() -> bool:
 
 
 DATA = ["conference", "conference-diffuse", "conference-diffuse-gi", "statues", "statues-diffuse"]
-SCENES = ["cornell", "shirley6"] + [
+SCENES = ["cornell-direct", "shirley6"] + [
     pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")]) for s in DATA]
 
 
@@ -120,7 +120,7 @@ def test_every_pixel_meets_the_lightcuts_criterion_with_per_pixel_bounds(name):
     assert counters["blocks_refined"] > 0, "no block ever shared a refinement: the test saw no coherence"
 
 
-@pytest.mark.parametrize("name", ["cornell", "shirley6"])
+@pytest.mark.parametrize("name", ["cornell-direct", "shirley6"])
 def test_coherent_image_is_within_the_threshold_of_lightcuts(name):
     scene = load_scene(name)
     size = dict(width=48, height=36, workers=1)
@@ -133,7 +133,7 @@ def test_coherent_image_is_within_the_threshold_of_lightcuts(name):
     assert coh.stats["cut_size_mean"] <= 1.1 * lc.stats["cut_size_mean"]
 
 
-@pytest.mark.parametrize("name", ["cornell", "shirley6"])
+@pytest.mark.parametrize("name", ["cornell-direct", "shirley6"])
 def test_block_1_is_exactly_lightcuts(name):
     scene = load_scene(name)
     size = dict(width=40, height=30, workers=1)
@@ -205,7 +205,7 @@ def test_optimal_share_of_a_uniform_block_is_one_and_of_no_common_refinement_is_
 
 
 def test_coherent_is_deterministic_and_independent_of_workers():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     a = render(scene, method="coherent", width=80, height=60, workers=1)
     b = render(scene, method="coherent", width=80, height=60, workers=2)
     assert a.image.tobytes() == b.image.tobytes()
@@ -213,9 +213,9 @@ def test_coherent_is_deterministic_and_independent_of_workers():
 
 
 def test_glossy_blocks_build_cubemaps_and_diffuse_ones_do_not():
-    glossy = render(load_scene("cornell"), method="coherent", width=32, height=24, workers=1)
+    glossy = render(load_scene("cornell-direct"), method="coherent", width=32, height=24, workers=1)
     assert glossy.stats["cubemaps_built"] == 0  # the Cornell box is diffuse
-    s = Setup("cornell", 32, 24)
+    s = Setup("cornell-direct", 32, 24)
     shiny = [m if m.name != "white" else type(m)(m.name, m.diffuse * 0.5, np.full(3, 0.4), 50.0)
              for m in s.scene.materials]
     s.scene.materials[:] = shiny

@@ -370,7 +370,7 @@ def test_one_pixel_a_million_times_brighter_than_the_rest(tmp_path, method):
 # ----------------------------------------------------------------------------- settings
 @pytest.fixture(scope="module")
 def cornell():
-    return load_scene("cornell")
+    return load_scene("cornell-direct")
 
 
 @pytest.mark.parametrize("method", CUT_METHODS)

@@ -303,7 +303,7 @@ def test_executor_and_workers_are_exclusive():
 
     from coherent_lightcuts import load_scene, render
 
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     with ThreadPoolExecutor(2) as pool, pytest.raises(ValueError, match="workers or executor"):
         render(scene, method="brute", width=8, height=6, workers=2, executor=pool)
     with pytest.raises(ValueError, match="executor must be a concurrent.futures.Executor"):
@@ -314,7 +314,7 @@ def test_executor_and_workers_are_exclusive():
 #: The plainest script a new user writes: no __main__ guard, default workers (every core).
 PLAIN_SCRIPT = """
 import coherent_lightcuts as clc
-scene = clc.load_scene("cornell")
+scene = clc.load_scene("cornell-direct")
 result = clc.render(scene, method="coherent", width=96, height=72)
 print(result.image.shape, result.stats["workers"])
 """

@@ -23,7 +23,7 @@ def _has_data() -> bool:
     return d is not None and (d / "conference" / "conference.zip").exists()
 
 
-SMALL = ["cornell", "shirley6"]
+SMALL = ["cornell-direct", "shirley6"]
 DATA = ["conference", "conference-diffuse", "conference-diffuse-gi", "statues", "statues-diffuse"]
 SCENES = SMALL + [pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")])
                   for s in DATA]
@@ -60,7 +60,7 @@ def test_every_pixel_within_the_error_bound_of_brute_force(name):
 
 
 def test_zero_error_reproduces_brute_force():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     size = dict(width=16, height=12, workers=1)
     lc = render(scene, method="lightcuts", error=0.0, max_cut=10**6, **size)
     brute = render(scene, method="brute", **size)
@@ -76,7 +76,7 @@ def test_huge_error_leaves_the_cut_at_the_roots():
 
 
 def test_tighter_threshold_gives_larger_cuts_and_smaller_error():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     size = dict(width=16, height=12, workers=1)
     brute = render(scene, method="brute", **size).image
     previous_cut, previous_err = 0.0, np.inf
@@ -89,14 +89,14 @@ def test_tighter_threshold_gives_larger_cuts_and_smaller_error():
 
 
 def test_max_cut_is_respected():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     lc = render(scene, method="lightcuts", max_cut=5, width=16, height=12, workers=1)
     assert lc.maps["cut_size"].max() <= 5
     assert lc.stats["max_cut_pixels"] == int(np.sum(lc.maps["cut_size"] >= 5))
 
 
 def test_lightcuts_is_deterministic_and_independent_of_workers():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     a = render(scene, method="lightcuts", width=40, height=30, workers=1)
     b = render(scene, method="lightcuts", width=40, height=30, workers=2)
     assert a.image.tobytes() == b.image.tobytes()

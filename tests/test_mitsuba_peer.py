@@ -33,7 +33,7 @@ WIDTH, HEIGHT = 40, 30
 def cornell():
     if UNAVAILABLE:
         pytest.skip(f"Mitsuba peer unavailable: {UNAVAILABLE}")
-    scene = load_scene("cornell").with_resolution(WIDTH, HEIGHT)
+    scene = load_scene("cornell-direct").with_resolution(WIDTH, HEIGHT)
     tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
     points, _ = camera_hits(scene, tracer)
     return scene, tracer, points
@@ -103,6 +103,12 @@ def test_glossy_scene_refused(cornell):
         mitsuba_peer.MitsubaPeer(scene, scene.vpls(seed=0))
 
 
+def test_clamped_scene_refused(cornell):
+    clamped = dataclasses.replace(cornell[0], render=dataclasses.replace(cornell[0].render, min_distance=0.03))
+    with pytest.raises(ValueError, match="min_distance"):
+        mitsuba_peer.MitsubaPeer(clamped, ONE_VPL["omni"])
+
+
 def test_bad_arguments(cornell):
     scene = cornell[0]
     with pytest.raises(ValueError, match="emitters"):
@@ -139,7 +145,7 @@ def test_peer_benchmark_writes_its_rows(cornell, tmp_path):
     spec = importlib.util.spec_from_file_location("peer_benchmark", path)
     peer = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(peer)
-    peer.main(["--scenes", "cornell", "--width", "24", "--height", "18", "--errors", "0.04", "--max-samples", "64",
+    peer.main(["--scenes", "cornell-direct", "--width", "24", "--height", "18", "--errors", "0.04", "--max-samples", "64",
                "--mismatch-vpls", "3", "--out", str(tmp_path), "--quiet"])
     with open(tmp_path / "peer.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -150,7 +156,7 @@ def test_peer_benchmark_writes_its_rows(cornell, tmp_path):
     errors = [float(r["rel_rmse"]) for r in ladder]
     assert errors[-1] < 0.5 * errors[0]
     assert float(rows[-1]["rel_rmse"]) < 0.02
-    assert (tmp_path / "peer_cornell.png").stat().st_size > 0
+    assert (tmp_path / "peer_cornell-direct.png").stat().st_size > 0
     assert "mismatch floor" in (tmp_path / "peer.md").read_text()
 
 

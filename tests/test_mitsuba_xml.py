@@ -93,7 +93,7 @@ def test_cbox_is_the_builtin_cornell_box():
     """cbox.xml describes the box of the built-in scene (its TOML follows that file): the same
     triangles (in millimetres there, metres here), camera, spectra and 0.5 mm luminaire offset.
     The renders of both agree to float rounding (radiance does not depend on the unit)."""
-    ours = load_scene("cornell")
+    ours = load_scene("cornell-direct")
     theirs = load_quietly(cbox_path("cbox.xml"), defines={"res": "64"})
     np.testing.assert_allclose(theirs.geometry.vertices[theirs.geometry.faces] * 1e-3,
                                ours.geometry.vertices[ours.geometry.faces], rtol=0, atol=1e-9)

@@ -806,3 +806,30 @@ def test_zip_member_missing(tmp_path, member, culprits):
         z.writestr("inner/m.ply", ascii_ply(QUAD_V, QUAD_F))
     extra = 'material = "white"' + (f'\nmember = "{member}"' if member else "")
     scene_error(tmp_path, scene_text(meshes=mesh_file("pack.zip", extra)), *culprits)
+
+
+# ----------------------------------------------------------------------------- extends
+def test_extends_merges_over_the_base(tmp_path):
+    (tmp_path / "base").mkdir()
+    write(tmp_path / "base", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "tri.obj")
+    write(tmp_path / "base", scene_text(meshes=mesh_file("tri.obj", 'material = "white"'),
+                                        render="[render]\nerror = 0.05\nseed = 4\n"), "base.toml")
+    variant = write(tmp_path, 'extends = "base/base.toml"\n[render]\nseed = 7\n[materials.white]\ndiffuse = 0.25\n')
+    scene = load_scene(variant)
+    assert (scene.name, scene.render.error, scene.render.seed) == ("scene", 0.05, 7)  # key by key
+    assert scene.materials[0].diffuse.tolist() == [0.25] * 3
+    assert scene.polygons == 1  # the base's tri.obj, relative to the base
+
+
+@pytest.mark.parametrize("text, message", [('extends = "nope.toml"', "not found"), ("extends = 3", "file name"),
+                                           ('extends = "scene.toml"', "a cycle")])
+def test_bad_extends(tmp_path, text, message):
+    with pytest.raises(SceneError, match=message):
+        load_scene(write(tmp_path, text + "\n"))
+
+
+def test_extends_cycle_through_two_files(tmp_path):
+    write(tmp_path, 'extends = "b.toml"\n', "a.toml")
+    write(tmp_path, 'extends = "a.toml"\n', "b.toml")
+    with pytest.raises(SceneError, match="a cycle"):
+        load_scene(tmp_path / "a.toml")

@@ -14,7 +14,7 @@ from coherent_lightcuts.gather import camera_hits
 
 
 def test_the_plan_covers_every_gather_point_once_in_whole_squares():
-    scene = load_scene("cornell").with_resolution(150, 70)
+    scene = load_scene("cornell-direct").with_resolution(150, 70)
     points, _ = camera_hits(scene, scene.tracer())
     planned = tiles.plan(points, 150, 70, 32)
     gathered = np.concatenate([t.gather for t in planned])
@@ -47,13 +47,13 @@ def test_at_most_in_flight_tasks_per_worker_exist_at_once(monkeypatch):
 
     monkeypatch.setattr(tiles.Tile, "task", task)
     monkeypatch.setattr(tiles, "render_tile", render_tile)
-    result = render(load_scene("cornell"), method="brute", width=256, height=128, workers=2)  # 32 tiles
+    result = render(load_scene("cornell-direct"), method="brute", width=256, height=128, workers=2)  # 32 tiles
     assert result.stats["workers"] == 2
     assert alive[0] == 0 and 2 <= peak[0] <= tiles.IN_FLIGHT * 2, peak
 
 
 def test_the_shared_render_pickles_without_tracer_or_stop_flag():
-    scene = load_scene("cornell")
+    scene = load_scene("cornell-direct")
     render(scene, method="lightcuts", width=8, height=6, workers=1)
     shared = tiles.SharedRender("lightcuts", {}, scene.vpls(), scene.light_trees(), None, 0.0, 8, 16, False,
                                 scene.tracer().vertices, scene.tracer().faces, token="t" * 32, tracer=scene.tracer())

@@ -33,7 +33,7 @@ def _full_image_errors(scene, result, brute) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def cornell():
-    scene = load_scene("cornell").with_resolution(64, 48)
+    scene = load_scene("cornell-direct").with_resolution(64, 48)
     result = render(scene, "lightcuts", error=0.01, workers=1)
     return scene, result, render(scene, "brute", workers=1)
 
@@ -92,7 +92,7 @@ def test_sample_is_spread_over_the_image():
 
 
 # ----------------------------------------------------------------------------- the intervals
-@pytest.mark.parametrize("case", ["cornell", "shirley6"])
+@pytest.mark.parametrize("case", ["cornell", "shirley6"])  # the fixtures (cornell: cornell-direct)
 def test_intervals_cover_the_full_image_at_their_stated_rate(case, request, monkeypatch):
     scene, result, brute = request.getfixturevalue(case)
     pixel, e = _full_image_errors(scene, result, brute)
@@ -124,7 +124,7 @@ def test_intervals_cover_the_full_image_at_their_stated_rate(case, request, monk
 # ----------------------------------------------------------------------------- in a render
 @pytest.mark.parametrize("method", ["lightcuts", "coherent"])
 def test_report_of_every_pixel_is_the_full_image(method):
-    scene = load_scene("cornell").with_resolution(40, 30)
+    scene = load_scene("cornell-direct").with_resolution(40, 30)
     brute = render(scene, "brute", workers=1)
     # A floor fraction other than a/10: e's floor is (f/a) L_a.
     result = render(scene, method, error=0.02, floor_fraction=0.005, verify=10**6, workers=1)
@@ -156,11 +156,11 @@ def test_verify_changes_nothing_else_and_is_deterministic(cornell):
 
 @pytest.mark.parametrize("value", [-1, 2.5, True, "64"])
 def test_bad_verify_is_a_value_error_naming_it(value):
-    scene = load_scene("cornell").with_resolution(8, 6)
+    scene = load_scene("cornell-direct").with_resolution(8, 6)
     with pytest.raises(ValueError, match="verify"):
         render(scene, "lightcuts", verify=value, workers=1)
 
 
 def test_brute_force_is_not_verified_against_itself():
     with pytest.raises(ValueError, match="verify.*brute"):
-        render(load_scene("cornell").with_resolution(8, 6), "brute", verify=10, workers=1)
+        render(load_scene("cornell-direct").with_resolution(8, 6), "brute", verify=10, workers=1)

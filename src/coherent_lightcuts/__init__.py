@@ -2,7 +2,7 @@
 
 >>> import coherent_lightcuts as clc
 >>> scene = clc.load_scene("cornell")
->>> result = clc.render(scene, method="brute", width=160, height=120)
+>>> result = clc.render(scene, width=160, height=120)  # Coherent Lightcuts
 >>> result.image.shape, result.stats["shadow_rays"] > 0
 ((120, 160, 3), True)
 """

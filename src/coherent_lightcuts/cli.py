@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
                        description="Run one of the repository's benchmark scripts (benchmarks/*.py) in this "
                                    "process. table1 and table2 both run paper_tables.py, which writes both tables.",
                        epilog="Options after -- go to the script itself, e.g. "
-                              "`coherent-lightcuts bench tradeoff --quick -- --scenes cornell`.")
+                              "`coherent-lightcuts bench tradeoff --quick -- --scenes cornell-direct`.")
     b.add_argument("name", choices=list(BENCHMARKS), help="which benchmark (" + ", ".join(
         f"{k}: {v}" for k, v in BENCHMARKS.items()) + ")")
     b.add_argument("--out", help="results folder (default: the repository's benchmarks/results)")

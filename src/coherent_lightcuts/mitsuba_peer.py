@@ -165,6 +165,9 @@ class MitsubaPeer:
         if glossy:
             raise ValueError(f"the Mitsuba peer renders diffuse scenes only; {scene.name} has glossy "
                              f"materials {glossy} (use its -diffuse variant)")
+        if scene.render.min_distance > 0:
+            raise ValueError(f"{scene.name} clamps VPL distances (min_distance {scene.render.min_distance} m), which "
+                             "Mitsuba's emitters cannot; compare a scene without the clamp (cornell-direct, say)")
         self.mi, self.dr = import_mitsuba(threads)
         self.scene = scene
         t0 = time.perf_counter()

@@ -58,7 +58,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
            width: int | None = None, height: int | None = None, workers: int | None = None,
            executor: Executor | None = None, floor_fraction: float | None = None,
            adaptation_luminance: float | None = None, optimal: bool = False,
-           progress: bool = False, verify: int = 0) -> RenderResult:
+           progress: bool = False, verify: int = 0, min_distance: float | None = None) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
     Unset settings come from the scene's ``[render]`` table. The threshold of a point of
@@ -70,13 +70,15 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     both). ``optimal`` adds Table II's optimal shares and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
     extra Lightcuts render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``,
     the measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
+    ``min_distance`` (metres, default the scene's): the VPL singularity clamp, the same in
+    every method and bound (a VPL nearer a point than this lights it as from this far).
     """
     method = method or scene.render.method
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     _check_settings(error=error, max_cut=max_cut, block=block, seed=seed, width=width, height=height,
                     workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance,
-                    verify=verify)
+                    verify=verify, min_distance=min_distance)
     if verify and method == "brute":
         raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
     _check_executor(executor, workers)
@@ -84,6 +86,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     error = scene.render.error if error is None else error
     max_cut = scene.render.max_cut if max_cut is None else max_cut
     block = scene.render.block if block is None else block
+    min_distance = scene.render.min_distance if min_distance is None else float(min_distance)
     scene = scene.with_resolution(width, height)
     cam = scene.camera
     vpls = scene.vpls(seed=seed)
@@ -98,13 +101,13 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     trees, cut = [], None
     if method != "brute":
         trees, cut = _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
-                                   adaptation_luminance, extra, reused)
+                                   adaptation_luminance, extra, reused, min_distance)
     if method == "coherent":
         extra["block"] = block
     shared = tiles.SharedRender(method, materials, vpls, trees, cut, scene.ray_offset, cam.width, block,
                                 regions=optimal and method == "lightcuts", vertices=tracer.vertices,
                                 faces=tracer.faces, token=scene._derived.get("geometry_token", None, _token)[0],
-                                tracer=tracer)
+                                tracer=tracer, min_distance=min_distance)
     radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
                                                progress)
     image = direct.astype(np.float64)
@@ -116,18 +119,19 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     if shared.regions:
         extra["table2_optimal"] = optimal_shares(per_point)
     stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
-    stats.update(seed=seed, reused=reused, **extra)
+    stats.update(seed=seed, reused=reused, min_distance=min_distance, **extra)
     if verify:
         from .verify import verification_report  # scipy.stats: imported only when asked for
 
         stats["verify"] = verification_report(points, radiance, materials, vpls, tracer, scene.ray_offset, cam.width,
                                               pixels=verify, error=error, floor_fraction=extra["floor_fraction"],
-                                              adaptation_luminance=extra["adaptation_luminance"], seed=seed)
+                                              adaptation_luminance=extra["adaptation_luminance"], seed=seed,
+                                              min_distance=min_distance)
     result = RenderResult(image, stats, _maps(cam, points, per_point))
     if optimal and method == "coherent":
         lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers, executor=executor,
                     floor_fraction=floor_fraction, adaptation_luminance=stats["adaptation_luminance"],
-                    optimal=True, progress=progress)
+                    optimal=True, progress=progress, min_distance=min_distance)
         stats["table2_optimal"] = lc.stats["table2_optimal"]
         stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
         stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
@@ -154,7 +158,7 @@ def _check_executor(executor, workers) -> None:
 
 
 def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
-                  adaptation_luminance, extra: dict, reused: dict):
+                  adaptation_luminance, extra: dict, reused: dict, min_distance: float):
     """Light trees and the cut settings (the threshold's floor f·L_a) of the cut methods;
     their statistics go into ``extra``, and what came from the scene's cache into ``reused``."""
     t0 = time.perf_counter()
@@ -162,13 +166,15 @@ def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, 
     trees = scene.light_trees(seed)
     extra["time_tree_build_s"] = time.perf_counter() - t0
     if adaptation_luminance is None:
-        key = (_camera_key(scene.camera), scene._vpl_key(seed, None),
+        key = (_camera_key(scene.camera), scene._vpl_key(seed, None), min_distance,
                *(a.tobytes() for a in materials.values()))
         adaptation_luminance, reused["adaptation_luminance"] = scene._derived.get(
             "adaptation_luminance", key,
-            lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed), keep=8)
+            lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed,
+                                                  min_distance=min_distance), keep=8)
     f = error / 10 if floor_fraction is None else floor_fraction
-    cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset)
+    cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset,
+                      min_distance=min_distance)
     extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
     return trees, cut
 
@@ -206,7 +212,7 @@ def _check_settings(**values) -> None:
     rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
              "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
              "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
-             "verify": (0, None, True)}
+             "verify": (0, None, True), "min_distance": (0, None, False)}
     for name, value in values.items():
         if value is None:
             continue
@@ -242,7 +248,8 @@ def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
 
 
 def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tracer,
-                                  ray_offset: float, seed: int, stride: int = 64, samples: int = 256) -> float:
+                                  ray_offset: float, seed: int, stride: int = 64, samples: int = 256,
+                                  min_distance: float = 0.0) -> float:
     """Log-average luminance of a sparse, unbiased pre-pass (the image's L_a).
 
     One gather point in ``stride``, drawn at random over the whole image (a regular stride
@@ -261,7 +268,7 @@ def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: V
     pick = np.sort(rng.choice(len(vpls), size=k, replace=False))
     subset = VPLSet(vpls.kind[pick], vpls.position[pick], vpls.normal[pick],
                     np.ascontiguousarray(vpls.intensity[pick] * np.float32(len(vpls) / k)))
-    radiance, _ = brute_force(sparse, materials, subset, tracer, ray_offset)
+    radiance, _ = brute_force(sparse, materials, subset, tracer, ray_offset, min_distance)
     y = color.luminance(radiance)
     lit = y[y > 0]
     return float(np.exp(np.mean(np.log(lit)))) if lit.size else 0.0

@@ -158,14 +158,20 @@ def _map_to_latlong(d, layout):
 
 @dataclass
 class RenderSettings:
-    """The ``[render]`` table. ``error`` is the relative threshold a (0.02 = 2%)."""
+    """The ``[render]`` table. ``error`` is the relative threshold a (0.02 = 2%).
 
-    method: str = "brute"
+    ``min_distance`` (metres) clamps the VPL singularity: a VPL nearer a point than this
+    lights it as from this distance (G ≤ 1/min_distance²), in every method and bound alike,
+    so that indirect VPLs near a surface light it smoothly instead of in splotches; 0: exact.
+    """
+
+    method: str = "coherent"
     error: float = 0.02
     max_cut: int = 1000
     block: int = 16
     seed: int = 0
     indirect_vpls: int = 0
+    min_distance: float = 0.0
 
 
 @dataclass

@@ -93,6 +93,7 @@ class SharedRender:
     token: str
     tracer: Tracer | None = None
     stop: threading.Event = field(default_factory=threading.Event)
+    min_distance: float = 0.0  # the VPL singularity clamp of brute force (the cut methods: in ``cut``)
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -161,7 +162,8 @@ def render_tile(shared: SharedRender, task: TileTask):
     if stop.is_set():
         raise Stopped
     if shared.method == "brute":
-        radiance, counters = brute_force(points, shared.materials, shared.vpls, tracer, shared.ray_offset, stop=stop)
+        radiance, counters = brute_force(points, shared.materials, shared.vpls, tracer, shared.ray_offset,
+                                         shared.min_distance, stop=stop)
         per_point = {"cut_size": np.full(len(points), len(shared.vpls), np.int32)}
         counters["time_estimate_s"] += counters["time_trace_s"]
     elif shared.method == "lightcuts":

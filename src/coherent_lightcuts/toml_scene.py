@@ -25,11 +25,40 @@ from .scene import (CORE_INT_MAX, MAX_VPLS, METHODS, AreaLight, Camera, Directio
 def read_toml_scene(path: Path, data: Path | None, cache: bool = True) -> Scene:
     """The scene of the TOML file ``path``; ``data``: the data directory (None: not found);
     ``cache``: read mesh files through the mesh cache (``assets.load_mesh_file``)."""
+    return _SceneBuilder(path, data, cache).build(_read_tables(path, ()))
+
+
+def _read_tables(path: Path, extending: tuple) -> dict:
+    """The tables of ``path``; with ``extends = "base.toml"``, the base's tables with this
+    file's merged over them (tables key by key, any other value replaced: an array of
+    tables such as [[meshes]] as a whole). A base's file names stay relative to the base."""
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
-    return _SceneBuilder(path, data, cache).build(raw)
+    if "extends" not in raw:
+        return raw
+    name = raw.pop("extends")
+    if not isinstance(name, str):
+        raise SceneError(f"{path}: extends must be a file name (a string), got {name!r}")
+    base = (path.parent / name).resolve()
+    if base in extending or base == path.resolve():
+        raise SceneError(f"{path}: extends {name!r}: a cycle ({' -> '.join(str(p) for p in (*extending, base))})")
+    if not base.is_file():
+        raise SceneError(f"{path}: extends {name!r}: {base} not found")
+    tables = _read_tables(base, (*extending, path.resolve()))
+    for key in ("meshes", "lights"):  # a base's plain file names are relative to the base
+        for table in tables.get(key, []) if isinstance(tables.get(key), list) else []:
+            if isinstance(table, dict) and isinstance(table.get("file"), str) and not table["file"].startswith("data:"):
+                table["file"] = str(base.parent / table["file"])
+    return _merged(tables, raw)
+
+
+def _merged(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 # --------------------------------------------------------------------------- parsing help
@@ -211,7 +240,7 @@ class _SceneBuilder:
         return self.out.register(mat)
 
     def _render(self, t: _Table) -> RenderSettings:
-        method = t.get("method", "brute")
+        method = t.get("method", "coherent")
         if method not in METHODS:
             raise t.error("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
         s = RenderSettings(
@@ -221,6 +250,7 @@ class _SceneBuilder:
             block=t.number("block", 16, integer=True, lo=1, hi=CORE_INT_MAX),
             seed=t.number("seed", 0, integer=True, lo=0),
             indirect_vpls=t.number("indirect_vpls", 0, integer=True, lo=0, hi=MAX_VPLS),
+            min_distance=float(t.number("min_distance", 0.0, lo=0.0, hi=tolerances.MAX_COORDINATE)),
         )
         t.finish()
         return s

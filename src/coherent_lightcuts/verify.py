@@ -137,16 +137,18 @@ def _mean_interval(e: np.ndarray, rng: np.random.Generator) -> list[float]:
 
 def verification_report(points: GatherPoints, radiance: np.ndarray, materials: dict, vpls: VPLSet,
                         tracer: Tracer, ray_offset: float, width: int, *, pixels: int, error: float,
-                        floor_fraction: float, adaptation_luminance: float, seed: int) -> dict:
+                        floor_fraction: float, adaptation_luminance: float, seed: int,
+                        min_distance: float = 0.0) -> dict:
     """``stats["verify"]`` of a render (the module doc says what each figure is).
 
     points : the render's gather points; radiance : (n, 3) its VPL radiance at each of them.
     pixels : how many to verify (all of them if there are fewer). Seeded by ``seed``.
+    min_distance : the render's VPL singularity clamp (metres), applied to the brute force too.
     """
     t0 = time.perf_counter()
     rng = np.random.default_rng([seed, 0x7E51F7])
     index = sample_points(points.pixel, width, pixels, rng)
-    exact, counters = brute_force(points.subset(index), materials, vpls, tracer, ray_offset)
+    exact, counters = brute_force(points.subset(index), materials, vpls, tracer, ray_offset, min_distance)
     floor = floor_luminance(error, floor_fraction, adaptation_luminance)
     e = relative_errors(color.luminance(np.asarray(radiance, np.float64)[index]), color.luminance(exact), floor)
     report = summarise(e, error, len(points), rng)
