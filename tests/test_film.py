@@ -171,3 +171,48 @@ def test_written_files_get_the_mode_of_any_new_file(tmp_path, mask):
     for name in ("a.exr", "a.png", "a.json"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~mask, name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]  # no temporary left
+
+
+# ----------------------------------------------------------------------------- RenderResult
+def test_render_result_shows_itself_and_saves(tmp_path):
+    """In Jupyter: the sRGB preview (PNG) with a one-line summary; save() by suffix."""
+    import base64
+    import json
+
+    from coherent_lightcuts import load_scene, render
+
+    result = render(load_scene("cornell-direct"), "coherent", width=16, height=12, workers=1)
+    line = result.summary()
+    assert line.startswith("coherent 16x12: 1,000 VPLs, mean cut ") and " shadow rays, " in line
+    assert repr(result) == f"<RenderResult {line}>"
+    png = result._repr_png_()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    bundle = result._repr_mimebundle_()
+    assert bundle["image/png"] == png and bundle["text/plain"] == repr(result)
+    assert base64.b64encode(png).decode() in bundle["text/html"] and line in bundle["text/html"]
+    for name in ("out.exr", "out.png", "out.json"):
+        result.save(tmp_path / name)
+    np.testing.assert_array_equal(film.read_exr(tmp_path / "out.exr"), result.image)
+    np.testing.assert_array_equal(film.read_png(tmp_path / "out.png"),
+                                  np.round(film.to_srgb(result.image) * 255).astype(np.uint8))
+    png_file = (tmp_path / "out.png").read_bytes()
+    assert png_file == png  # the inline preview is the saved one
+    assert json.loads((tmp_path / "out.json").read_text())["shadow_rays"] == result.stats["shadow_rays"]
+    result.save(tmp_path / "dark.png", exposure=-3)
+    assert film.read_png(tmp_path / "dark.png").mean() < film.read_png(tmp_path / "out.png").mean()
+    with pytest.raises(ValueError, match=r"out\.tiff: save writes \.exr"):
+        result.save(tmp_path / "out.tiff")
+    with pytest.raises(FileNotFoundError, match="no/such"):
+        result.save(tmp_path / "no" / "such" / "out.exr")
+
+
+def test_render_result_summary_names_indirect_vpls_and_brute_force():
+    import dataclasses
+
+    from coherent_lightcuts import load_scene, render
+
+    scene = load_scene("cornell-direct")
+    brute = render(scene, "brute", width=4, height=3, workers=1)
+    assert brute.summary().startswith("brute 4x3: 1,000 VPLs, ") and "mean cut" not in brute.summary()
+    gi = dataclasses.replace(scene, render=dataclasses.replace(scene.render, indirect_vpls=50))
+    assert "1,050 VPLs (50 indirect), mean cut" in render(gi, "coherent", width=4, height=3, workers=1).summary()

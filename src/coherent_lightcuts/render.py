@@ -13,7 +13,6 @@ import os
 import time
 import uuid
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,19 +20,10 @@ from . import color, tiles
 from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings
 from .gather import GatherPoints, camera_hits
+from .result import RenderResult
 from .scene import CORE_INT_MAX, METHODS, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
-
-
-@dataclass
-class RenderResult:
-    """``image`` (h, w, 3) float32 linear RGB radiance, ``stats`` (see README, DESIGN §7),
-    ``maps``: (h, w) arrays, at least ``cut_size`` (VPLs or clusters summed per pixel)."""
-
-    image: np.ndarray
-    stats: dict
-    maps: dict = field(default_factory=dict)
 
 
 def material_arrays(scene: Scene) -> dict[str, np.ndarray]:
