@@ -142,7 +142,8 @@ def test_cli_exr_files_of_two_processes_are_identical(scene_file, tmp_path):
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
     for name, workers in (("a.exr", 1), ("b.exr", 2)):
         subprocess.run([sys.executable, "-m", "coherent_lightcuts.cli", "render", str(scene_file),
-                        "--out", str(tmp_path / name), "--seed", "6", "--workers", str(workers), "--quiet"],
+                        "--out", str(tmp_path / name), "--method", "brute", "--seed", "6", "--workers", str(workers),
+                        "--quiet"],
                        env=env, check=True, capture_output=True, timeout=120)
     assert (tmp_path / "a.exr").read_bytes() == (tmp_path / "b.exr").read_bytes()
     film.write_exr(tmp_path / "c.exr", brute(scene_file, seed=6).image)

@@ -451,7 +451,8 @@ def test_a_single_vpl(tmp_path, method, light):
 def test_render_settings_outside_the_cores_range_are_value_errors(cornell):
     """The core takes max_cut and block as int32 and every integer setting as an integer."""
     for name, value in [("max_cut", 2**31), ("block", 2**31), ("block", 2**40), ("max_cut", 100.0),
-                        ("block", 16.0), ("width", 16.0), ("seed", 1.0), ("workers", 1.0), ("error", 2**2000)]:
+                        ("block", 16.0), ("width", 16.0), ("seed", 1.0), ("workers", 1.0), ("error", 2**2000),
+                        ("min_distance", -1.0), ("min_distance", float("inf"))]:
         with pytest.raises(ValueError, match=rf"^{name} must be "):
             render(cornell, "coherent", **{"workers": 1, "width": 4, "height": 3, name: value})
     render(cornell, "lightcuts", max_cut=2**31 - 1, width=4, height=3, workers=1, seed=2**70)  # the largest: fine
