@@ -74,7 +74,8 @@ void CoherentTile::init_geometry(Block& b) const {
     g.normal_cos = g.normal_cos >= 1.f ? 1.f - 1e-6f : g.normal_cos - 1e-6f;
     if (g.normal_cos <= 0.f) g.normal_cos = -1.f;
     b.cube.reset();
-    // The coherence test's sample: the points nearest the block's corners and centre.
+    // The coherence test's sample: the points nearest the block's corners and centre. The
+    // block's points lie in its square, so |dx|, |dy| < side < 2^31: dx^2 + dy^2 < 2^63.
     const int64_t last = b.side - 1, half = b.side / 2;
     const std::array<std::pair<int64_t, int64_t>, 5> targets{
         {{0, 0}, {last, 0}, {0, last}, {last, last}, {half, half}}};
@@ -435,6 +436,7 @@ const ShadowRays& CoherentTile::begin() {
 }
 
 const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t count) {
+    check_answers(count, rays_.size());  // so count - block_rays_ (below) cannot wrap around
     auto t0 = Clock::now();
     if (!started_) {
         // The roots' answers: estimates and block errors of the initial cuts.

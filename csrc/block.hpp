@@ -80,6 +80,7 @@ public:
                  int32_t min_points, bool cubemaps = true);
 
     const ShadowRays& begin();
+    // As LightcutsTile::advance: `count` must be the size of the last wave.
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
     std::size_t active() const { return blocks_.size() + cuts_.active(); }
 

@@ -5,6 +5,8 @@
 #include <cmath>
 #include <iterator>
 #include <map>
+#include <stdexcept>
+#include <string>
 
 namespace clc {
 
@@ -226,8 +228,14 @@ void LightcutsTile::select(std::size_t i) {
     }
 }
 
+void check_answers(std::size_t count, std::size_t rays) {
+    if (count != rays)
+        throw std::invalid_argument("advance(): " + std::to_string(count) + " answers for the " +
+                                    std::to_string(rays) + " rays of the last wave");
+}
+
 const ShadowRays& LightcutsTile::advance(const uint8_t* occluded, std::size_t count) {
-    (void)count;  // checked by the binding: count == rays_.size()
+    check_answers(count, rays_.size());
     auto t0 = Clock::now();
     for (std::size_t i = 0; i < points_.count; ++i)
         if (state_[i].active) consume(i, occluded);

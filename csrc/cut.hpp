@@ -48,6 +48,9 @@ struct ShadowRays {
     void clear() { origin.clear(); direction.clear(); tfar.clear(); }
 };
 
+// Throws std::invalid_argument unless `count` answers were given for the `rays` of the wave.
+void check_answers(std::size_t count, std::size_t rays);
+
 // Appends the shadow ray from gather point i toward VPL j: from the point offset along
 // its geometric normal, stopping `ray_offset` short of a positional VPL (which lies on a
 // surface that would otherwise occlude its own light), unbounded toward a directional one.
@@ -84,7 +87,8 @@ public:
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
     const ShadowRays& rays() const { return rays_; }
-    // Consumes the answers to the last wave (one bool a ray) and returns the next wave.
+    // Consumes the answers to the last wave (one bool a ray, `count` == rays().size(), else
+    // std::invalid_argument and no change) and returns the next wave.
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
     std::size_t active() const { return active_; }
 
