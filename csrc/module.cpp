@@ -5,6 +5,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <atomic>
 #include <sstream>
 #include <stdexcept>
 #include <string>
@@ -141,9 +142,10 @@ ShadingParams shading_params(float min_cos_view, float min_distance2) {
 // Moves a std::vector into a NumPy array without copying.
 template <typename T>
 py::array_t<T> to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) {
-    auto* heap = new std::vector<T>(std::move(v));
-    py::capsule owner(heap, [](void* p) { delete static_cast<std::vector<T>*>(p); });
-    return py::array_t<T>(shape, heap->data(), owner);
+    auto heap = std::make_unique<std::vector<T>>(std::move(v));
+    py::capsule owner(heap.get(), [](void* p) { delete static_cast<std::vector<T>*>(p); });
+    T* data = heap.release()->data();  // the capsule owns the vector once it exists
+    return py::array_t<T>(shape, data, owner);
 }
 
 py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights,
@@ -325,6 +327,8 @@ const LightcutsTile& per_point(const CoherentTile& t) { return t.cuts(); }
 
 // The Python face of a tile engine (LightcutsTile or CoherentTile): owns references to the
 // NumPy arrays the engine reads, runs its waves with the GIL released, and returns results.
+// One call at a time (the engine is not thread-safe and waves run without the GIL), and
+// none once a wave has failed (it left the engine half-way): both are RuntimeErrors.
 template <typename Engine>
 class PyTile {
 public:
@@ -332,30 +336,26 @@ public:
         : keep_(std::move(keep)), engine_(std::move(engine)), n_(n) {}
 
     py::dict begin() {
-        const ShadowRays* r;
-        {
-            py::gil_scoped_release release;
-            r = &engine_->begin();
-        }
-        return rays(*r);
+        const Use use(*this);
+        return rays(wave("begin()", [this]() -> const ShadowRays& { return engine_->begin(); }));
     }
 
     py::dict advance(const py::array& occluded) {
+        const Use use(*this);
         py::dict wrap;
         wrap["occluded"] = occluded;
         py::ssize_t n = static_cast<py::ssize_t>(last_rays_);
-        const bool* occ = field<bool>(wrap, "argument", "occluded", {n}, n);
-        const ShadowRays* r;
-        {
-            py::gil_scoped_release release;
-            r = &engine_->advance(reinterpret_cast<const uint8_t*>(occ), last_rays_);
-        }
-        return rays(*r);
+        const auto* occ = reinterpret_cast<const uint8_t*>(field<bool>(wrap, "argument", "occluded", {n}, n));
+        return rays(wave("advance()", [&]() -> const ShadowRays& { return engine_->advance(occ, last_rays_); }));
     }
 
-    std::size_t active() const { return engine_->active(); }
+    std::size_t active() const {
+        const Use use(*this);
+        return engine_->active();
+    }
 
     py::dict result() const {
+        const Use use(*this);
         if (engine_->active()) throw std::invalid_argument("result(): the tile still has active points");
         const LightcutsTile& t = per_point(*engine_);
         py::array_t<double> radiance({n_, py::ssize_t(3)}), bound({n_, py::ssize_t(3)});
@@ -377,6 +377,7 @@ public:
 
     // The clusters left on the final cuts that are not leaves, as (point, tree, node).
     py::dict remaining() const {
+        const Use use(*this);
         std::vector<int32_t> point, tree, node;
         per_point(*engine_).remaining(point, tree, node);
         const auto k = static_cast<py::ssize_t>(point.size());
@@ -388,6 +389,7 @@ public:
     }
 
     py::dict counters() const {
+        const Use use(*this);
         const CutCounters& c = per_point(*engine_).counters();
         py::dict out;
         out["shadow_rays"] = c.shadow_rays;
@@ -409,6 +411,7 @@ public:
 
     // Fig. 1 and Table II (optimal) data of a Lightcuts tile; see common_refinements.
     py::dict regions(const py::array& pixel_x, const py::array& pixel_y, std::vector<int32_t> sides) const {
+        const Use use(*this);
         if constexpr (std::is_same_v<Engine, LightcutsTile>) {
             py::dict px;
             px["pixel_x"] = pixel_x;
@@ -433,6 +436,7 @@ public:
 
     // (n, levels) cut size of each point when it left its last block of side >= level.
     py::dict built_before_split() const {
+        const Use use(*this);
         const auto& levels = engine_->levels();
         std::vector<int32_t> built = engine_->built_before_split();
         const auto l = static_cast<py::ssize_t>(levels.size());
@@ -443,6 +447,40 @@ public:
     }
 
 private:
+    // Holds the tile for one call, or throws: another thread holds it, or a wave failed.
+    class Use {
+    public:
+        explicit Use(const PyTile& tile) : tile_(tile) {
+            if (tile_.busy_.exchange(true)) throw std::runtime_error("tile is in use by another thread");
+            if (!tile_.failed_.empty()) {
+                tile_.busy_ = false;
+                throw std::runtime_error("tile is unusable after an error in " + tile_.failed_ + "; make a new tile");
+            }
+        }
+        ~Use() { tile_.busy_ = false; }
+        Use(const Use&) = delete;
+        Use& operator=(const Use&) = delete;
+
+    private:
+        const PyTile& tile_;
+    };
+
+    // Runs a wave of the engine with the GIL released. An exception out of it (bad_alloc, an
+    // engine's own check) leaves the engine half-way through the wave: the tile is failed.
+    template <typename Wave>
+    const ShadowRays& wave(const char* name, Wave&& run) {
+        py::gil_scoped_release release;
+        try {
+            return run();
+        } catch (const std::exception& e) {
+            failed_ = std::string(name) + ": " + e.what();
+            throw;
+        } catch (...) {
+            failed_ = std::string(name) + ": an unknown exception";
+            throw;
+        }
+    }
+
     py::dict rays(const ShadowRays& r) {
         last_rays_ = r.size();
         const auto p = static_cast<py::ssize_t>(r.size());
@@ -457,6 +495,8 @@ private:
     std::unique_ptr<Engine> engine_;
     py::ssize_t n_;
     std::size_t last_rays_ = 0;
+    mutable std::atomic<bool> busy_{false};
+    std::string failed_;  // the first failed wave and its error
 };
 
 // The trees, read from `kept` (filled with a copy of each tree's dict, see own()).
@@ -492,24 +532,25 @@ TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
     return in;
 }
 
-PyTile<LightcutsTile> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights, py::list trees,
-                                          float error, float floor, int32_t max_cut, float min_cos_view,
-                                          float min_distance2, float ray_offset, py::array luminance,
-                                          bool track_refinements) {
+std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights,
+                                                           py::list trees, float error, float floor, int32_t max_cut,
+                                                           float min_cos_view, float min_distance2, float ray_offset,
+                                                           py::array luminance, bool track_refinements) {
     const TileInputs in = tile_inputs(points, mats, lights);
     py::list kept;
     auto engine = std::make_unique<LightcutsTile>(
         in.g, in.m, in.v, trees_of(trees, in.v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
     if (track_refinements) engine->track_refinements();
-    return PyTile<LightcutsTile>({in.points, in.mats, in.lights, kept}, std::move(engine),
-                                 static_cast<py::ssize_t>(in.g.count));
+    return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights, kept},
+                                                   std::move(engine), static_cast<py::ssize_t>(in.g.count));
 }
 
-PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y, py::dict mats,
-                                        py::dict lights, py::list trees, float error, float floor, int32_t max_cut,
-                                        int32_t block, int32_t min_points, float min_cos_view, float min_distance2,
-                                        float ray_offset, py::array luminance, bool cubemaps) {
+std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y,
+                                                         py::dict mats, py::dict lights, py::list trees, float error,
+                                                         float floor, int32_t max_cut, int32_t block,
+                                                         int32_t min_points, float min_cos_view, float min_distance2,
+                                                         float ray_offset, py::array luminance, bool cubemaps) {
     const TileInputs in = tile_inputs(points, mats, lights);
     py::list kept;
     py::dict px;
@@ -526,7 +567,8 @@ PyTile<CoherentTile> make_coherent_tile(py::dict points, py::array pixel_x, py::
         in.g, x, y, in.m, in.v, trees_of(trees, in.v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps);
-    return PyTile<CoherentTile>({in.points, pixel_x, pixel_y, in.mats, in.lights, kept}, std::move(engine), n);
+    return std::make_unique<PyTile<CoherentTile>>(
+        std::vector<py::object>{in.points, pixel_x, pixel_y, in.mats, in.lights, kept}, std::move(engine), n);
 }
 
 // The methods both tile engines share.
@@ -570,7 +612,9 @@ Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays
 then tile.result(), tile.counters() and tile.remaining(). Rays are dicts of origin (p, 3),
 direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.
 The tile holds the arrays it was given (replacing entries of the caller's dicts is safe) and
-reads them until it is freed: they must not be modified in place meanwhile.)doc";
+reads them until it is freed: they must not be modified in place meanwhile. One thread at a
+time: a call while another thread is in begin() or advance() (which run without the GIL) is a
+RuntimeError, and so is every call once begin() or advance() has raised.)doc";
     bind_tile<LightcutsTile>(mod, "LightcutsTile", tile_doc)
         .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
     bind_tile<CoherentTile>(mod, "CoherentTile", tile_doc)

@@ -156,3 +156,79 @@ def test_tree_layouts_other_than_leaves_first_root_last_are_value_errors(engine,
         tree["rep"][node] = tree["rep"][tree["left"][node]]
     with pytest.raises(ValueError, match=r"trees\[0\]: " + message):
         make_tile(engine, points, materials, vpls, [tree], px, py)
+
+
+# ----------------------------------------------------------------------------- one thread a tile
+def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
+    """An exception out of advance() (here the block engine's own check, reached by changing
+    a tree in place, which the tile's documentation rules out; a bad_alloc takes the same
+    path) leaves the engine half-way through a wave, its rays and the binding's count of
+    them out of step: the next advance() read answers past the end of its array. Every later
+    call is now a RuntimeError that names the first failure."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    tree = hand_built_tree([0, 0], vpls)
+    tile = make_tile("coherent", points, materials, vpls, [tree], px, py, error=0.0, floor=0.0)
+    answers = np.zeros(len(tile.begin()["tfar"]), bool)
+    tree["rep"][4] = 1  # the root's representative: neither child's (0, 2)
+    with pytest.raises(ValueError, match="neither child shares its representative"):
+        tile.advance(answers)
+    calls = {"advance": lambda: tile.advance(answers), "begin": tile.begin, "result": tile.result,
+             "remaining": tile.remaining, "counters": tile.counters, "active": lambda: tile.active,
+             "built_before_split": tile.built_before_split}
+    for name, call in calls.items():
+        with pytest.raises(RuntimeError, match=r"unusable after an error in advance\(\): .*neither child shares"):
+            call()
+            pytest.fail(name)
+
+
+def busy_tile(engine: str, n: int = 20000, k: int = 2000, seed: int = 0, **settings):
+    """A tile big enough that its waves take milliseconds: n points on z = 0 under k omni VPLs."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    px, py = (np.arange(n) % side).astype(np.int32), (np.arange(n) // side).astype(np.int32)
+    up = np.tile([0, 0, 1.0], (n, 1))
+    points = {"position": f32(np.c_[px / side, py / side, np.zeros(n)]), "normal": f32(up), "geo_normal": f32(up),
+              "wo": f32(up), "material": np.zeros(n, np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.5, 0.5]]), "specular": f32([[0, 0, 0]]), "exponent": f32([1])}
+    vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(0.2, 1, k)],
+                       intensity=rng.uniform(0.01, 0.1, (k, 3)))
+    trees = [t.as_core() for t in build_light_trees(vpls)]
+    return make_tile(engine, points, materials, vpls.as_core(), trees, px, py, block=16, **settings)
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_tile_driven_by_two_threads_is_a_runtime_error(engine):
+    """begin() and advance() release the GIL: while one thread is inside, any call from
+    another thread used to run on the same engine at once (a data race). It is refused."""
+    import threading
+
+    expected = run_tile(busy_tile(engine))
+    tile = busy_tile(engine)
+    out = {}
+    worker = threading.Thread(target=lambda: out.update(result=run_tile(tile)))
+    refused = 0
+    worker.start()
+    while worker.is_alive():
+        try:
+            tile.active
+        except RuntimeError as e:
+            assert "tile is in use by another thread" in str(e)
+            refused += 1
+    worker.join()
+    assert refused > 0
+    for key in ("radiance", "cut_size"):  # the driving thread was not disturbed
+        np.testing.assert_array_equal(out["result"][key], expected[key])
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_tiles_in_threads_of_their_own_run_at_once_as_alone(engine):
+    """One thread a tile (the renderer's thread pool): no tile is refused, and each gives
+    the image it gives alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    expected = [run_tile(busy_tile(engine, seed=s))["radiance"] for s in (0, 1)]
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(lambda s: run_tile(busy_tile(engine, seed=s))["radiance"], (0, 1)))
+    for g, e in zip(got, expected):
+        np.testing.assert_array_equal(g, e)
+
