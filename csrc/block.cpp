@@ -370,9 +370,9 @@ void CoherentTile::bound(Block& b) {
 }
 
 std::size_t CoherentTile::memory_bytes(const Block& b) const {
-    return sizeof(Block) + b.pts.capacity() * sizeof(uint32_t) + b.L.capacity() * sizeof(double) +
-           b.heap.capacity() * sizeof(Entry) + b.mgv.capacity() * sizeof(Vec3) +
-           b.ray.capacity() * sizeof(int64_t) + (b.cube ? sizeof(Cubemap) : 0);
+    return sizeof(Block) + (b.samples.capacity() + b.pts.capacity() + b.free_slots.capacity()) * sizeof(uint32_t) +
+           b.L.capacity() * sizeof(double) + (b.heap.capacity() + b.deferred.capacity()) * sizeof(Entry) +
+           b.mgv.capacity() * sizeof(Vec3) + b.ray.capacity() * sizeof(int64_t) + (b.cube ? sizeof(Cubemap) : 0);
 }
 
 const ShadowRays& CoherentTile::begin() {

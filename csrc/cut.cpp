@@ -288,9 +288,11 @@ void LightcutsTile::threshold(float* out) const {
 }
 
 std::size_t LightcutsTile::memory_bytes() const {
-    std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState);
+    std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState) + trees_.capacity() * sizeof(Tree) +
+                        node_offset_.capacity() * sizeof(int32_t);
     for (const PointState& s : state_)
-        bytes += s.heap.capacity() * sizeof(CutEntry) + s.pending.capacity() * sizeof(Pending);
+        bytes += s.heap.capacity() * sizeof(CutEntry) + s.pending.capacity() * sizeof(Pending) +
+                 s.refined.capacity() * sizeof(int32_t);
     return bytes + (rays_.origin.capacity() + rays_.direction.capacity() + rays_.tfar.capacity()) * sizeof(float);
 }
 

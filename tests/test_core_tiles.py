@@ -232,3 +232,16 @@ def test_tiles_in_threads_of_their_own_run_at_once_as_alone(engine):
     for g, e in zip(got, expected):
         np.testing.assert_array_equal(g, e)
 
+
+# ----------------------------------------------------------------------------- memory
+def test_memory_bytes_count_the_refinements_a_tracking_tile_records():
+    """With track_refinements every refinement appends a node id (int32) to its point's
+    record, so the tile holds at least 4 bytes a refinement more than the same tile without
+    tracking: the reported memory used to leave the records out (and the blocks' samples,
+    deferred clusters and free slots)."""
+    plain, tracked = busy_tile("lightcuts", n=2000, k=500), busy_tile("lightcuts", n=2000, k=500,
+                                                                      track_refinements=True)
+    run_tile(plain), run_tile(tracked)
+    a, b = plain.counters(), tracked.counters()
+    assert a["refinements"] == b["refinements"] > 2000
+    assert b["memory_bytes"] - a["memory_bytes"] >= 4 * b["refinements"]
