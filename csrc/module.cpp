@@ -1,11 +1,14 @@
 // The only file that includes pybind11: argument checks, conversions and GIL release.
-// Every array is checked for dtype, shape and C-contiguity; bad input raises ValueError
-// (std::invalid_argument) naming the argument, expected and actual.
+// Every array is checked for dtype, shape, C-contiguity and alignment, and the values the bounds
+// rely on (finite, ordered, in range); bad input raises ValueError (std::invalid_argument)
+// naming the argument, expected and actual.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
 #include <atomic>
+#include <cfloat>
+#include <cstdint>
 #include <sstream>
 #include <stdexcept>
 #include <string>
@@ -30,7 +33,7 @@ std::string describe(const py::array& a) {
     return s.str();
 }
 
-// Fetches `group[key]` and checks it is a C-contiguous array of T with the given shape;
+// Fetches `group[key]` and checks it is an aligned C-contiguous array of T with the given shape;
 // a -1 in `shape` is bound to `count` (the group's element count) on first use.
 template <typename T>
 const T* field(const py::dict& group, const char* group_name, const char* key,
@@ -53,6 +56,8 @@ const T* field(const py::dict& group, const char* group_name, const char* key,
     }
     if (!(a.flags() & py::array::c_style))
         throw std::invalid_argument(name + " must be C-contiguous");
+    if (a.size() && reinterpret_cast<std::uintptr_t>(a.data()) % alignof(T))  // e.g. np.frombuffer at an offset
+        throw std::invalid_argument(name + " must be aligned to its dtype");
     return static_cast<const T*>(a.data());
 }
 
@@ -71,8 +76,11 @@ py::dict own(const py::dict& d) {
 // non-negative albedos and intensities); O(n), beside work that is at least as large.
 void check_values(const float* p, std::size_t rows, std::size_t width, const std::string& name,
                   bool non_negative) {
-    for (std::size_t i = 0; i < rows * width; ++i)
-        if (!std::isfinite(p[i]) || (non_negative && p[i] < 0.f))
+    const float lo = non_negative ? 0.f : -FLT_MAX;
+    int bad = 0;  // a branch-free pass (it vectorises); the second one only names the row
+    for (std::size_t i = 0; i < rows * width; ++i) bad |= !(p[i] >= lo) | !(p[i] <= FLT_MAX);
+    for (std::size_t i = 0; bad && i < rows * width; ++i)
+        if (!(p[i] >= lo && p[i] <= FLT_MAX))
             throw std::invalid_argument(name + "[" + std::to_string(i / width) + "] holds " + std::to_string(p[i]) +
                                         (non_negative ? ": must be finite and >= 0" : ": must be finite"));
 }
@@ -119,6 +127,7 @@ VPLs vpls(const py::dict& d) {
             throw std::invalid_argument("vpls['kind'][" + std::to_string(j) + "] = " +
                                         std::to_string(v.kind[j]) + " is not 0, 1 or 2");
     check_values(v.position, v.count, 3, "vpls['position']", false);
+    check_values(v.normal, v.count, 3, "vpls['normal']", false);
     check_values(v.intensity, v.count, 3, "vpls['intensity']", true);
     return v;
 }
@@ -249,6 +258,20 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
         if (!parents[k])
             throw std::invalid_argument(node(k) + " has no parent (the root is the last node, the only one without a parent)");
     check_values(t.intensity, t.count, 3, name + "['intensity']", true);
+    check_values(t.box_min, t.count, 3, name + "['box_min']", false);
+    check_values(t.box_max, t.count, 3, name + "['box_max']", false);
+    check_values(t.cone_axis, t.count, 3, name + "['cone_axis']", false);
+    int bad = 0;  // as in check_values: a branch-free pass, then one to name the node
+    for (std::size_t i = 0; i < 3 * t.count; ++i) bad |= !(t.box_min[i] <= t.box_max[i]);
+    for (std::size_t k = 0; k < t.count; ++k) bad |= !(t.cone_cos[k] >= -1.f) | !(t.cone_cos[k] <= 1.f);
+    for (std::size_t k = 0; bad && k < t.count; ++k) {
+        for (int c = 0; c < 3; ++c)
+            if (!(t.box_min[3 * k + c] <= t.box_max[3 * k + c]))
+                throw std::invalid_argument(name + "['box_min'][" + std::to_string(k) + "] exceeds its box_max");
+        if (!(t.cone_cos[k] >= -1.f && t.cone_cos[k] <= 1.f))
+            throw std::invalid_argument(name + "['cone_cos'][" + std::to_string(k) + "] holds " +
+                                        std::to_string(t.cone_cos[k]) + ": must be in [-1, 1]");
+    }
     return t;
 }
 

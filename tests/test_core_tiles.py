@@ -245,3 +245,56 @@ def test_memory_bytes_count_the_refinements_a_tracking_tile_records():
     a, b = plain.counters(), tracked.counters()
     assert a["refinements"] == b["refinements"] > 2000
     assert b["memory_bytes"] - a["memory_bytes"] >= 4 * b["refinements"]
+
+
+# ----------------------------------------------------------------------------- bad values
+def _nan(a, index):
+    a = a.copy()
+    a.reshape(-1)[index] = np.nan
+    return a
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("group, key, change, message", [
+    ("vpls", "normal", lambda a: _nan(a, 4), r"vpls\['normal'\]\[1\] holds nan: must be finite"),
+    ("tree", "box_min", lambda a: _nan(a, 7), r"trees\[0\]\['box_min'\]\[2\] holds nan: must be finite"),
+    ("tree", "box_max", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 14, np.inf, a).astype(np.float32),
+     r"trees\[0\]\['box_max'\]\[4\] holds inf"),
+    ("tree", "box_max", lambda a: a - 10, r"trees\[0\]\['box_min'\]\[0\] exceeds its box_max"),
+    ("tree", "cone_axis", lambda a: _nan(a, 0), r"trees\[0\]\['cone_axis'\]\[0\] holds nan"),
+    ("tree", "cone_cos", lambda a: np.full_like(a, 1.5), r"trees\[0\]\['cone_cos'\]\[0\] holds 1.5.*\[-1, 1\]"),
+    ("tree", "cone_cos", lambda a: _nan(a, 3), r"trees\[0\]\['cone_cos'\]\[3\] holds nan"),
+])
+def test_tree_and_vpl_values_the_bounds_rely_on_are_checked(engine, group, key, change, message):
+    """A NaN box or cone made every bound NaN (a heap of NaN keys, a cut that stops
+    anywhere); an inverted box or a cone cosine outside [-1, 1] made the bounds optimistic."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    tree = hand_built_tree([0, 0], vpls)
+    target = vpls if group == "vpls" else tree
+    target[key] = np.ascontiguousarray(change(target[key]))
+    with pytest.raises(ValueError, match=message):
+        make_tile(engine, points, materials, vpls, [tree], px, py)
+
+
+def unaligned(a: np.ndarray) -> np.ndarray:
+    """The same values, C-contiguous, at an address one byte off the dtype's alignment."""
+    raw = np.zeros(a.nbytes + 1, np.uint8)
+    view = np.frombuffer(raw.data, a.dtype, count=a.size, offset=1).reshape(a.shape)
+    view[...] = a
+    assert view.flags.c_contiguous and not view.flags.aligned
+    return view
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("group, key", [("points", "position"), ("points", "material"), ("tree", "left"),
+                                        ("tree", "intensity"), ("vpls", "position")])
+def test_unaligned_arrays_are_value_errors(engine, group, key):
+    """A C-contiguous array need not be aligned (np.frombuffer at an offset): the core reads
+    it through float and int32 pointers, which C++ requires aligned."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    tree = hand_built_tree([0, 0], vpls)
+    target = {"points": points, "tree": tree, "vpls": vpls}[group]
+    target[key] = unaligned(target[key])
+    name = {"points": "points", "tree": r"trees\[0\]", "vpls": "vpls"}[group]
+    with pytest.raises(ValueError, match=name + r"\['" + key + r"'\] must be aligned to its dtype"):
+        make_tile(engine, points, materials, vpls, [tree], px, py)
