@@ -1,7 +1,7 @@
 // The tile engines (csrc/cut.cpp, csrc/block.cpp) driven without Python, for the checks that
 // the binding's own checks hide: each engine must reject answers that do not match the rays
 // it issued, and the block engine a tree whose representatives it cannot reuse. Built with
-// the sanitizers by tests/test_core_cpp.py, which runs it: one line "ok NAME" or
+// the sanitizers by tests/test_engines_cpp.py, which runs it: one line "ok NAME" or
 // "FAIL NAME: why" per check, exit status 1 if any failed.
 #include <cstdint>
 #include <cstdio>
