@@ -186,6 +186,8 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "time_error_s": counters["time_error_s"],
         "time_rest_s": max(0.0, busy - counters["time_estimate_s"] - counters["time_error_s"]),
         "time_trace_s": counters["time_trace_s"],
+        # Before and after the tiles: embree scene, camera rays, light trees, L_a pre-pass, image.
+        "time_setup_s": max(0.0, total - counters["time_tiles_wall_s"]),
         "cut_size_mean": float(cut_size.mean()) if len(cut_size) else 0.0,
         "shadow_rays": counters["shadow_rays"],
         "shadow_rays_per_s_per_core": counters["shadow_rays"] / max(counters["time_trace_s"], 1e-12),
