@@ -25,8 +25,8 @@ Before a row is reported, both images are checked against brute force on every
 max(L̂, U − L̂)), which a wrong cut or a wrong estimate would break.
 
     python benchmarks/floor.py                           # 320x240 and 640x480, three scenes
-    python benchmarks/floor.py --quick                   # cornell at 64x48
-    python benchmarks/floor.py cornell --sizes 320x240 --repeat 3
+    python benchmarks/floor.py --quick                   # cornell-direct at 64x48
+    python benchmarks/floor.py cornell-direct --sizes 320x240 --repeat 3
 
 Writes OUT/floor.{csv,md} (OUT: benchmarks/results by default).
 """
@@ -46,9 +46,10 @@ from coherent_lightcuts.reference import brute_force
 from coherent_lightcuts.render import material_arrays
 from coherent_lightcuts.visibility import Tracer
 
-SCENES = ["conference-diffuse", "statues-diffuse", "cornell"]
+#: The scenes of issue #8 (its Cornell box: the direct-only one).
+SCENES = ["conference-diffuse", "statues-diffuse", "cornell-direct"]
 SIZES = ["320x240", "640x480"]
-QUICK = {"scenes": ["cornell"], "sizes": ["64x48"]}
+QUICK = {"scenes": ["cornell-direct"], "sizes": ["64x48"]}
 RESULTS = Path(__file__).parent / "results"
 #: Rays per embreex call of the floor (the renders' waves are of a tile's points, ≤ 4096).
 FLOOR_BATCH = 1 << 16
@@ -216,12 +217,12 @@ def main(argv: list[str] | None = None) -> None:
     import os
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenes", nargs="*", help=f"default: {' '.join(SCENES)} (--quick: cornell)")
+    p.add_argument("scenes", nargs="*", help=f"default: {' '.join(SCENES)} (--quick: cornell-direct)")
     p.add_argument("--sizes", nargs="+", help="WxH each (default: 320x240 640x480; --quick: 64x48)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--repeat", type=int, default=1, help="keep the fastest of this many runs of each")
     p.add_argument("--stride", type=int, default=8, help="brute-force check on every stride-th pixel")
-    p.add_argument("--quick", action="store_true", help="a tiny run: cornell at 64x48")
+    p.add_argument("--quick", action="store_true", help="a tiny run: cornell-direct at 64x48")
     p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     p.add_argument("--quiet", action="store_true", help="print the table only")
     args = p.parse_args(argv)
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     args.sizes = args.sizes or (QUICK["sizes"] if args.quick else SIZES)
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     # Imports and first-call costs (SciPy, the core's module) stay out of the first row.
-    render(load_scene("cornell"), method="coherent", width=16, height=12, workers=1)
+    render(load_scene("cornell-direct"), method="coherent", width=16, height=12, workers=1)
     rows = []
     for name in args.scenes:
         for size in args.sizes:
