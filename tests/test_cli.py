@@ -350,7 +350,8 @@ def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_pa
 @pytest.mark.parametrize("name, script", [("table1", "paper_tables.py"), ("table2", "paper_tables.py"),
                                           ("tradeoff", "tradeoff.py"), ("scaling", "scaling.py"),
                                           ("convergence", "vpl_convergence.py"), ("peer", "peer.py"),
-                                          ("distributed", "distributed.py"), ("floor", "floor.py")])
+                                          ("distributed", "distributed.py"), ("floor", "floor.py"),
+                                          ("overhead", "overhead.py")])
 def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch, tmp_path):
     import runpy
 
