@@ -3,6 +3,7 @@ exit status 2; a failed render leaves existing output files intact."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -347,11 +348,15 @@ def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_pa
     assert "tradeoff.csv" in capsys.readouterr().out
 
 
+_NO_DASK = pytest.mark.skipif(importlib.util.find_spec("distributed") is None,
+                              reason="the distributed extra is not installed (its absence: the next test)")
+
+
 @pytest.mark.parametrize("name, script", [("table1", "paper_tables.py"), ("table2", "paper_tables.py"),
                                           ("tradeoff", "tradeoff.py"), ("scaling", "scaling.py"),
                                           ("convergence", "vpl_convergence.py"), ("peer", "peer.py"),
-                                          ("distributed", "distributed.py"), ("floor", "floor.py"),
-                                          ("overhead", "overhead.py")])
+                                          pytest.param("distributed", "distributed.py", marks=_NO_DASK),
+                                          ("floor", "floor.py"), ("overhead", "overhead.py")])
 def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch, tmp_path):
     import runpy
 
@@ -366,6 +371,14 @@ def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch,
     assert seen["path"] == Path(__file__).resolve().parents[1] / "benchmarks" / script
     assert seen["argv"][1:] == ["--out", str(tmp_path), "--quick"] and seen["run_name"] == "__main__"
     assert sys.argv is argv  # restored
+
+
+def test_bench_distributed_without_dask_names_the_extra(monkeypatch, capsys):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "distributed" else real(name, *a))
+    assert cli.main(["bench", "distributed", "--quick"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "coherent_lightcuts[distributed]" in err
 
 
 def test_bench_without_the_repository_names_what_is_missing(tmp_path, monkeypatch, capsys):
