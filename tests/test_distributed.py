@@ -217,13 +217,15 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_status_2(client, tmp_path
 def test_the_command_line_renders_on_the_cluster(two_workers, tmp_path, capsys):
     from coherent_lightcuts import film
 
-    args = ["render", "cornell", "--method", "lightcuts", "--width", "64", "--height", "48", "--quiet"]
-    assert cli.main([*args, "--out", str(tmp_path / "local.exr"), "--workers", "1"]) == 0
+    args = ["render", "cornell", "--method", "lightcuts", "--width", "128", "--height", "48"]
+    assert cli.main([*args, "--out", str(tmp_path / "local.exr"), "--workers", "1", "--quiet"]) == 0
     address = two_workers.scheduler.address
-    assert cli.main([*args, "--out", str(tmp_path / "remote.exr"), "--scheduler", address]) == 0
-    assert film.read_exr(tmp_path / "remote.exr").tobytes() == film.read_exr(tmp_path / "local.exr").tobytes()
     capsys.readouterr()
-    assert cli.main([*args, "--out", str(tmp_path / "x.exr"), "--scheduler", address, "--workers", "2"]) == 2
+    assert cli.main([*args, "--out", str(tmp_path / "remote.exr"), "--scheduler", address]) == 0
+    assert "2/2 [" in capsys.readouterr().err  # the progress bar, over the tiles
+    assert film.read_exr(tmp_path / "remote.exr").tobytes() == film.read_exr(tmp_path / "local.exr").tobytes()
+    assert cli.main([*args, "--out", str(tmp_path / "x.exr"), "--scheduler", address, "--workers", "2",
+                     "--quiet"]) == 2
     assert "pass --workers or --scheduler, not both" in capsys.readouterr().err
 
 

@@ -347,12 +347,16 @@ _SHIPPED: dict[str, OrderedDict] = {}
 
 
 def _shipped(client) -> OrderedDict:
+    for other in [c for c, kept in _SHIPPED.items() if any(f.client.status == "closed" for f in kept.values())]:
+        del _SHIPPED[other]  # a closed client's futures are void
     return _SHIPPED.setdefault(client.id, OrderedDict())
 
 
 def _check_workers(client) -> None:
     """At least one worker within the connect timeout, each running this package's code."""
     distributed = _import_distributed()
+    if client.asynchronous:
+        raise ValueError("executor: render() waits for its tiles; pass a Client made with asynchronous=False")
     timeout = _connect_timeout()
     try:
         client.wait_for_workers(1, timeout=timeout)
