@@ -4,20 +4,23 @@ conference-diffuse-gi at 640x480, Coherent Lightcuts (the scene's settings: a = 
 1000, 16x16 blocks), rendered
 
 - locally on 1 thread: a first render (it builds the tracer, VPLs, trees, gather points and
-  L_a, which the scene keeps) and a second one, the reference time;
+  L_a, which the scene keeps) and a second one, the reference time; then on 2 threads, the
+  parallelism of the cluster without Dask (what this machine gives two tiles at once);
 - on a ``distributed.LocalCluster`` of 2 single-threaded worker processes on this machine:
   a first render (the scene shipped to both workers, each building its BVH) and a second
   one (nothing of the scene shipped: a frame of a turntable, a step of a sweep).
 
-Before anything is reported, both cluster images (and maps) must equal the local image bit
-for bit. Reported: wall seconds, the speed-up local / cluster of the second renders, the
-overhead per tile — in wall seconds, (2·T_cluster − T_local) / tiles, everything the cluster
-costs beyond the local work, idle tail included, and in CPU seconds of every process (client
-and scheduler, workers) against the local render's — the bytes shipped per render (pickled
-sizes: scene parts, tiles, results; and the loopback traffic of the machine meanwhile, an
-upper bound that includes Dask's own messages and anything else on lo), and the alternative
-to shipping the scene: a worker loading it from its file and data directory and building
-the VPLs and trees itself (timed on a worker, mesh cache warm).
+Before anything is reported, every image and map must equal the 1-thread render's bit for
+bit. Reported: wall and CPU seconds (of every process taking part), the speed-up of the
+second cluster render over 1 thread, the overhead per tile — in wall seconds against 1
+thread, (2·T_cluster − T_1) / tiles, and against 2 threads, 2·(T_cluster − T_2) / tiles,
+idle tail included; in CPU seconds; and from Dask's own task stream, the time a worker
+waits between two tasks — Dask's idle CPU per second (a cost per second, not per tile), the
+bytes shipped per render (pickled sizes: scene parts, tiles, results; and the loopback
+traffic of the machine meanwhile, an upper bound that includes Dask's own messages and
+anything else on lo), and the alternative to shipping the scene: a worker loading it from
+its file and data directory and building the VPLs and trees itself (timed on a worker,
+mesh cache warm).
 
 Two cores are shared with whatever else runs: the load average is written beside the figures;
 a speed-up near 2 needs a quiet machine (load below 1).
@@ -73,16 +76,51 @@ def _same(a, b) -> bool:
 
 
 def timed(call, client=None) -> dict:
-    """Runs ``call()``; wall, CPU seconds of this process and of the workers, loopback bytes."""
+    """Runs ``call()``; wall, CPU seconds of this process and of the workers, loopback bytes,
+    and on a cluster Dask's task stream (when each task computed, on which worker)."""
+    import contextlib
+
+    from distributed import get_task_stream
+
     workers_cpu = (lambda: sum(client.run(_cpu_s).values())) if client else (lambda: 0.0)
     load, lo, cpu, wcpu = os.getloadavg()[0], _loopback_bytes(), _cpu_s(), workers_cpu()
+    stream = get_task_stream(client=client) if client else contextlib.nullcontext()
     t0 = time.perf_counter()
-    result = call()
+    with stream as tasks:
+        result = call()
     wall = time.perf_counter() - t0
     lo_after = _loopback_bytes()
     return {"result": result, "wall_s": wall, "cpu_s": _cpu_s() - cpu, "workers_cpu_s": workers_cpu() - wcpu,
             "loopback_bytes": None if lo is None else lo_after - lo, "load_before": load,
-            "load_after": os.getloadavg()[0]}
+            "load_after": os.getloadavg()[0], "tasks": tasks.data if client else []}
+
+
+def idle_cpu(client, seconds: float = 5.0) -> dict:
+    """CPU milliseconds per second that Dask's processes spend with nothing to compute (their
+    event loops: heartbeats, monitors): this process (client and scheduler), each worker."""
+    cpu, workers = _cpu_s(), client.run(_cpu_s)
+    time.sleep(seconds)
+    after = client.run(_cpu_s)
+    return {"client and scheduler": (_cpu_s() - cpu) / seconds * 1e3,
+            "per worker": sum(after[w] - workers[w] for w in workers) / len(workers) / seconds * 1e3}
+
+
+def task_gaps(tasks: list[dict]) -> dict:
+    """From Dask's task stream of the render's tile tasks: per worker thread, the time
+    between its first task's start and last task's end not spent computing a task (waiting
+    for the next one, receiving its data), summed, and the tasks' own deserialization."""
+    tiles = [t for t in tasks if str(t["key"]).startswith("coherent-lightcuts-tile")]
+    by_thread: dict = {}
+    deserialize = 0.0
+    for t in tiles:
+        for s in t["startstops"]:
+            if s["action"] == "compute":
+                by_thread.setdefault((t["worker"], t.get("thread")), []).append((s["start"], s["stop"]))
+            elif s["action"] == "deserialize":
+                deserialize += s["stop"] - s["start"]
+    gaps = sum(max(e for _, e in spans) - min(b for b, _ in spans) - sum(e - b for b, e in spans)
+               for spans in by_thread.values())
+    return {"tasks": len(tiles), "gaps_s": gaps, "deserialize_s": deserialize}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -118,11 +156,13 @@ def main(argv: list[str] | None = None) -> None:
         runs["cluster, first"] = timed(lambda: render(scene, executor=client, **settings), client)
         runs["cluster"] = timed(lambda: render(scene, executor=client, **settings), client)
         load_s = client.submit(_load_on_worker, name, args.data_dir, args.seed, pure=False).result()
+        idle = idle_cpu(client)
     local = runs["local 1 thread"]["result"]
     for label, run in runs.items():
         if not _same(run["result"], local):
             raise AssertionError(f"{label}: the image or maps differ from the local render's")
     report = summary(runs, load_s, name, width, height, args.method)
+    report["idle_cpu_ms_per_s"] = idle
     (args.out / "distributed.json").write_text(json.dumps(report, indent=2) + "\n")
     text = markdown(report)
     (args.out / "distributed.md").write_text(text + "\n")
@@ -157,6 +197,7 @@ def summary(runs: dict, load_s: float, name: str, width: int, height: int, metho
         "cpu_overhead_per_tile_s": (cc - c1) / tasks,
         "cpu_overhead_per_tile_vs_threads_s": (cc - c2) / tasks,
         "cpu_overhead_share_vs_threads": 1 - c2 / cc,
+        "task_stream": task_gaps(runs["cluster"]["tasks"]),
         "bytes_shipped": {k: runs[k]["result"].stats["cluster"]["bytes_shipped"] for k in cluster_runs},
         "loopback_bytes": {k: runs[k]["loopback_bytes"] for k in cluster_runs},
         "time_ship_s": {k: runs[k]["result"].stats["cluster"]["time_ship_s"] for k in cluster_runs},
@@ -171,6 +212,7 @@ def markdown(r: dict) -> str:
     b1, b2 = r["bytes_shipped"]["cluster, first"], r["bytes_shipped"]["cluster"]
     lo1, lo2 = r["loopback_bytes"]["cluster, first"], r["loopback_bytes"]["cluster"]
     lo = (f"{lo1 / mb:.1f} MB and {lo2 / mb:.1f} MB" if lo1 is not None else "not measured")
+    gap = r["task_stream"]["gaps_s"] / max(1, r["task_stream"]["tasks"])
     rows = "\n".join(f"| {k} | {r['time_s'][k]:.2f} | {r['cpu_s'][k]:.2f} | "
                      f"{r['load_average'][k][0]:.2f} → {r['load_average'][k][1]:.2f} |" for k in r["time_s"])
     return f"""{r['scene']} {r['width']}x{r['height']}, {r['method']}: 1 local thread against a LocalCluster of 2 \
@@ -190,7 +232,13 @@ bit for bit. CPU: seconds of every process taking part (this one, with the sched
 included); against 2 local threads, 2·(T_cluster − T_2 threads) / tiles = \
 **{r['overhead_per_tile_vs_threads_s'] * 1e3:.0f} ms** ({r['overhead_share_vs_threads']:.1%}); in CPU seconds \
 against 2 local threads {r['cpu_overhead_per_tile_vs_threads_s'] * 1e3:.0f} ms per tile \
-({r['cpu_overhead_share_vs_threads']:.1%}), against 1 thread {r['cpu_overhead_per_tile_s'] * 1e3:.0f} ms.
+({r['cpu_overhead_share_vs_threads']:.1%}), against 1 thread {r['cpu_overhead_per_tile_s'] * 1e3:.0f} ms. \
+Dask's task stream: between two tasks a worker waited {gap * 1e3:.1f} ms on average (dispatch, receiving the \
+tile), and spent {r['task_stream']['deserialize_s'] / max(1, r['task_stream']['tasks']) * 1e3:.1f} ms \
+deserializing it. Idle, with nothing to compute, Dask's processes spend \
+{r['idle_cpu_ms_per_s']['client and scheduler']:.0f} ms of CPU per second (client and scheduler) and \
+{r['idle_cpu_ms_per_s']['per worker']:.0f} ms per worker (event loops: heartbeats, monitors), a cost per second, \
+not per tile.
 - Bytes shipped, first render: scene {b1['scene'] / mb:.1f} MB (triangles, VPLs and trees, a copy on each worker), \
 tiles {b1['tiles'] / mb:.1f} MB (gather points and settings), results {b1['results'] / mb:.1f} MB; second render: \
 scene {b2['scene'] / mb:.1f} MB, tiles {b2['tiles'] / mb:.1f} MB, results {b2['results'] / mb:.1f} MB. \

@@ -15,6 +15,7 @@ import functools
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -238,6 +239,16 @@ def test_without_the_distributed_extra_the_error_says_what_to_install(monkeypatc
                      "--out", str(tmp_path / "o.exr")]) == 2
     assert "pip install" in capsys.readouterr().err
     assert not cluster.is_client(object())
+
+
+def test_a_render_on_threads_imports_no_dask(tmp_path):
+    """The extra is imported only when a cluster is asked for (Dask's import costs seconds)."""
+    script = ("import sys; from coherent_lightcuts import cli; "
+              f"assert cli.main(['render', 'cornell', '--width', '16', '--height', '12', '--quiet', "
+              f"'--out', {str(tmp_path / 'o.exr')!r}]) == 0; "
+              "print(sorted(m for m in ('dask', 'distributed') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]", out
 
 
 def test_a_worker_running_other_code_is_refused_by_name(two_workers, monkeypatch):
