@@ -252,7 +252,14 @@ def test_a_render_on_threads_imports_no_dask(tmp_path):
 
 
 def test_a_worker_running_other_code_is_refused_by_name(two_workers, monkeypatch):
+    """Before the first tile; and by the tile itself (a worker that joined after the check)."""
+    scene = load_scene("cornell")
     monkeypatch.setattr(cluster, "_FINGERPRINT", "0.0.0 (not-this-one)")
     with pytest.raises(RenderError, match=r"^Dask worker tcp://\S+ \(and 1 more\) does not run this process's "
-                                          r"coherent_lightcuts 0.0.0 \(not-this-one\): it has \d"):
-        render(load_scene("cornell"), method="brute", width=8, height=6, executor=two_workers)
+                                          r"coherent_lightcuts 0.0.0 \(not-this-one\): it has \d\S* \(\w+; numpy "):
+        render(scene, method="brute", width=8, height=6, executor=two_workers)
+    monkeypatch.setattr(cluster, "_check_workers", lambda client: None)
+    with pytest.raises(RenderError, match=r"^tile 0 \(pixels .*\) failed on the Dask cluster: RuntimeError: this "
+                                          r"worker runs coherent_lightcuts \d\S* \(\w+; numpy .*\), the client "
+                                          r"0.0.0 \(not-this-one\): install the same wheel on every machine$"):
+        render(scene, method="brute", width=8, height=6, executor=two_workers)

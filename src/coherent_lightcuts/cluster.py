@@ -137,7 +137,7 @@ def _tile(geometry: _Geometry, lights: _Lights, settings: dict, task: tiles.Tile
 
     if code != fingerprint():
         raise RuntimeError(f"this worker runs coherent_lightcuts {fingerprint()}, the client {code}: "
-                           f"install the same version on every machine")
+                           f"install the same wheel on every machine")
     shared = tiles.SharedRender(**settings, vertices=geometry.vertices, faces=geometry.faces,
                                 token=geometry.token, vpls=lights.vpls, trees=lights.trees,
                                 stop=_stop_flag(render_id))
@@ -145,17 +145,23 @@ def _tile(geometry: _Geometry, lights: _Lights, settings: dict, task: tiles.Tile
 
 
 def fingerprint() -> str:
-    """This package's version and a digest of its code (Python sources and the compiled
-    core): workers and the client must run the same, or images could differ silently."""
+    """This package's version, a digest of its code (Python sources and the compiled core)
+    and the versions of the libraries that shade and trace (NumPy, embreex): workers and the
+    client must run the same, or images could differ silently. (One wheel installed on every
+    machine, or one shared environment, gives the same; the same source compiled by another
+    compiler may not.)"""
     global _FINGERPRINT
     if _FINGERPRINT is None:
+        from importlib.metadata import version
+
         from . import __version__, _core
 
         digest = hashlib.sha256()
         package = Path(__file__).parent
         for path in sorted(package.glob("*.py")) + [Path(_core.__file__)]:
             digest.update(path.name.encode() + b"\0" + path.read_bytes())
-        _FINGERPRINT = f"{__version__} ({digest.hexdigest()[:12]})"
+        _FINGERPRINT = (f"{__version__} ({digest.hexdigest()[:12]}; numpy {version('numpy')}, "
+                        f"embreex {version('embreex')})")
     return _FINGERPRINT
 
 
@@ -371,7 +377,7 @@ def _check_workers(client) -> None:
         worker, value = next(iter(wrong.items()))
         found = f"{type(value).__name__}: {_one_line(value)}" if isinstance(value, BaseException) else value
         raise RenderError(f"Dask worker {worker} (and {len(wrong) - 1} more) does not run this process's "
-                          f"coherent_lightcuts {mine}: it has {found}; install the same version on every machine")
+                          f"coherent_lightcuts {mine}: it has {found}; install the same wheel on every machine")
 
 
 def _pickled_size(obj) -> int:
