@@ -11,6 +11,7 @@ give one clear line (the CLI: exit status 2).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import signal
@@ -239,6 +240,54 @@ def test_without_the_distributed_extra_the_error_says_what_to_install(monkeypatc
                      "--out", str(tmp_path / "o.exr")]) == 2
     assert "pip install" in capsys.readouterr().err
     assert not cluster.is_client(object())
+
+
+def _unaligned(a: np.ndarray) -> np.ndarray:
+    """A copy of ``a`` at an odd address, as Dask may hand a worker an array in a network frame."""
+    raw = np.zeros(a.nbytes + 1, np.uint8)
+    b = np.frombuffer(raw.data, a.dtype, a.size, offset=1).reshape(a.shape)
+    b[...] = a
+    assert not b.flags.aligned
+    return b
+
+
+def test_arrays_received_unaligned_reach_the_core_aligned():
+    import pickle
+
+    from coherent_lightcuts.gather import GatherPoints
+
+    scene = load_scene("cornell")
+    vpls, trees = scene.vpls(0), scene.light_trees(0)
+    def received(obj):
+        """``obj`` pickled as Dask sends it (protocol 5, arrays out of band), its arrays
+        unpickled from frames at odd offsets."""
+        buffers, odd = [], []
+        data = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+        for b in buffers:
+            frame = bytearray(b.raw().nbytes + 1)
+            frame[1:] = b.raw()
+            odd.append(memoryview(frame)[1:])
+        return pickle.loads(data, buffers=odd)
+
+    assert not received(vpls).intensity.flags.aligned  # what a worker would get without care
+    lights = received(cluster._Lights(vpls, trees))
+    assert lights.vpls.intensity.flags.aligned and all(t.box_min.flags.aligned for t in lights.trees)
+    assert lights.vpls.intensity.tobytes() == vpls.intensity.tobytes()
+    scene_points = _some_points(scene)
+    points = GatherPoints(*(_unaligned(a) for a in dataclasses.astuple(scene_points)))
+    fixed = cluster._aligned({"points": points, "list": [points.position]})
+    assert all(a.flags.aligned for a in dataclasses.astuple(fixed["points"])) and fixed["list"][0].flags.aligned
+    assert all(np.array_equal(a, b) for a, b in zip(dataclasses.astuple(fixed["points"]),
+                                                    dataclasses.astuple(scene_points)))
+    same = {"points": scene_points}
+    assert cluster._aligned(same) is same  # nothing copied when nothing needs it
+
+
+def _some_points(scene):
+    from coherent_lightcuts.gather import camera_hits
+
+    small = scene.with_resolution(8, 6)
+    return camera_hits(small, small.tracer())[0]
 
 
 def test_a_render_on_threads_imports_no_dask(tmp_path):

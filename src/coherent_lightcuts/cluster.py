@@ -40,6 +40,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -95,15 +96,48 @@ def connect(address: str, timeout: float | None = None):
 
 
 # ----------------------------------------------------------------------------- the workers' side
+def _aligned(value):
+    """``value`` with every NumPy array in it aligned to its dtype (copied if it is not).
+
+    Dask hands a worker the arrays it received as views into the network's frames, at any
+    offset; the core refuses unaligned arrays (and embree wants aligned vertices). Walks
+    dicts, lists, tuples and dataclasses; returns ``value`` itself if nothing was copied.
+    """
+    if isinstance(value, np.ndarray):
+        return value if value.flags.aligned else value.copy()
+    if isinstance(value, dict):
+        items = {k: _aligned(v) for k, v in value.items()}
+        return items if any(items[k] is not value[k] for k in value) else value
+    if isinstance(value, (list, tuple)):
+        items = [_aligned(v) for v in value]
+        return type(value)(items) if any(a is not b for a, b in zip(items, value)) else value
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        changed = {f.name: a for f in fields(value) if f.init
+                   and (a := _aligned(getattr(value, f.name))) is not getattr(value, f.name)}
+        return dataclasses.replace(value, **changed) if changed else value
+    return value
+
+
+class _Part:
+    """A scene part: unpickled (once per worker) with its arrays aligned."""
+
+    def __reduce__(self):
+        return _unpickled_part, (type(self), tuple(getattr(self, f.name) for f in fields(self)))
+
+
+def _unpickled_part(cls, values):
+    return cls(*(_aligned(v) for v in values))
+
+
 @dataclass(frozen=True)
-class _Geometry:
+class _Geometry(_Part):
     token: str
     vertices: np.ndarray  # (v, 3) float32, metres
     faces: np.ndarray  # (f, 3) int32
 
 
 @dataclass(frozen=True)
-class _Lights:
+class _Lights(_Part):
     vpls: object  # vpl.VPLSet
     trees: list
 
@@ -138,10 +172,10 @@ def _tile(geometry: _Geometry, lights: _Lights, settings: dict, task: tiles.Tile
     if code != fingerprint():
         raise RuntimeError(f"this worker runs coherent_lightcuts {fingerprint()}, the client {code}: "
                            f"install the same wheel on every machine")
-    shared = tiles.SharedRender(**settings, vertices=geometry.vertices, faces=geometry.faces,
+    shared = tiles.SharedRender(**_aligned(settings), vertices=geometry.vertices, faces=geometry.faces,
                                 token=geometry.token, vpls=lights.vpls, trees=lights.trees,
                                 stop=_stop_flag(render_id))
-    return tiles.render_tile(shared, task), get_worker().address
+    return tiles.render_tile(shared, _aligned(task)), get_worker().address
 
 
 def fingerprint() -> str:
