@@ -121,6 +121,11 @@ Vec3 CoherentTile::block_upper(Block& b, int32_t tree, int32_t node) {
 
 // E = max_p max(L^_p, Y(U_B) - L^_p) over the block's points.
 float CoherentTile::block_error(Block& b, int32_t tree, int32_t node, uint32_t slot, Vec3* upper) {
+    if (b.pts.size() == 1) {  // the point's own bound, tighter than box-to-box: as Lightcuts
+        const CutEntry own = cuts_.entry(b.pts[0], tree, node, b.mgv[slot]);
+        *upper = own.upper;
+        return own.key;
+    }
     *upper = block_upper(b, tree, node);
     const Vec3 intensity = load3(cuts_.trees()[tree].intensity + 3 * node);
     const float yu = dot(*upper, params_.luminance);
@@ -333,20 +338,24 @@ void CoherentTile::refine(Block& b) {
     ++cuts_.counters_mut().refinements;
 }
 
-// Estimate phase: the other child's visibility; both children join every point's estimate.
+// Estimate phase: the other child's visibility; both children join every point's estimate,
+// one at a time and the left child first, as in LightcutsTile (so one-point blocks are it).
 void CoherentTile::consume(Block& b, const uint8_t* occluded) {
     if (!b.pending) return;
     const Tree& t = cuts_.trees()[b.parent.tree];
     const std::size_t n = b.pts.size();
+    const bool share_left = b.share == t.left[b.parent.node];
     const Vec3 i_share = load3(t.intensity + 3 * b.share), i_other = load3(t.intensity + 3 * b.other);
     for (std::size_t k = 0; k < n; ++k) {
         Vec3& other = b.mgv[b.other_slot * n + k];
         if (b.ray[k] >= 0 && occluded[b.ray[k]]) other = {0.f, 0.f, 0.f};
-        const Vec3 est = b.mgv[b.parent.slot * n + k] * i_share + other * i_other;
+        const Vec3 shared = b.mgv[b.parent.slot * n + k] * i_share, own = other * i_other;
         double* L = &b.L[3 * k];
-        L[0] += est.x;
-        L[1] += est.y;
-        L[2] += est.z;
+        for (const Vec3& est : {share_left ? shared : own, share_left ? own : shared}) {
+            L[0] += est.x;
+            L[1] += est.y;
+            L[2] += est.z;
+        }
     }
     b.cut += 1;
 }
@@ -355,7 +364,9 @@ void CoherentTile::consume(Block& b, const uint8_t* occluded) {
 void CoherentTile::bound(Block& b) {
     if (!b.pending) return;
     const Tree& t = cuts_.trees()[b.parent.tree];
-    for (const auto& [node, slot] : {std::pair{b.share, b.parent.slot}, std::pair{b.other, b.other_slot}}) {
+    const std::pair<int32_t, uint32_t> share{b.share, b.parent.slot}, other{b.other, b.other_slot};
+    const bool share_left = b.share == t.left[b.parent.node];
+    for (const auto& [node, slot] : {share_left ? share : other, share_left ? other : share}) {  // left first
         if (t.is_leaf(node)) {
             b.free_slots.push_back(slot);
             continue;
@@ -467,9 +478,9 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
                     continue;
                 }
                 e.error = block_error(b, e.tree, e.node, e.slot, &e.upper);
-                b.heap.push_back(e);
+                b.heap.push_back(e);  // one by one, as LightcutsTile's heaps grow
+                std::push_heap(b.heap.begin(), b.heap.end(), by_error);
             }
-            std::make_heap(b.heap.begin(), b.heap.end(), by_error);
         }
         cuts_.counters_mut().error_s += seconds_since(t0);
         started_ = true;

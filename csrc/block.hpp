@@ -4,7 +4,9 @@
 // every cluster. Its error for a cluster bounds the error at every point:
 //   E = max_p max(L^_p, Y(U_B) - L^_p),   U_B = M_ub(block) * G_ub(block) * I,
 // with box-to-box bounds over the block's points (their box, their cone of normals and,
-// for glossy points, a 6x6-per-face cubemap of the glossy lobe built once per block).
+// for glossy points, a 6x6-per-face cubemap of the glossy lobe built once per block). A
+// block of one point takes that point's own bound instead, and its estimates change as in
+// LightcutsTile (one child at a time, left first, in double): one-pixel blocks are Lightcuts.
 // Each wave, a block either
 //   * finishes, when E of its worst cluster is at most T(min_p L_p): every point then meets
 //     its own Lightcuts criterion, since its error is at most E;

@@ -298,3 +298,54 @@ def test_unaligned_arrays_are_value_errors(engine, group, key):
     name = {"points": "points", "tree": r"trees\[0\]", "vpls": "vpls"}[group]
     with pytest.raises(ValueError, match=name + r"\['" + key + r"'\] must be aligned to its dtype"):
         make_tile(engine, points, materials, vpls, [tree], px, py)
+
+
+# ----------------------------------------------------------------------------- block 1
+def scattered_setup(n: int = 64, k: int = 60, seed: int = 0):
+    """n points on z = 0 (diffuse and glossy) in an 8-wide image, k VPLs of every kind above."""
+    rng = np.random.default_rng(seed)
+    up = np.tile([0, 0, 1.0], (n, 1))
+    wo = rng.normal(size=(n, 3)) * [1, 1, 0] + [0, 0, 1.5]
+    points = {"position": f32(np.c_[rng.uniform(-1, 1, (n, 2)), np.zeros(n)]), "normal": f32(up),
+              "geo_normal": f32(up), "wo": f32(wo / np.linalg.norm(wo, axis=1, keepdims=True)),
+              "material": (np.arange(n) % 2).astype(np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.2, 0.2, 0.2]]), "specular": f32([[0, 0, 0], [0.5] * 3]),
+                 "exponent": f32([1, 30])}
+    kind = (np.arange(k) % 3).astype(np.uint8)
+    pos = np.c_[rng.uniform(-1.5, 1.5, (k, 2)), rng.uniform(0.3, 2, k)]
+    pos[kind == DIRECTIONAL] /= np.linalg.norm(pos[kind == DIRECTIONAL], axis=1, keepdims=True)
+    normal = np.where((kind == 1)[:, None], [0, 0, -1.0], 0.0)
+    vpls = VPLSet.make(kind, pos, normal, rng.uniform(0.05, 1, (k, 3)))
+    trees = [t.as_core() for t in build_light_trees(vpls)]
+    px, py = (np.arange(n) % 8).astype(np.int32), (np.arange(n) // 8).astype(np.int32)
+    return points, materials, vpls.as_core(), trees, px, py
+
+
+def occluded_by_hash(rays) -> np.ndarray:
+    """Visibility as a function of each ray alone (engines order their rays differently)."""
+    bits = np.frombuffer(rays["direction"].tobytes(), np.uint32).reshape(-1, 3).astype(np.uint64)
+    return (bits.sum(axis=1) % 5) == 0
+
+
+def run_with(tile, occluded) -> dict:
+    rays = tile.begin()
+    while tile.active:
+        rays = tile.advance(occluded(rays))
+    return tile.result()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("error", [0.0, 0.01, 0.1])
+def test_one_point_blocks_through_the_block_engine_are_lightcuts(seed, error):
+    """Blocks of one pixel (min_points = 1) run the block engine, and must give per-pixel
+    Lightcuts bit for bit: the block bound of one point is its own bound (the box-to-box
+    bound ordered the refinements differently), and the children's estimates join L one at
+    a time in double, left child first (they were summed in float32 first)."""
+    points, materials, vpls, trees, px, py = scattered_setup(seed=seed)
+    reference = run_with(make_tile("lightcuts", points, materials, vpls, trees, error=error),
+                         occluded_by_hash)
+    tile = make_tile("coherent", points, materials, vpls, trees, px, py, block=1, min_points=1, error=error)
+    result = run_with(tile, occluded_by_hash)
+    assert tile.counters()["blocks_refined"] > 0 and tile.counters()["points_handed_off"] == 0
+    for key in ("cut_size", "radiance", "error_bound", "largest_error", "threshold"):
+        assert result[key].tobytes() == reference[key].tobytes(), key
