@@ -1,7 +1,7 @@
 // The only file that includes pybind11: argument checks, conversions and GIL release.
-// Every array is checked for dtype, shape, C-contiguity and alignment, and the values the bounds
-// rely on (finite, ordered, in range); bad input raises ValueError (std::invalid_argument)
-// naming the argument, expected and actual.
+// Every array is checked for dtype, shape and C-contiguity (and copied if unaligned), and the
+// values the bounds rely on (finite, ordered, in range); bad input raises ValueError
+// (std::invalid_argument) naming the argument, expected and actual.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -9,6 +9,7 @@
 #include <atomic>
 #include <cfloat>
 #include <cstdint>
+#include <cstring>
 #include <sstream>
 #include <stdexcept>
 #include <string>
@@ -33,8 +34,9 @@ std::string describe(const py::array& a) {
     return s.str();
 }
 
-// Fetches `group[key]` and checks it is an aligned C-contiguous array of T with the given shape;
-// a -1 in `shape` is bound to `count` (the group's element count) on first use.
+// Fetches `group[key]` and checks it is a C-contiguous array of T with the given shape; a -1
+// in `shape` is bound to `count` (the group's element count) on first use. An unaligned array
+// is replaced in `group` by an aligned copy.
 template <typename T>
 const T* field(const py::dict& group, const char* group_name, const char* key,
                std::vector<py::ssize_t> shape, py::ssize_t& count) {
@@ -56,8 +58,15 @@ const T* field(const py::dict& group, const char* group_name, const char* key,
     }
     if (!(a.flags() & py::array::c_style))
         throw std::invalid_argument(name + " must be C-contiguous");
-    if (a.size() && reinterpret_cast<std::uintptr_t>(a.data()) % alignof(T))  // e.g. np.frombuffer at an offset
-        throw std::invalid_argument(name + " must be aligned to its dtype");
+    if (a.size() && reinterpret_cast<std::uintptr_t>(a.data()) % alignof(T)) {
+        // An unpickled array (a Dask worker's) may start anywhere in its buffer, and the core
+        // reads through T pointers: it reads an aligned copy, which `group` (a dict of the
+        // binding's own, see own()) keeps alive.
+        py::array_t<T> copy(std::vector<py::ssize_t>(a.shape(), a.shape() + a.ndim()));
+        std::memcpy(copy.mutable_data(), a.data(), static_cast<std::size_t>(a.nbytes()));
+        group[key] = copy;
+        return copy.data();
+    }
     return static_cast<const T*>(a.data());
 }
 
@@ -590,8 +599,8 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
         in.g, x, y, in.m, in.v, trees_of(trees, in.v, kept),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps);
-    return std::make_unique<PyTile<CoherentTile>>(
-        std::vector<py::object>{in.points, pixel_x, pixel_y, in.mats, in.lights, kept}, std::move(engine), n);
+    return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights, kept},
+                                                  std::move(engine), n);
 }
 
 // The methods both tile engines share.

@@ -5,6 +5,8 @@ independent computation (the NumPy twins of the bounds, hand-built trees, brute-
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 
@@ -281,23 +283,28 @@ def unaligned(a: np.ndarray) -> np.ndarray:
     raw = np.zeros(a.nbytes + 1, np.uint8)
     view = np.frombuffer(raw.data, a.dtype, count=a.size, offset=1).reshape(a.shape)
     view[...] = a
-    assert view.flags.c_contiguous and not view.flags.aligned
+    assert view.flags.c_contiguous and (a.dtype.itemsize == 1 or not view.flags.aligned)
     return view
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
-@pytest.mark.parametrize("group, key", [("points", "position"), ("points", "material"), ("tree", "left"),
-                                        ("tree", "intensity"), ("vpls", "position")])
-def test_unaligned_arrays_are_value_errors(engine, group, key):
-    """A C-contiguous array need not be aligned (np.frombuffer at an offset): the core reads
-    it through float and int32 pointers, which C++ requires aligned."""
-    points, materials, vpls, px, py, _ = lit_floor()
-    tree = hand_built_tree([0, 0], vpls)
-    target = {"points": points, "tree": tree, "vpls": vpls}[group]
-    target[key] = unaligned(target[key])
-    name = {"points": "points", "tree": r"trees\[0\]", "vpls": "vpls"}[group]
-    with pytest.raises(ValueError, match=name + r"\['" + key + r"'\] must be aligned to its dtype"):
-        make_tile(engine, points, materials, vpls, [tree], px, py)
+def test_unaligned_arrays_are_read_from_aligned_copies(engine):
+    """A C-contiguous array need not be aligned (unpickled on a Dask worker, np.frombuffer
+    at an offset), and the core reads through float and int32 pointers, which C++ requires
+    aligned (vectorised loops may assume it): the binding reads aligned copies, and the tile
+    keeps them."""
+    points, materials, vpls, px, py, exact = lit_floor()
+    expected = run_tile(make_tile(engine, points, materials, vpls, [hand_built_tree([1, 1], vpls)], px, py,
+                                  error=0.0, floor=0.0))
+    tree = {k: unaligned(v) for k, v in hand_built_tree([1, 1], vpls).items()}
+    args = [{k: unaligned(v) for k, v in group.items()} for group in (points, materials, vpls)]
+    tile = make_tile(engine, *args, [tree], unaligned(px), unaligned(py), error=0.0, floor=0.0)
+    del tree, args
+    gc.collect()
+    result = run_tile(tile)
+    for key in ("radiance", "cut_size", "error_bound"):
+        assert result[key].tobytes() == expected[key].tobytes(), key
+    np.testing.assert_allclose(result["radiance"], exact, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- block 1
