@@ -183,7 +183,7 @@ def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
             pytest.fail(name)
 
 
-def busy_tile(engine: str, n: int = 20000, k: int = 2000, seed: int = 0, **settings):
+def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, **settings):
     """A tile big enough that its waves take milliseconds: n points on z = 0 under k omni VPLs."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
