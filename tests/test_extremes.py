@@ -49,6 +49,7 @@ from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
+from oracle import Pipeline, check_cuts
 
 #: Float slack of the oracle: leaf estimates are (M·G)·I in float32 where brute force
 #: computes (M·I)·G, and the image is float32 (as tests/test_lightcuts.py).
@@ -138,21 +139,22 @@ def with_vpls(scene, vpls: VPLSet):
     return copy
 
 
-def assert_oracle(result, brute, max_cut: int) -> None:
-    """The invariants of the module docstring, for one cut-method render."""
+def assert_oracle(scene, method: str, result, brute, max_cut: int, **kwargs) -> None:
+    """The invariants of the module docstring for one cut-method render, recomputed
+    independently of the renderer's bounds and maps (``tests/oracle.py``): the same cuts are
+    run directly on the engine, and render()'s image must be theirs bit for bit."""
     image, exact = result.image.astype(np.float64), brute.image.astype(np.float64)
     assert np.all(np.isfinite(exact)) and np.all(exact >= 0), "brute force is not finite and non-negative"
     assert np.all(np.isfinite(image)) and np.all(image >= 0), "the image is not finite and non-negative"
-    m = result.maps
-    bound = m["error_bound"]
-    assert not np.isnan(bound).any() and np.all(bound >= 0)
-    diff = np.abs(image - exact)
-    bad = diff > bound + RELATIVE_SLACK * np.maximum(image, exact) + 1e-30
-    assert not bad.any(), (f"{int(bad.any(axis=2).sum())} pixels beyond their error bound, e.g. "
-                           f"{np.argwhere(bad)[0].tolist()}: |diff| {diff[bad][0]:.6g} > bound {bound[bad][0]:.6g}")
-    hit = m["cut_size"] > 0
-    met = (m["largest_error"] <= m["threshold"]) | (m["cut_size"] >= max_cut)
-    assert met[hit].all(), f"{int((hit & ~met).sum())} cuts stopped with a cluster above the threshold"
+    settings_ = {k: kwargs[k] for k in ("width", "height", "seed", "error") if k in kwargs}
+    pipe = Pipeline.of(scene, max_cut=max_cut, **settings_)
+    assert result.stats["adaptation_luminance"] == pipe.adaptation_luminance
+    cuts = pipe.lightcuts() if method == "lightcuts" else pipe.coherent(kwargs.get("block", scene.render.block))
+    assert pipe.image(cuts.radiance).tobytes() == result.image.tobytes(), "render() is not the engine's cuts"
+    np.testing.assert_array_equal(result.maps["cut_size"].reshape(-1)[pipe.points.pixel], cuts.per_point["cut_size"])
+    check_cuts(pipe, cuts)
+    np.testing.assert_allclose(brute.image, pipe.image(pipe.brute), rtol=1e-4, atol=1e-30,
+                               err_msg="brute force is not the sum over the VPLs of M·G·V·I")
 
 
 def oracle(scene, method: str, max_cut: int = 1000, **kwargs):
@@ -161,7 +163,7 @@ def oracle(scene, method: str, max_cut: int = 1000, **kwargs):
     result = render(scene, method, max_cut=max_cut, **kwargs)
     size = {k: kwargs[k] for k in ("width", "height", "workers", "seed") if k in kwargs}
     brute = render(scene, "brute", **size)
-    assert_oracle(result, brute, max_cut)
+    assert_oracle(scene, method, result, brute, max_cut, **kwargs)
     return result, brute
 
 

@@ -3,7 +3,8 @@
 The exact invariant (STYLE.md): for every pixel, |L_lightcuts − L_brute| ≤ Σ over the final
 cut of max(L̂, U − L̂), per channel — both the estimate and the true contribution of each
 cluster lie in [0, U]. And every cluster left on a cut meets the threshold unless the cut
-reached max_cut.
+reached max_cut. Both are checked by ``tests/oracle.py`` on the final cuts themselves, from
+brute force per VPL, never from the bounds or thresholds the renderer reports.
 """
 
 from __future__ import annotations
@@ -12,10 +13,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import data, load_scene, render
-
-#: Slack for float rounding: leaf estimates are (M·G)·I in float32 where brute force
-#: computes (M·I)·G, and images are stored as float32 (2^-24 relative each).
-RELATIVE_SLACK = 1e-5
+from oracle import Pipeline, check_cuts
 
 
 def _has_data() -> bool:
@@ -29,34 +27,23 @@ SCENES = SMALL + [pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(no
                   for s in DATA]
 
 
-def _assert_within_bounds(lc, brute) -> None:
-    bound = lc.maps["error_bound"]
-    diff = np.abs(lc.image.astype(np.float64) - brute.image.astype(np.float64))
-    slack = RELATIVE_SLACK * np.maximum(lc.image, brute.image) + 1e-30
-    bad = diff > bound + slack
-    assert not bad.any(), (
-        f"{int(bad.any(axis=2).sum())} pixels exceed their error bound, e.g. at {np.argwhere(bad)[0].tolist()}: "
-        f"|diff| {diff[bad][0]:.6g} > bound {bound[bad][0]:.6g}")
-
-
-def _assert_criterion(lc, max_cut: int) -> None:
-    m = lc.maps
-    hit = m["cut_size"] > 0
-    met = m["largest_error"] <= m["threshold"]
-    capped = m["cut_size"] >= max_cut
-    assert np.all(met[hit] | capped[hit]), "a cut stopped with a cluster above its threshold"
-
-
 @pytest.mark.parametrize("name", SCENES)
 def test_every_pixel_within_the_error_bound_of_brute_force(name):
+    """The invariants of the module docstring, recomputed from the trees, the points and
+    brute force per VPL (tests/oracle.py), on the cuts render() makes."""
     scene = load_scene(name)
-    size = dict(width=20, height=15, workers=1)
-    lc = render(scene, method="lightcuts", **size)
-    brute = render(scene, method="brute", **size)
-    _assert_within_bounds(lc, brute)
-    _assert_criterion(lc, scene.render.max_cut)
-    # The bound is not vacuous: the cut is far smaller than the light count on average.
-    assert lc.stats["cut_size_mean"] < 0.5 * len(scene.vpls())
+    size = dict(width=20, height=15) if name in SMALL else dict(width=10, height=8)  # gi: 31000 VPLs
+    pipe = Pipeline.of(scene, **size)
+    lc = pipe.lightcuts()
+    report = check_cuts(pipe, lc)
+    result = render(scene, method="lightcuts", workers=1, **size)
+    assert result.image.tobytes() == pipe.image(lc.radiance).tobytes()
+    assert result.stats["adaptation_luminance"] == pipe.adaptation_luminance
+    assert result.stats["floor_fraction"] == scene.render.error / 10
+    # The check has teeth: many clusters were left, some within 10% of their threshold;
+    # and the bound is not vacuous: the cut is far smaller than the light count on average.
+    assert report["clusters"] > 10 * report["points"] and report["worst_error_over_threshold"] > 0.9
+    assert result.stats["cut_size_mean"] < 0.5 * len(scene.vpls())
 
 
 def test_zero_error_reproduces_brute_force():
