@@ -146,6 +146,72 @@ def test_render_verify_prints_the_report_and_writes_it_to_the_stats(tmp_path, sc
     assert f"{report['over_error']:.1%} over a = 2.00%" in line
 
 
+def _srgb_8bit(linear: np.ndarray, stops: float) -> np.ndarray:
+    """The PNG a linear image should give at ``stops`` of exposure, written out from the sRGB
+    standard (IEC 61966-2-1), not through the package: scale, clip to [0, 1], encode, round."""
+    v = np.clip(linear.astype(np.float64) * 2.0**stops, 0.0, 1.0)
+    encoded = np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)
+    return np.round(encoded * 255).astype(np.int64)
+
+
+#: Settings of the cut methods, each other than the default; at max_cut 20 some cuts are capped, some not.
+CUT_OPTIONS = dict(method="coherent", error=0.05, max_cut=20, block=4, seed=2)
+
+
+def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path, scene_file):
+    """--method, --error, --max-cut, --block and --seed each change the image (checked below
+    against the API with that one setting changed), and the CLI's image is the API's with
+    all of them."""
+    out, stats = tmp_path / "out.exr", tmp_path / "stats.json"
+    args = ["render", str(scene_file), "--out", str(out), "--stats", str(stats), "--width", "16", "--height", "12",
+            "--workers", "1", "--quiet", "--method", "coherent", "--error", "0.05", "--max-cut", "20", "--block", "4",
+            "--seed", "2"]
+    assert cli.main(args) == 0
+    scene = load_scene(scene_file)
+    api = dict(width=16, height=12, workers=1)
+    expected = render(scene, **CUT_OPTIONS, **api)
+    assert film.read_exr(out).tobytes() == expected.image.tobytes()
+    s = json.loads(stats.read_text())
+    assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
+    # Each option matters here: the image with any one of them otherwise (the scene's
+    # method, brute force, is the default; --max-cut and --block swapped) is another image.
+    # (Blocks of 4 and 16 pixels give the same cuts in this scene: --block is seen in the
+    # statistics above, the argument render() was given.)
+    for change in [dict(method="brute"), dict(method="lightcuts"), dict(error=0.02), dict(max_cut=4, block=20),
+                   dict(max_cut=1000), dict(seed=0)]:
+        other = render(scene, **{**CUT_OPTIONS, **change}, **api)
+        assert other.image.tobytes() != expected.image.tobytes(), change
+
+
+def test_maps_options_reach_the_renderer(tmp_path, scene_file):
+    out = tmp_path / "maps"
+    assert cli.main(["maps", str(scene_file), "--width", "16", "--height", "12", "--workers", "1", "--quiet",
+                     "--out", str(out), "--error", "0.05", "--max-cut", "20", "--block", "4", "--seed", "2"]) == 0
+    s = json.loads((out / "stats.json").read_text())
+    expected = render(load_scene(scene_file), width=16, height=12, workers=1, optimal=True, **CUT_OPTIONS)
+    assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
+    assert s["cut_size_mean"] == expected.stats["cut_size_mean"]
+    assert {int(k): v for k, v in s["table2_detected"].items()} == expected.stats["table2_detected"]
+
+
+def test_png_exposure_is_the_given_stops_and_otherwise_automatic(tmp_path, scene_file):
+    """The PNG's pixels against the sRGB standard applied to the EXR's radiance, with the
+    exposure given (two stops above the automatic one, so that dropping it shows) and without."""
+    exr, png, auto_png = tmp_path / "out.exr", tmp_path / "out.png", tmp_path / "auto.png"
+    base = ["render", str(scene_file), "--out", str(exr), "--width", "16", "--height", "12", "--workers", "1",
+            "--quiet", "--method", "lightcuts"]
+    assert cli.main([*base, "--png", str(auto_png)]) == 0
+    image = film.read_exr(exr)
+    y = image.astype(np.float64) @ [0.2126, 0.7152, 0.0722]  # Rec. 709 luminance
+    auto = float(np.log2(0.18 / np.exp(np.mean(np.log(y[y > 0])))))  # log-average to 0.18
+    stops = round(auto) + 2.0
+    assert cli.main([*base, "--png", str(png), "--exposure", str(stops)]) == 0
+    for path, ev in ((png, stops), (auto_png, auto)):
+        got = film.read_png(path).astype(np.int64)
+        assert np.abs(got - _srgb_8bit(image, ev)).max() <= 1, path  # rounding at .5 may differ
+    assert np.abs(film.read_png(png).astype(np.int64) - _srgb_8bit(image, auto)).max() > 20
+
+
 # ----------------------------------------------------------------------------- info
 def test_info_prints_polygons_vpls_and_materials(scene_file, capsys):
     assert cli.main(["info", str(scene_file)]) == 0
