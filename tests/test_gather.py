@@ -1,0 +1,206 @@
+"""Camera rays and gather points against hand-derived expectations: the camera convention
+(image x along forward × up, row 0 at the top, rays through pixel centres), shading with
+interpolated vertex normals, and emitters seen directly.
+
+The expected images come from closed forms evaluated at hit points this file computes
+itself (its own pixel rays and ray–plane / ray–triangle intersections, not Camera.rays or
+embree), so a mirrored, flipped or shifted image, or lost normals, cannot pass.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import load_scene, render
+from coherent_lightcuts.gather import camera_hits
+from coherent_lightcuts.visibility import Tracer
+
+METHODS = ["brute", "lightcuts", "coherent"]
+
+
+def pixel_rays(position, right, up, forward, fov_deg: float, width: int, height: int):
+    """Origins and unit directions (h*w, 3) of the rays through the pixel centres, row 0 at
+    the top, column 0 at the left, for a camera whose right (= forward × up), up and
+    forward world axes are given: pixel (r, c) looks along
+    forward + (2(c + ½)/w − 1)·tan(fov/2)·(w/h)·right + (1 − 2(r + ½)/h)·tan(fov/2)·up."""
+    t = np.tan(np.radians(fov_deg) / 2)
+    c, r = np.meshgrid(np.arange(width), np.arange(height))
+    sx = (2 * (c + 0.5) / width - 1) * t * width / height
+    sy = (1 - 2 * (r + 0.5) / height) * t
+    d = np.asarray(forward, float) + sx[..., None] * np.asarray(right, float) + sy[..., None] * np.asarray(up, float)
+    d = d.reshape(-1, 3)
+    return np.broadcast_to(np.asarray(position, float), d.shape), d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def scene_file(tmp_path, text: str):
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return load_scene(path)
+
+
+# ----------------------------------------------------------------------------- camera
+QUADRANTS = {  # albedo of the quadrant (sign of the first, sign of the second in-plane axis)
+    (+1, +1): [0.8, 0.1, 0.1], (-1, +1): [0.1, 0.8, 0.1], (-1, -1): [0.1, 0.1, 0.8], (+1, -1): [0.7, 0.7, 0.7]}
+
+#: Two cameras, each with its world right / up / forward axes worked out by hand:
+#: (0, 0, -1) × (0, 1, 0) = (1, 0, 0);  (1, 0, 0) × (0, 0, 1) = (0, -1, 0).
+CAMERAS = {
+    "down the -z axis, up +y": dict(position=[0, 0, 4], look_at=[0, 0, 0], up=[0, 1, 0],
+                                    right=[1, 0, 0], true_up=[0, 1, 0], forward=[0, 0, -1], plane=(2, 0.0)),
+    "along +x, up +z": dict(position=[-4, 0, 0], look_at=[0, 0, 0], up=[0, 0, 1],
+                            right=[0, -1, 0], true_up=[0, 0, 1], forward=[1, 0, 0], plane=(0, 0.0)),
+}
+
+
+def quadrant_scene(cam: dict, fov: float, width: int, height: int) -> str:
+    """Four coloured quadrants on the plane facing the camera (in-plane axes: the camera's
+    right and up), lit head-on by a directional light of irradiance π: L = ρ exactly."""
+    right, up, back = (np.array(cam[k], float) for k in ("right", "true_up", "forward"))
+    text = (f"[camera]\nposition = {cam['position']}\nlook_at = {cam['look_at']}\nup = {cam['up']}\n"
+            f"fov_deg = {fov}\nwidth = {width}\nheight = {height}\n")
+    for k, ((sr, su), rho) in enumerate(QUADRANTS.items()):
+        text += f"[materials.q{k}]\ndiffuse = {rho}\n"
+        a, b = sr * right * 5, su * up * 5  # the quadrant spans 0..a along right, 0..b along up
+        corners = [0 * a, a, a + b, b] if sr * su > 0 else [0 * a, b, a + b, a]  # facing the camera
+        text += (f'[[meshes]]\nshape = "quad"\ncorners = {[list(map(float, c)) for c in corners]}\n'
+                 f'material = "q{k}"\n')
+    return text + f'[[lights]]\ntype = "directional"\ndirection = {(-back).tolist()}\nirradiance = {np.pi}\n'
+
+
+@pytest.mark.parametrize("name", CAMERAS)
+@pytest.mark.parametrize("method", METHODS)
+def test_image_x_runs_along_forward_cross_up_and_row_0_is_the_top(tmp_path, name, method):
+    cam = CAMERAS[name]
+    width, height, fov = 8, 6, 40.0
+    scene = scene_file(tmp_path, quadrant_scene(cam, fov, width, height))
+    image = render(scene, method, workers=1).image
+    rows, cols = np.divmod(np.arange(width * height), width)
+    expected = np.array([QUADRANTS[(1 if c >= width // 2 else -1, 1 if r < height // 2 else -1)]
+                         for r, c in zip(rows, cols)]).reshape(height, width, 3)
+    np.testing.assert_allclose(image, expected, rtol=1e-5)
+    # Pixel centres: the gather points lie where the hand-derived rays meet the plane.
+    origin, direction = pixel_rays(cam["position"], cam["right"], cam["true_up"], cam["forward"], fov, width, height)
+    axis, offset = cam["plane"]
+    t = (offset - origin[:, axis]) / direction[:, axis]
+    points, _ = camera_hits(scene, Tracer(scene.geometry.vertices, scene.geometry.faces))
+    np.testing.assert_array_equal(points.pixel, np.arange(width * height))
+    np.testing.assert_allclose(points.position, origin + t[:, None] * direction, atol=2e-6)
+
+
+# ----------------------------------------------------------------------------- smooth shading
+#: A square folded along its diagonal A–C into a ridge (C raised; the quad's triangles are
+#: A B C and C D A): its two faces have different normals, so interpolated normals vary.
+A, B, C, D = (np.array(v, float) for v in ([-1, -1, 0], [1, -1, 0], [1, 1, 0.6], [-1, 1, 0]))
+RHO = np.array([0.6, 0.5, 0.4])
+LIGHT = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+
+
+def ridge_scene(smooth: bool) -> str:
+    return f"""
+[camera]
+position = [0, 0, 5]
+look_at = [0, 0, 0]
+up = [0, 1, 0]
+fov_deg = 28
+width = 24
+height = 24
+[materials.m]
+diffuse = {RHO.tolist()}
+[[meshes]]
+shape = "quad"
+corners = {[v.tolist() for v in (A, B, C, D)]}
+material = "m"
+smooth = {str(smooth).lower()}
+[[lights]]
+type = "directional"
+direction = {LIGHT.tolist()}
+irradiance = {np.pi}
+"""
+
+
+def ridge_closed_form(smooth: bool) -> np.ndarray:
+    """(24·24, 3) radiance ρ · max(0, n·l) (E = π) at each pixel's hit point, with n the
+    unit area-weighted vertex normals interpolated barycentrically and normalised (smooth),
+    or the face normal; 0 where the ray misses. The ridge is convex: nothing shadows it."""
+    faces = [(A, B, C), (C, D, A)]
+    cross = [np.cross(q - p, r - p) for p, q, r in faces]  # 2·area times the unit normal
+    unit = lambda v: v / np.linalg.norm(v)  # noqa: E731
+    vertex_normal = {"A": unit(cross[0] + cross[1]), "B": unit(cross[0]), "C": unit(cross[0] + cross[1]),
+                     "D": unit(cross[1])}
+    vn = [[vertex_normal[k] for k in "ABC"], [vertex_normal[k] for k in "CDA"]]
+    origin, d = pixel_rays([0, 0, 5], [1, 0, 0], [0, 1, 0], [0, 0, -1], 28.0, 24, 24)
+    out, hits = np.zeros((len(d), 3)), np.zeros(len(d), int)
+    for (p, q, r), normals, n_face in zip(faces, vn, cross):
+        e1, e2 = q - p, r - p  # Möller–Trumbore
+        h = np.cross(d, e2)
+        a = h @ e1
+        s = origin - p
+        u = np.einsum("ij,ij->i", s, h) / a
+        v = np.einsum("ij,ij->i", d, np.cross(s, e1)) / a
+        hit = (u >= 0) & (v >= 0) & (u + v <= 1)
+        bary = np.stack([1 - u - v, u, v], axis=1)
+        n = bary @ np.array(normals) if smooth else np.broadcast_to(n_face, (len(d), 3))
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        out[hit] = RHO * np.maximum(0.0, n[hit] @ LIGHT)[:, None]
+        hits += (u >= -1e-5) & (v >= -1e-5) & (u + v <= 1 + 1e-5)  # (float32 may see the other face)
+    return out, hits > 1
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_smooth_shading_interpolates_the_vertex_normals(tmp_path, method):
+    image = render(scene_file(tmp_path, ridge_scene(smooth=True)), method, workers=1).image.reshape(-1, 3)
+    (smooth, _), (flat, on_edge) = ridge_closed_form(smooth=True), ridge_closed_form(smooth=False)
+    hit = smooth.max(axis=1) > 0
+    assert hit.sum() > 200
+    np.testing.assert_allclose(image, smooth, rtol=1e-4, atol=1e-6)  # continuous across the edge A–C
+    assert np.abs(smooth - flat)[hit].max() > 0.05  # the interpolation matters here
+    flat_image = render(scene_file(tmp_path, ridge_scene(smooth=False)), method, workers=1).image.reshape(-1, 3)
+    np.testing.assert_allclose(flat_image[~on_edge], flat[~on_edge], rtol=1e-4, atol=1e-6)  # either face on it
+
+
+# ----------------------------------------------------------------------------- emitters seen
+EMITTERS = """
+[camera]
+position = [0, 0, 5]
+look_at = [0, 0, 0]
+up = [0, 1, 0]
+fov_deg = 50
+width = 20
+height = 20
+[materials.floor]
+diffuse = 0.5
+[[meshes]]
+shape = "quad"
+corners = [[-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0]]
+material = "floor"
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-1.5, -0.5, 1], [-0.5, -0.5, 1], [-0.5, 0.5, 1], [-1.5, 0.5, 1]]
+radiance = [3.0, 2.0, 1.0]
+vpls = 16
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[0.5, -0.5, 1], [0.5, 0.5, 1], [1.5, 0.5, 1], [1.5, -0.5, 1]]
+radiance = 5.0
+vpls = 16
+"""
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_pixel_that_sees_an_emitter_shows_its_radiance_on_its_front_side_only(tmp_path, method):
+    """The left quad faces the camera (+z): its pixels show L_e = (3, 2, 1) exactly (its
+    surface is black: it reflects nothing). The right one faces the floor: from above, its
+    back is black."""
+    image = render(scene_file(tmp_path, EMITTERS), method, workers=1).image.reshape(-1, 3)
+    origin, d = pixel_rays([0, 0, 5], [1, 0, 0], [0, 1, 0], [0, 0, -1], 50.0, 20, 20)
+    x, y = (origin + ((1.0 - origin[:, 2]) / d[:, 2])[:, None] * d)[:, :2].T  # where rays cross z = 1
+    inside = lambda x0, x1: (x > x0 + 0.05) & (x < x1 - 0.05) & (np.abs(y) < 0.45)  # noqa: E731
+    front, back = inside(-1.5, -0.5), inside(0.5, 1.5)
+    assert front.sum() >= 9 and back.sum() >= 9
+    np.testing.assert_array_equal(image[front], np.broadcast_to(np.float32([3, 2, 1]), (front.sum(), 3)))
+    np.testing.assert_array_equal(image[back], 0.0)
+    floor = ~(inside(-1.6, -0.4) | inside(0.4, 1.6)) & (np.abs(y) > 0.6)
+    assert image[floor].min() > 0  # the floor is lit by both
