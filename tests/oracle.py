@@ -359,3 +359,54 @@ def _twin_upper(pipe: Pipeline, point, gid, tree_of, intensity) -> np.ndarray:
                                  pts.wo[point], kind, lo, hi, pts.position[point], tolerances.MIN_COS_VIEW)
     with np.errstate(invalid="ignore"):
         return np.where((m_ub == 0) | (intensity[gid] == 0), 0.0, m_ub * g_ub[:, None] * intensity[gid])
+
+
+# ----------------------------------------------------------------------------- refinements
+def tree_arrays(pipe: Pipeline) -> dict:
+    """Global node arrays of all trees: left, right (global ids, −1 at leaves), parent (−1 at
+    roots), rep (VPL), intensity (float32), and the global ids of the roots."""
+    left, right, parent, rep, intensity, roots = [], [], [], [], [], []
+    for t, o in zip(pipe.trees, pipe.node_offset):
+        inner = t.left >= 0
+        left.append(np.where(inner, t.left + o, -1)), right.append(np.where(inner, t.right + o, -1))
+        up = np.full(len(t), -1, np.int64)
+        up[t.left[inner]], up[t.right[inner]] = np.flatnonzero(inner) + o, np.flatnonzero(inner) + o
+        parent.append(up), rep.append(t.rep), intensity.append(t.intensity), roots.append(o + t.root)
+    return {"left": np.concatenate(left), "right": np.concatenate(right), "parent": np.concatenate(parent),
+            "rep": np.concatenate(rep), "intensity": np.concatenate(intensity), "roots": np.array(roots)}
+
+
+def refined_sets(pipe: Pipeline, cuts: Cuts) -> np.ndarray:
+    """(n, nodes) bool: the clusters each point's cut refined, from its final cut alone — the
+    inner nodes whose VPLs span more than one cluster of the cut (the strict ancestors of
+    the cut)."""
+    order, lo, hi = pipe.leaf_ranges
+    arrays = tree_arrays(pipe)
+    inner = arrays["left"] >= 0
+    out = np.zeros((len(pipe.points), len(lo)), bool)
+    for p, (nodes, _) in enumerate(final_cuts(pipe, cuts)):
+        segment = np.arange(len(order))  # the cut cluster of each VPL position: leaves their own
+        for a, b in zip(lo[nodes], hi[nodes]):
+            segment[a:b] = a
+        out[p] = inner & (segment[lo] != segment[hi - 1])
+    assert np.array_equal(out.sum(axis=1), cuts.per_point["cut_size"] - len(pipe.trees)), \
+        "a cut does not grow by one cluster a refinement"
+    return out
+
+
+def shadow_rays_per_point(pipe: Pipeline, cuts: Cuts) -> np.ndarray:
+    """(n,) the shadow rays each point's cut needed, from its final cut alone: one for each
+    cluster that was ever on it (the roots, the children of every refined cluster) whose
+    estimate can be non-zero (max over RGB of M·G·I > 0, in float32 as the core), except a
+    child that shares its parent's representative (it reuses the parent's ray)."""
+    arrays = tree_arrays(pipe)
+    refined = refined_sets(pipe, cuts)
+    rays = np.zeros(len(pipe.points), np.int64)
+    for p in range(len(pipe.points)):
+        inner = np.flatnonzero(refined[p])
+        children = np.concatenate([arrays["left"][inner], arrays["right"][inner]])
+        children = children[arrays["rep"][children] != arrays["rep"][arrays["parent"][children]]]
+        ever = np.concatenate([arrays["roots"], children])
+        value = pipe.mg[p, arrays["rep"][ever]] * arrays["intensity"][ever]  # float32 products
+        rays[p] = int(np.sum(value.max(axis=1) > 0))
+    return rays

@@ -1,0 +1,125 @@
+"""The statistics of the cut methods (DESIGN.md §7) against counts made from the final cuts.
+
+What the cuts themselves fix (``tests/oracle.py`` reads them from the engines):
+
+* Lightcuts bounds every non-leaf cluster once when it joins a cut: ``bound_evals`` is
+  Σ_p (refinements + non-leaf clusters left), refinements = cut size − trees.
+* Both methods trace one shadow ray for each cluster ever on a point's cut (the roots and
+  the children of every refinement) whose estimate can be non-zero, except a child that
+  shares its parent's representative: ``shadow_rays`` is that count, exactly.
+* Coherent Lightcuts bounds at least once, in some block or per point, every cluster that
+  a point of an initial block refined or kept: ``bound_evals`` ≥ Σ over initial blocks of
+  the most such clusters of one of its points, plus a 216-cell cubemap a glossy block.
+* Memory holds at least the clusters left on the cuts (36-byte entries) and, for a block,
+  its points' estimates and running sums; times are positive and within the render's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coherent_lightcuts import load_scene, render
+from oracle import Pipeline, check_cuts, final_cuts, shadow_rays_per_point
+
+SCENE = """
+[camera]
+position = [0.5, -3, 2]
+look_at = [0, 0, 0.3]
+up = [0, 0, 1]
+fov_deg = 45
+width = 32
+height = 24
+[materials.white]
+diffuse = 0.7
+[materials.gloss]
+diffuse = 0.2
+specular = 0.5
+exponent = 30
+[[meshes]]
+shape = "quad"
+corners = [[-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0]]
+material = "white"
+[[meshes]]
+shape = "box"
+min = [-0.5, -0.5, 0]
+max = [0.4, 0.3, 0.7]
+material = "gloss"
+[[lights]]
+type = "area"
+shape = "quad"
+corners = [[-1, -0.5, 2], [-1, 0.5, 2], [0, 0.5, 2], [0, -0.5, 2]]
+radiance = 3
+vpls = 300
+[[lights]]
+type = "point"
+position = [1.5, -1, 0.6]
+intensity = 0.4
+"""
+
+CUT_ENTRY_BYTES = 36  # float key, int32 tree and node, Vec3 estimate and bound (cut.hpp)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    path = tmp_path_factory.mktemp("statistics") / "scene.toml"
+    path.write_text(SCENE)
+    return load_scene(path)
+
+
+@pytest.fixture(scope="module")
+def pipe(scene):
+    return Pipeline.of(scene)
+
+
+def _common(result, cuts, pipe) -> None:
+    """What both methods share: render()'s counters are the engine's (one 32×24 tile), shadow
+    rays are the count from the cuts, times are plausible."""
+    s = result.stats
+    assert s["workers"] == 1 and s["gather_points"] == len(pipe.points)
+    assert result.image.tobytes() == pipe.image(cuts.radiance).tobytes()
+    assert s["shadow_rays"] == cuts.counters["shadow_rays"] == int(shadow_rays_per_point(pipe, cuts).sum())
+    assert s["bound_evals"] == cuts.counters["bound_evals"]
+    assert s["cut_size_mean"] == pytest.approx(np.mean([len(a) + len(b) for a, b in final_cuts(pipe, cuts)]))
+    assert 0 < s["time_error_s"] and 0 < s["time_estimate_s"] and 0 < s["time_trace_s"]
+    assert s["time_error_s"] + s["time_estimate_s"] + s["time_rest_s"] <= 1.05 * s["time_total_s"] + 1e-3
+    remaining = len(cuts.counters["remaining"]["point"])
+    assert s["tile_memory_bytes_max"] >= CUT_ENTRY_BYTES * remaining + 24 * len(pipe.points)
+    assert s["tile_memory_bytes_max"] < 1e8  # a 768-point tile: not gigabytes
+
+
+def test_lightcuts_statistics_are_the_counts_of_its_cuts(scene, pipe):
+    result = render(scene, "lightcuts", workers=1)
+    cuts = pipe.lightcuts()
+    check_cuts(pipe, cuts)
+    _common(result, cuts, pipe)
+    refinements = int(np.sum(cuts.per_point["cut_size"] - len(pipe.trees)))
+    assert result.stats["bound_evals"] == refinements + len(cuts.counters["remaining"]["point"])
+    assert refinements > 10 * len(pipe.points)  # the cuts did refine
+
+
+@pytest.mark.parametrize("block", [4, 8, 16])
+def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, block):
+    result = render(scene, "coherent", block=block, workers=1)
+    cuts = pipe.coherent(block)
+    check_cuts(pipe, cuts)
+    _common(result, cuts, pipe)
+    s, c = result.stats, cuts.counters
+    assert c["blocks_refined"] > 0 and s["blocks_split"] == c["blocks_split"] > 0  # the block engine ran
+    # Initial blocks (aligned squares of the block side, >= 10 points), their points.
+    x, y = pipe.pixel_xy()
+    square = (y // block) * 1000 + x // block
+    ids, members = np.unique(square, return_inverse=True)
+    counts = np.bincount(members)
+    engine = counts[members] >= 10
+    kept = cuts.per_point["cut_size"] - len(pipe.trees) + np.bincount(c["remaining"]["point"], minlength=len(x))
+    least = sum(kept[members == b].max() for b in range(len(ids)) if counts[b] >= 10)
+    least += kept[~engine].sum()  # points of small blocks run Lightcuts alone
+    glossy = pipe.materials["specular"].max(axis=1)[pipe.points.material] > 0
+    glossy_blocks = len(np.unique(members[engine & glossy]))
+    assert glossy_blocks > 0 and s["cubemaps_built"] >= glossy_blocks
+    assert s["bound_evals"] >= least + 216 * s["cubemaps_built"]
+    # A block holds, per point, at least its index, its running sum L and one estimate per tree.
+    largest = counts[counts >= 10].max()
+    assert s["block_memory_bytes"] >= largest * (4 + 24 + 12 * len(pipe.trees))
+    assert s["block_memory_bytes"] < 1e8
