@@ -29,6 +29,7 @@ transient float64 arrays and candidate edges).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import json
 import os
@@ -744,11 +745,67 @@ def test_several_points_in_one_pixel(block):
 
 
 MUTATIONS = ("dtype", "shape", "layout", "list", "missing", "nan", "inf", "huge", "negative", "index")
+GROUPS = ("points", "materials", "vpls", "trees", "pixel_x", "pixel_y", "luminance")
+
+
+@functools.lru_cache(maxsize=None)
+def _pristine(seed: int):
+    return core_setup(seed)
+
+
+def _mutable(seed: int, group: str, tree: int = 0):
+    """The arguments of a valid tile, and the dict (or the dict of the lone arrays) that holds
+    ``group``'s arrays, for a mutation in place."""
+    points, materials, vpls, trees, px, py = _pristine(seed)
+    copy = lambda d: {k: v.copy() for k, v in d.items()}  # noqa: E731
+    points, materials, vpls, trees = copy(points), copy(materials), copy(vpls), [copy(t) for t in trees]
+    arrays = {"pixel_x": px.copy(), "pixel_y": py.copy(), "luminance": LUMINANCE.copy()}
+    holder = {"points": points, "materials": materials, "vpls": vpls, "trees": trees[tree % len(trees)]}.get(group)
+    return (points, materials, vpls, trees, arrays), holder if holder is not None else arrays
+
+
+def _mutate(target: dict, key: str, mutation: str, value, i: int) -> bool:
+    """Breaks ``target[key]`` by ``mutation`` (element i, ``value`` for integer and "index"
+    mutations); False if the mutation does not apply (nothing changed)."""
+    a = target[key]
+    if mutation == "dtype":
+        target[key] = a.astype(np.float64 if a.dtype != np.float64 else np.float32)
+    elif mutation == "shape":
+        target[key] = a[:-1].copy() if i % 2 else np.concatenate([a, a[:1]])
+    elif mutation == "layout":
+        target[key] = np.asfortranarray(a) if a.ndim > 1 and a.shape[1] > 1 else np.repeat(a, 2)[::2]
+    elif mutation == "list":
+        target[key] = a.tolist()
+    elif mutation == "missing":
+        if key in ("pixel_x", "pixel_y", "luminance"):
+            return False  # an argument, not a dict entry
+        del target[key]
+    elif a.size:
+        a = target[key] = a.copy()
+        flat = a.reshape(-1)
+        i %= flat.size
+        if np.issubdtype(a.dtype, np.floating):
+            flat[i] = {"nan": np.nan, "inf": np.inf, "huge": 3e38, "negative": -1.0}.get(mutation, value)
+        elif mutation in ("index", "huge", "negative"):
+            flat[i] = np.array(value).astype(a.dtype)
+        else:
+            return False  # NaN or inf in an integer array
+    return True
+
+
+def _run_mutated(args, engine: str, block: int = 2, occlusion: float = 0.3, seed: int = 0):
+    """Builds the tile (its exceptions propagate) and runs it to its end."""
+    points, materials, vpls, trees, arrays = args
+    tile = make_tile(engine, points, materials, vpls, trees, arrays["pixel_x"], arrays["pixel_y"], block=block,
+                     luminance=arrays["luminance"])
+    rng = np.random.default_rng(seed)
+    result = run_tile(tile, lambda n: rng.random(n) < occlusion)
+    tile.remaining(), tile.counters()
+    return result
 
 
 @FUZZ
-@given(seed=st.integers(0, 3), group=st.sampled_from(["points", "materials", "vpls", "trees", "pixel_x", "pixel_y",
-                                                      "luminance"]),
+@given(seed=st.integers(0, 3), group=st.sampled_from(GROUPS),
        mutation=st.sampled_from(MUTATIONS), which=st.integers(0, 40),
        value=st.sampled_from([-1, -2, 3, 7, 100, 2**31 - 1, -2**31]), engine=st.sampled_from(CUT_METHODS),
        block=st.sampled_from([1, 2, 3, 16, 2**31 - 1]), occlusion=st.sampled_from([0.0, 0.3, 1.0]))
@@ -756,45 +813,102 @@ def test_fuzz_the_core_entry_points(seed, group, mutation, which, value, engine,
     """One array of a valid tile is broken (dtype, shape, layout, type, a missing key, a NaN,
     inf, a huge or negative value, an index out of range): either ValueError (TypeError for an
     argument of the wrong Python type) at construction, or the tile runs to its end — and
-    with finite input its results are finite and non-negative. Never a crash."""
-    points, materials, vpls, trees, px, py = core_setup(seed)
-    arrays = {"pixel_x": px, "pixel_y": py, "luminance": LUMINANCE.copy()}
-    holder = {"points": points, "materials": materials, "vpls": vpls, "trees": trees[which % len(trees)]}.get(group)
-    key = sorted(holder)[which % len(holder)] if holder is not None else group
-    target = holder if holder is not None else arrays
-    a = target[key]
-    if mutation == "dtype":
-        target[key] = a.astype(np.float64 if a.dtype != np.float64 else np.float32)
-    elif mutation == "shape":
-        target[key] = a[:-1].copy() if which % 2 else np.concatenate([a, a[:1]])
-    elif mutation == "layout":
-        target[key] = np.asfortranarray(a) if a.ndim > 1 and a.shape[1] > 1 else np.repeat(a, 2)[::2]
-    elif mutation == "list":
-        target[key] = a.tolist()
-    elif mutation == "missing" and holder is not None:
-        del target[key]
-    elif a.size:
-        a = target[key] = a.copy()
-        flat = a.reshape(-1)
-        i = which % flat.size
-        if np.issubdtype(a.dtype, np.floating):
-            flat[i] = {"nan": np.nan, "inf": np.inf, "huge": 3e38, "negative": -1.0}.get(mutation, value)
-        elif mutation in ("index", "huge", "negative"):
-            flat[i] = np.array(value).astype(a.dtype)
-    finite_input = mutation not in ("nan", "inf", "huge")
+    with finite input its results are finite and non-negative. Never a crash. (Every group
+    and mutation, each once: test_every_mutation_of_every_core_argument.)"""
+    args, holder = _mutable(seed, group, which)
+    key = sorted(holder)[which % len(holder)] if group not in ("pixel_x", "pixel_y", "luminance") else group
+    _mutate(holder, key, mutation, value, which)
     try:
-        tile = make_tile(engine, points, materials, vpls, trees, arrays["pixel_x"], arrays["pixel_y"], block=block,
-                         luminance=arrays["luminance"])
+        result = _run_mutated(args, engine, block, occlusion, seed)
     except (ValueError, TypeError) as e:
         named = key if group not in ("pixel_x", "pixel_y", "luminance") else group
         assert isinstance(e, ValueError) or mutation == "list", e
         if isinstance(e, ValueError) and mutation not in ("index", "negative", "huge"):
             assert named in str(e) or "['" in str(e), e  # names the culprit (or its sibling of another length)
         return
-    rng = np.random.default_rng(seed)
-    result = run_tile(tile, lambda n: rng.random(n) < occlusion)
-    tile.remaining(), tile.counters()
-    if finite_input:
+    if mutation not in ("nan", "inf", "huge"):
+        for name in ("radiance", "error_bound"):
+            assert np.all(np.isfinite(result[name])) and np.all(result[name] >= 0), name
+
+
+#: Float arrays the core checks for finite values, and those that must also be >= 0
+#: (albedos, intensities and luminance weights: the bounds hold for such input only).
+CHECKED_FINITE = {"points": {"position", "normal", "geo_normal", "wo"}, "materials": {"diffuse", "specular", "exponent"},
+                  "vpls": {"position", "intensity"}, "trees": {"intensity"}, "luminance": {"luminance"}}
+CHECKED_NON_NEGATIVE = {"materials": {"diffuse", "specular", "exponent"}, "vpls": {"intensity"},
+                        "trees": {"intensity"}, "luminance": {"luminance"}}
+INDEX_VALUES = (-1, -2, 3, 7, 100, 2**31 - 1, -2**31)
+
+
+def _core_cases():
+    """Every (group, key, mutation) of the core's arguments, integer ones with every value, for
+    both engines (pixel coordinates: Coherent Lightcuts only)."""
+    args, _ = _mutable(0, "points")
+    points, materials, vpls, trees, arrays = args
+    keys = {"points": sorted(points), "materials": sorted(materials), "vpls": sorted(vpls), "trees": sorted(trees[0]),
+            "pixel_x": ["pixel_x"], "pixel_y": ["pixel_y"], "luminance": ["luminance"]}
+    holders = {"points": points, "materials": materials, "vpls": vpls, "trees": trees[0], **arrays}
+    for group, names in keys.items():
+        for key in names:
+            integer = np.issubdtype((holders[group] if group in arrays else holders[group][key]).dtype, np.integer)
+            for mutation in MUTATIONS:
+                if integer and mutation in ("nan", "inf", "huge", "negative"):
+                    continue  # no such value in an integer array; "index" takes every value
+                if mutation == "missing" and group in arrays:
+                    continue
+                for value in (INDEX_VALUES if integer and mutation == "index" else (7.0,)):
+                    for engine in CUT_METHODS if group not in ("pixel_x", "pixel_y") else ["coherent"]:
+                        yield pytest.param(group, key, mutation, value, engine,
+                                           id=f"{engine}-{group}-{key}-{mutation}-{value}")
+
+
+def _must_fail(group: str, key: str, mutation: str, value, node: int, count: int) -> bool:
+    """Is the mutated input invalid (not merely unusual), so that a ValueError is owed?
+    ``node``: the mutated element (the last: a tree's root); ``count``: VPLs."""
+    if mutation in ("dtype", "shape", "layout", "list", "missing"):
+        return True
+    if mutation in ("nan", "inf"):
+        return key in CHECKED_FINITE.get(group, ())
+    if mutation == "negative" or (mutation == "index" and isinstance(value, float)):
+        return key in CHECKED_NON_NEGATIVE.get(group, ()) and (mutation == "negative" or value < 0)
+    if mutation != "index":
+        return False  # huge: finite
+    v = int(value)
+    if group == "points":  # material: two materials
+        return not 0 <= v < 2
+    if group in ("pixel_x", "pixel_y"):
+        return v < 0
+    if group == "vpls":  # kind, stored as uint8
+        return np.array(v).astype(np.uint8) > 2
+    if key in ("left", "right"):  # of the root: both children >= 0 and below it
+        return not 0 <= v < node
+    return key == "rep" and not 0 <= v < count
+
+
+@pytest.mark.parametrize("group, key, mutation, value, engine", list(_core_cases()))
+def test_every_mutation_of_every_core_argument(group, key, mutation, value, engine):
+    """Each mutation of test_fuzz_the_core_entry_points on each array, at its last element (a
+    tree's root): invalid input is a ValueError (TypeError for a list where the core takes an
+    array) naming the argument; anything else runs to its end, and with finite values gives
+    finite, non-negative results."""
+    args, holder = _mutable(0, group)
+    node, count = len(args[3][0]["left"]) - 1, len(args[2]["kind"])
+    assert _mutate(holder, key, mutation, value, -1)
+    if _must_fail(group, key, mutation, value, node, count):
+        errors = (ValueError, TypeError) if mutation == "list" and group in ("pixel_x", "pixel_y", "luminance") \
+            else ValueError
+        with pytest.raises(errors) as info:
+            _run_mutated(args, engine)
+        if info.type is ValueError:
+            message = str(info.value)
+            assert key in message or group in message, message
+        return
+    try:
+        result = _run_mutated(args, engine)
+    except ValueError as e:  # unusual but not invalid: a VPL moved to a tree of another kind, say
+        assert key in str(e) or group in str(e), e
+        return
+    if mutation not in ("nan", "inf", "huge"):
         for name in ("radiance", "error_bound"):
             assert np.all(np.isfinite(result[name])) and np.all(result[name] >= 0), name
 
