@@ -6,6 +6,7 @@ the machines are shared and noisy). The brute-force image is first checked again
 NumPy twin of the core's shading on a few pixels.
 
     python benchmarks/brute_throughput.py conference-diffuse --width 160 --height 120
+    python benchmarks/brute_throughput.py --quick     # a tiny run: 40x30
 """
 
 from __future__ import annotations
@@ -25,9 +26,12 @@ from coherent_lightcuts.visibility import Tracer
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("scene", nargs="?", default="conference-diffuse")
-    p.add_argument("--width", type=int, default=160)
-    p.add_argument("--height", type=int, default=120)
+    p.add_argument("--width", type=int, help="default 160 (--quick: 40)")
+    p.add_argument("--height", type=int, help="default 120 (--quick: 30)")
+    p.add_argument("--quick", action="store_true", help="a tiny run: 40x30")
     args = p.parse_args()
+    args.width = args.width or (40 if args.quick else 160)
+    args.height = args.height or (30 if args.quick else 120)
 
     scene = load_scene(args.scene).with_resolution(args.width, args.height)
     vpls = scene.vpls()

@@ -4,11 +4,12 @@ For each scene: a full Lightcuts render, and brute force on a regular subset of 
 pixels (every ``--stride``-th pixel in x and y) whose time is scaled to the whole image.
 Both run in one process here (``--workers 1``) so that the ratio compares like with like.
 Relative error per pixel is |L_lc − L_brute| / L_brute in luminance, over the subset's
-pixels with L_brute > 0. Results go to OUT/lightcuts.{md,csv} (``--out``, default
-benchmarks/results).
+pixels with L_brute > 0; a mean above 5·a fails the run before anything is reported.
+Results go to OUT/lightcuts.{md,csv} (``--out``, default benchmarks/results).
 
     python benchmarks/lightcuts.py                       # 640x480, all scenes
     python benchmarks/lightcuts.py cornell-direct --width 160 --height 120
+    python benchmarks/lightcuts.py --quick --out /tmp/lc   # a tiny run: 64x48, cornell-direct and shirley6
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from coherent_lightcuts.render import material_arrays
 from coherent_lightcuts.visibility import Tracer
 
 SCENES = ["cornell-direct", "shirley6", "conference", "conference-diffuse", "statues", "statues-diffuse"]
+QUICK = {"scenes": ["cornell-direct", "shirley6"], "width": 64, "height": 48, "stride": 4}
 RESULTS = Path(__file__).parent / "results"
 
 
@@ -50,6 +52,11 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
     y_exact, y_lc = color.luminance(exact), color.luminance(approx)
     lit = y_exact > 0
     rel = np.abs(y_lc[lit] - y_exact[lit]) / y_exact[lit]
+    # A gross-failure check before anything is reported (as scaling.py): a mean relative
+    # error of 5·a means the cuts are broken, not merely coarse.
+    if rel.size and rel.mean() > 5 * lc.stats["error"]:
+        raise AssertionError(f"{name}: Lightcuts' mean relative error {rel.mean():.2%} against brute force "
+                             f"exceeds 5 x the error setting {lc.stats['error']:.0%}")
     # The criterion itself: |error| <= T(L) = a·Y(L) + f·L_a at the exact L.
     s0 = lc.stats
     threshold = s0["error"] * y_exact + s0["floor_fraction"] * s0["adaptation_luminance"]
@@ -77,13 +84,18 @@ def _direct_radiance(scene, pixels: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenes", nargs="*", default=SCENES)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--stride", type=int, default=8, help="brute force on every stride-th pixel")
+    p.add_argument("scenes", nargs="*", help="default: every built-in scene (--quick: cornell-direct shirley6)")
+    p.add_argument("--width", type=int, help="default 640 (--quick: 64)")
+    p.add_argument("--height", type=int, help="default 480 (--quick: 48)")
+    p.add_argument("--stride", type=int, help="brute force on every stride-th pixel (default 8, --quick: 4)")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell-direct and shirley6")
     p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     args = p.parse_args()
+    args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
+    args.width = args.width or (QUICK["width"] if args.quick else 640)
+    args.height = args.height or (QUICK["height"] if args.quick else 480)
+    args.stride = args.stride or (QUICK["stride"] if args.quick else 8)
     rows = []
     for name in args.scenes:
         rows.append(measure(name, args.width, args.height, args.stride, args.workers))

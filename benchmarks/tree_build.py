@@ -17,6 +17,7 @@ the same run).
 
     python benchmarks/tree_build.py              # everything
     python benchmarks/tree_build.py --no-1m      # skip the 1 000 000-VPL builds
+    python benchmarks/tree_build.py --quick      # a tiny run: 3 000 VPLs, one quality comparison a kind
 """
 
 from __future__ import annotations
@@ -232,9 +233,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--no-1m", action="store_true", help="skip the 1 000 000-VPL builds")
     p.add_argument("--no-quality", action="store_true", help="skip the fast-vs-greedy comparison")
+    p.add_argument("--quick", action="store_true", help="a tiny run: 3 000 VPLs, one quality comparison a kind")
     args = p.parse_args()
 
-    sizes = [31_000] if args.no_1m else [31_000, 1_000_000]
+    sizes = [3_000] if args.quick else [31_000] if args.no_1m else [31_000, 1_000_000]
     print(f"build time (fast, locally-ordered); {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.2f} at the start (the machine is shared: times vary)")
     for name, make in (("oriented", room_vpls), ("directional", sky_vpls)):
@@ -247,9 +249,12 @@ def main() -> None:
         return
     print("quality: mean proxy cut size over 24 receivers (2% threshold), fast vs exact greedy")
     ratios = []
-    for name, make, k in (("oriented", room_vpls, 2000), ("oriented", room_vpls, 1000),
-                          ("directional", sky_vpls, 2000), ("omni", omni_vpls, 2000)):
-        for seed in (1, 2):
+    sets = (("oriented", room_vpls, 2000), ("oriented", room_vpls, 1000), ("directional", sky_vpls, 2000),
+            ("omni", omni_vpls, 2000))
+    if args.quick:
+        sets = (("oriented", room_vpls, 300), ("directional", sky_vpls, 300), ("omni", omni_vpls, 300))
+    for name, make, k in sets:
+        for seed in (1,) if args.quick else (1, 2):
             fast, greedy, tf, tg = quality(make, k, seed)
             ratios.append(fast / greedy)
             print(f"  {name:11s} k={k:5d} seed {seed}: fast {fast:7.1f}  greedy {greedy:7.1f}  "

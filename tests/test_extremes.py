@@ -6,8 +6,11 @@ force over the same VPLs (the oracle), by what must hold at every pixel:
 * the image is finite and non-negative (so is brute force's);
 * |L − L_brute| ≤ the pixel's error bound (the sum over its final cut of max(L̂, U − L̂)),
   plus float slack;
-* the largest error left on the cut is ≤ the threshold, unless the cut reached max_cut;
+* every cluster left on the cut has error ≤ the threshold, unless the cut reached max_cut;
 * renders are deterministic (same bytes twice), where stated.
+
+The bounds, thresholds and cuts are recomputed from the trees, the points and brute force
+per VPL (``tests/oracle.py``), not read from the maps the renderer reports.
 
 Where float32 is not enough. Positions, bounds and single contributions M·G·I are float32
 (embree and the core); a pixel's estimate is not. The core accumulates L in double
