@@ -158,10 +158,12 @@ def _srgb_8bit(linear: np.ndarray, stops: float) -> np.ndarray:
 CUT_OPTIONS = dict(method="coherent", error=0.05, max_cut=20, block=4, seed=2)
 
 
-def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path, scene_file):
+def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path):
     """--method, --error, --max-cut, --block and --seed each change the image (checked below
     against the API with that one setting changed), and the CLI's image is the API's with
-    all of them."""
+    all of them. The scene's own [render] method is brute force: --method must override it."""
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(SCENE + '\n[render]\nmethod = "brute"\n')
     out, stats = tmp_path / "out.exr", tmp_path / "stats.json"
     args = ["render", str(scene_file), "--out", str(out), "--stats", str(stats), "--width", "16", "--height", "12",
             "--workers", "1", "--quiet", "--method", "coherent", "--error", "0.05", "--max-cut", "20", "--block", "4",
@@ -174,7 +176,7 @@ def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path, scene_fi
     s = json.loads(stats.read_text())
     assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
     # Each option matters here: the image with any one of them otherwise (the scene's
-    # method, brute force, is the default; --max-cut and --block swapped) is another image.
+    # method; --max-cut and --block swapped) is another image.
     # (Blocks of 4 and 16 pixels give the same cuts in this scene: --block is seen in the
     # statistics above, the argument render() was given.)
     for change in [dict(method="brute"), dict(method="lightcuts"), dict(error=0.02), dict(max_cut=4, block=20),

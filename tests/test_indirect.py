@@ -185,7 +185,7 @@ intensity = {intensity}
 """
     scene = scene_file(tmp_path, text)
     with_indirect = render(scene, "brute", workers=1).image.astype(np.float64)
-    direct = dataclasses.replace(scene, render=dataclasses.replace(scene.render, indirect_vpls=0), _vpl_cache={})
+    direct = dataclasses.replace(scene, render=dataclasses.replace(scene.render, indirect_vpls=0))  # fresh VPLs
     direct_only = render(direct, "brute", workers=1).image.astype(np.float64)
     indirect = (with_indirect - direct_only).reshape(-1, 3)
     expected = RHO**2 * intensity / (np.pi * radius**2 * (1 - RHO))
