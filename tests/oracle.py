@@ -77,22 +77,24 @@ class Pipeline:
     materials: dict = field(repr=False)
     vpls: VPLSet = field(repr=False)
     trees: list = field(repr=False)
+    min_distance: float = 0.0  # metres: the VPL singularity clamp (the scene's [render] min_distance)
     source: object = field(default=None, repr=False)  # the scene given to of()
 
     @classmethod
     def of(cls, scene, *, width: int | None = None, height: int | None = None, seed: int | None = None,
            error: float | None = None, max_cut: int | None = None, floor_fraction: float | None = None,
-           adaptation_luminance: float | None = None) -> Pipeline:
+           adaptation_luminance: float | None = None, min_distance: float | None = None) -> Pipeline:
         """Unset settings as ``render()`` takes them: the scene's ``[render]`` table, the floor
         fraction a/10 (DESIGN.md §5) and L_a from the pre-pass. The last few pipelines are
         kept (their per-VPL brute force is the costly part), by scene object and settings."""
-        key = (id(scene), width, height, seed, error, max_cut, floor_fraction, adaptation_luminance)
+        key = (id(scene), width, height, seed, error, max_cut, floor_fraction, adaptation_luminance, min_distance)
         if key in _RECENT and _RECENT[key].source is scene:
             return _RECENT[key]
         source, scene = scene, scene.with_resolution(width, height)
         seed = scene.render.seed if seed is None else seed
         error = scene.render.error if error is None else error
         max_cut = scene.render.max_cut if max_cut is None else max_cut
+        min_distance = scene.render.min_distance if min_distance is None else min_distance
         geo = scene.geometry
         tracer = Tracer(geo.vertices, geo.faces)
         points, direct = camera_hits(scene, tracer)
@@ -100,9 +102,10 @@ class Pipeline:
         vpls = scene.vpls(seed=seed)
         if adaptation_luminance is None:
             adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset,
-                                                                 seed)
+                                                                 seed, min_distance=min_distance)
         pipe = cls(scene, seed, error, max_cut, error / 10 if floor_fraction is None else floor_fraction,
-                   adaptation_luminance, tracer, points, direct, materials, vpls, build_light_trees(vpls, seed=seed))
+                   adaptation_luminance, tracer, points, direct, materials, vpls, build_light_trees(vpls, seed=seed),
+                   min_distance)
         pipe.source = source
         _RECENT[key] = pipe
         while len(_RECENT) > 8:
@@ -119,7 +122,8 @@ class Pipeline:
 
     def settings(self, floor: float | None = None) -> CutSettings:
         floor = self.floor_fraction * self.adaptation_luminance if floor is None else floor
-        return CutSettings(error=self.error, floor=floor, max_cut=self.max_cut, ray_offset=self.scene.ray_offset)
+        return CutSettings(error=self.error, floor=floor, max_cut=self.max_cut, ray_offset=self.scene.ray_offset,
+                           min_distance=self.min_distance)
 
     def lightcuts(self, floor: float | None = None, regions: bool = False) -> Cuts:
         """Every gather point in one tile (``render()`` splits the image into 64×64 tiles)."""
@@ -160,7 +164,7 @@ class Pipeline:
         for j in range(k):  # (the core validates every VPL it is given: pass one at a time)
             unit = {"kind": v.kind[j:j + 1], "position": v.position[j:j + 1], "normal": v.normal[j:j + 1],
                     "intensity": ones}
-            out = _core.all_pairs(points, self.materials, unit, 0, 1, tolerances.MIN_COS_VIEW, 0.0,
+            out = _core.all_pairs(points, self.materials, unit, 0, 1, tolerances.MIN_COS_VIEW, self.min_distance**2,
                                   self.scene.ray_offset)
             mg[out["point"], j] = out["contribution"]
             rays["vpl"].append(np.full(len(out["point"]), j))
@@ -354,7 +358,7 @@ def _twin_upper(pipe: Pipeline, point, gid, tree_of, intensity) -> np.ndarray:
     lo, hi, axis, cos = stack("box_min"), stack("box_max"), stack("cone_axis"), stack("cone_cos")
     pts, m = pipe.points, pipe.materials
     mat = pts.material[point]
-    g_ub = bounds.geometric_bound(kind, lo, hi, axis, cos, pts.position[point], 0.0)
+    g_ub = bounds.geometric_bound(kind, lo, hi, axis, cos, pts.position[point], pipe.min_distance**2)
     m_ub = bounds.material_bound(m["diffuse"][mat], m["specular"][mat], m["exponent"][mat], pts.normal[point],
                                  pts.wo[point], kind, lo, hi, pts.position[point], tolerances.MIN_COS_VIEW)
     with np.errstate(invalid="ignore"):

@@ -23,8 +23,8 @@ def _has_data() -> bool:
 
 SMALL = ["cornell-direct", "shirley6"]
 DATA = ["conference", "conference-diffuse", "conference-diffuse-gi", "statues", "statues-diffuse"]
-SCENES = SMALL + [pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")])
-                  for s in DATA]
+SCENES = SMALL + ["cornell"] + [
+    pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")]) for s in DATA]
 
 
 @pytest.mark.parametrize("name", SCENES)
@@ -32,7 +32,7 @@ def test_every_pixel_within_the_error_bound_of_brute_force(name):
     """The invariants of the module docstring, recomputed from the trees, the points and
     brute force per VPL (tests/oracle.py), on the cuts render() makes."""
     scene = load_scene(name)
-    size = dict(width=20, height=15) if name in SMALL else dict(width=10, height=8)  # gi: 31000 VPLs
+    size = dict(width=20, height=15) if name in SMALL else dict(width=10, height=8)  # indirect: 2-3·10⁴ VPLs
     pipe = Pipeline.of(scene, **size)
     lc = pipe.lightcuts()
     report = check_cuts(pipe, lc)
