@@ -177,10 +177,10 @@ def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path):
     assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
     # Each option matters here: the image with any one of them otherwise (the scene's
     # method; --max-cut and --block swapped) is another image.
-    # (Blocks of 4 and 16 pixels give the same cuts in this scene: --block is seen in the
-    # statistics above, the argument render() was given.)
-    for change in [dict(method="brute"), dict(method="lightcuts"), dict(error=0.02), dict(max_cut=4, block=20),
-                   dict(max_cut=1000), dict(seed=0)]:
+    # (Lightcuts, and blocks of 4 and 16 pixels, give the same cuts in this scene: --method
+    # and --block are seen in the statistics above, the arguments render() was given.)
+    for change in [dict(method="brute"), dict(error=0.02), dict(max_cut=4, block=20), dict(max_cut=1000),
+                   dict(seed=0)]:
         other = render(scene, **{**CUT_OPTIONS, **change}, **api)
         assert other.image.tobytes() != expected.image.tobytes(), change
 

@@ -8,7 +8,8 @@ block engine for every block size.
   undone, so the cut a point had when it left its block of side ≥ s holds at most the
   refinements common to the final cuts of its aligned s×s square.
 * Blocks of 2 to 16 pixels and thin images run the block engine (its counters say so) and
-  every pixel meets the Lightcuts criterion (tests/oracle.py); block 1 is Lightcuts.
+  every pixel meets the Lightcuts criterion (tests/oracle.py); block 1 is Lightcuts, bit for
+  bit, also through the block engine.
 
 The refined clusters of a cut are read off the cut itself (``oracle.refined_sets``: the
 inner nodes whose VPLs span several of its clusters), never from the engine's records.
@@ -209,10 +210,9 @@ def test_block_1_renders_lightcuts(scene, pipe, lightcuts_cuts):
     assert pipe.coherent(1).counters["blocks_refined"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="the block engine run on one-pixel blocks (min_points=1) refines in the "
-                   "order of block bounds and sums both children at once in float32: its cuts and images differ "
-                   "from per-pixel Lightcuts (DESIGN.md §6: block size 1 must reproduce Lightcuts exactly)")
 def test_block_1_through_the_block_engine_is_lightcuts(pipe, lightcuts_cuts):
+    """DESIGN.md §6: block size 1 reproduces per-pixel Lightcuts exactly, also when its
+    one-pixel blocks go through the block engine (min_points = 1)."""
     cuts = pipe.coherent(1, min_points=1)
     assert cuts.counters["blocks_refined"] > 0  # the block engine ran
     np.testing.assert_array_equal(cuts.per_point["cut_size"], lightcuts_cuts.per_point["cut_size"])
