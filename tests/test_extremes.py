@@ -837,7 +837,8 @@ def test_fuzz_the_core_entry_points(seed, group, mutation, which, value, engine,
 #: Float arrays the core checks for finite values, and those that must also be >= 0
 #: (albedos, intensities and luminance weights: the bounds hold for such input only).
 CHECKED_FINITE = {"points": {"position", "normal", "geo_normal", "wo"}, "materials": {"diffuse", "specular", "exponent"},
-                  "vpls": {"position", "intensity"}, "trees": {"intensity"}, "luminance": {"luminance"}}
+                  "vpls": {"position", "normal", "intensity"},
+                  "trees": {"intensity", "box_min", "box_max", "cone_axis", "cone_cos"}, "luminance": {"luminance"}}
 CHECKED_NON_NEGATIVE = {"materials": {"diffuse", "specular", "exponent"}, "vpls": {"intensity"},
                         "trees": {"intensity"}, "luminance": {"luminance"}}
 INDEX_VALUES = (-1, -2, 3, 7, 100, 2**31 - 1, -2**31)
@@ -872,6 +873,8 @@ def _must_fail(group: str, key: str, mutation: str, value, node: int, count: int
         return True
     if mutation in ("nan", "inf"):
         return key in CHECKED_FINITE.get(group, ())
+    if key == "cone_cos":  # a cosine: huge (3e38) and 7 are none
+        return mutation in ("huge", "index")
     if mutation == "negative" or (mutation == "index" and isinstance(value, float)):
         return key in CHECKED_NON_NEGATIVE.get(group, ()) and (mutation == "negative" or value < 0)
     if mutation != "index":
