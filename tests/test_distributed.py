@@ -239,7 +239,7 @@ def test_without_the_distributed_extra_the_error_says_what_to_install(monkeypatc
     assert cli.main(["render", "cornell", "--scheduler", "tcp://127.0.0.1:8786",
                      "--out", str(tmp_path / "o.exr")]) == 2
     assert "pip install" in capsys.readouterr().err
-    assert not cluster.is_client(object())
+    assert not tiles.is_dask_client(object())
 
 
 def _unaligned(a: np.ndarray) -> np.ndarray:

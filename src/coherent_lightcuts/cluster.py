@@ -63,15 +63,6 @@ _LOCAL = ("tracer", "stop")
 KEY_PREFIX = "coherent-lightcuts-tile"
 
 
-def is_client(executor) -> bool:
-    """Is ``executor`` a ``distributed.Client``? (Without importing distributed: a Client
-    exists only if distributed was imported.)"""
-    import sys
-
-    module = sys.modules.get("distributed")
-    return module is not None and isinstance(executor, module.Client)
-
-
 def connect(address: str, timeout: float | None = None):
     """A ``distributed.Client`` of the scheduler at ``address`` (e.g. ``tcp://10.0.0.5:8786``),
     or a ``RenderError`` in one line if it cannot be reached within ``timeout`` seconds

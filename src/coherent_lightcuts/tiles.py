@@ -18,6 +18,7 @@ an interrupted render returns within a wave.
 from __future__ import annotations
 
 import itertools
+import sys
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
@@ -189,9 +190,9 @@ def run(shared: SharedRender, tiles: list[Tile], points: GatherPoints, workers: 
     ``RenderError`` naming it and its cause; the other tiles stop. On Ctrl-C (or the caller
     closing the generator) the tiles stop within a wave.
     """
-    from . import cluster
+    if is_dask_client(executor):
+        from . import cluster
 
-    if cluster.is_client(executor):
         yield from cluster.run(executor, shared, tiles, points, {} if report is None else report)
         return
     if executor is None and (workers == 1 or len(tiles) <= 1):
@@ -224,6 +225,15 @@ def run(shared: SharedRender, tiles: list[Tile], points: GatherPoints, workers: 
             executor.shutdown(wait=True)  # threads see the stop flag within a wave
         else:
             wait(futures, timeout=5.0)  # a foreign executor's running tiles: do not wait for ever
+
+
+def is_dask_client(executor) -> bool:
+    """Is ``executor`` a ``distributed.Client``? Asked without importing ``cluster`` (or Dask):
+    a render on threads imports nothing more once it has started. (A Ctrl-C that lands
+    inside an import that builds a dataclass leaves CPython 3.11 exiting by SIGINT, not
+    with the CLI's status 130, however the KeyboardInterrupt was handled.)"""
+    module = sys.modules.get("distributed")
+    return executor is not None and module is not None and isinstance(executor, module.Client)
 
 
 def _checked(call, tile: Tile):
