@@ -14,21 +14,34 @@ namespace clc {
 
 namespace {
 
-using Clock = std::chrono::steady_clock;
-double seconds_since(Clock::time_point t0) {
-    return std::chrono::duration<double>(Clock::now() - t0).count();
-}
+// The refinement order: the larger E first, equal E by node id (a total order, so that the
+// order depends on the cut alone, not on the history of the heap).
+struct ByError {
+    bool operator()(const CoherentTile::Entry& a, const CoherentTile::Entry& b) const {
+        return a.error < b.error || (a.error == b.error && a.node < b.node);
+    }
+};
+constexpr ByError by_error{};
 
-bool by_error(const CoherentTile::Entry& a, const CoherentTile::Entry& b) { return a.error < b.error; }
+// As in cut.cpp: decisions taken ahead of the answers compare with T at the largest possible
+// estimates, raised by this factor, so that the rounding of the running sums never decides.
+constexpr float kAheadMargin = 1.f + 1e-5f;
 
 }  // namespace
 
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
-                           VPLs vpls, std::vector<Tree> trees, CutParams params, int32_t block,
+                           VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
                            int32_t min_points, bool cubemaps)
-    : points_(points), px_(px), py_(py), materials_(materials), vpls_(vpls), params_(params),
+    : CoherentTile(points, px, py, materials, std::make_shared<const Forest>(trees, vpls), params, block, min_points,
+                   cubemaps) {}
+
+CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
+                           std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
+                           bool cubemaps)
+    : points_(points), px_(px), py_(py), materials_(materials), params_(params),
       block_side_(block), min_points_(min_points), cubemaps_(cubemaps),
-      cuts_(points, materials, vpls, std::move(trees), params, /*roots=*/false) {
+      cuts_(points, materials, std::move(forest), params, /*roots=*/false) {
+    cuts_.use_rays(&rays_);
     for (int32_t s : {16, 8, 4, 2}) levels_.push_back(s);
     for (int32_t s = block; s > 16; s /= 2) levels_.push_back(s);
     std::sort(levels_.begin(), levels_.end(), std::greater<int32_t>());
@@ -68,6 +81,7 @@ void CoherentTile::init_geometry(Block& b) const {
     const float len = length(sum);
     g.normal_axis = len > 1e-6f ? sum * (1.f / len) : Vec3{0.f, 0.f, 1.f};
     g.normal_cos = len > 1e-6f ? 1.f : -1.f;
+    g.normal = frame(g.normal_axis);
     if (len > 1e-6f)
         for (uint32_t i : b.pts) g.normal_cos = fmin(g.normal_cos, dot(g.normal_axis, load3(points_.normal + 3 * i)));
     // Widen the cone by ~1e-6 rad so float rounding of the axis never excludes a normal.
@@ -103,32 +117,34 @@ uint32_t CoherentTile::new_slot(Block& b) {
     return s;
 }
 
-Vec3 CoherentTile::block_upper(Block& b, int32_t tree, int32_t node) {
-    const Tree& t = cuts_.trees()[tree];
+Vec3 CoherentTile::block_upper(Block& b, int32_t node) {
+    // A block of one point: that point's own bound, tighter than box-to-box, as in
+    // LightcutsTile (then E is the point's own error bound: one-point blocks are Lightcuts).
+    if (b.pts.size() == 1) return cuts_.entry(b.pts[0], node, {0.f, 0.f, 0.f}).upper;
+    const Node& d = cuts_.forest()[node];
     if (cubemaps_ && b.geo.glossy && !b.cube) {
         b.cube = std::make_unique<Cubemap>();
         build_cubemap(*b.cube, b.geo);
         ++stats_.cubemaps_built;
         cuts_.counters_mut().bound_evals += Cubemap::kCells;
     }
-    const ClusterBounds c = t.bounds(node);
+    const ClusterBounds& c = d.bounds();
     const Vec3 m = block_material_bound(c, b.geo, b.cube.get());
     const float g = block_geometric_bound(c, b.geo, params_.shading);
-    const Vec3 intensity = load3(t.intensity + 3 * node);
     ++cuts_.counters_mut().bound_evals;
-    return cluster_upper(m, g, intensity);
+    return cluster_upper(m, g, d.intensity);
 }
 
 // E = max_p max(L^_p, Y(U_B) - L^_p) over the block's points.
-float CoherentTile::block_error(Block& b, int32_t tree, int32_t node, uint32_t slot, Vec3* upper) {
-    if (b.pts.size() == 1) {  // the point's own bound, tighter than box-to-box: as Lightcuts
-        const CutEntry own = cuts_.entry(b.pts[0], tree, node, b.mgv[slot]);
-        *upper = own.upper;
-        return own.key;
-    }
-    *upper = block_upper(b, tree, node);
-    const Vec3 intensity = load3(cuts_.trees()[tree].intensity + 3 * node);
-    const float yu = dot(*upper, params_.luminance);
+float CoherentTile::block_error(Block& b, int32_t node, uint32_t slot, Vec3* upper) {
+    *upper = block_upper(b, node);
+    return block_error(b, node, slot, *upper);
+}
+
+// The same for a known U_B.
+float CoherentTile::block_error(const Block& b, int32_t node, uint32_t slot, Vec3 upper) const {
+    const Vec3 intensity = cuts_.forest()[node].intensity;
+    const float yu = dot(upper, params_.luminance);
     const std::size_t n = b.pts.size();
     float e = 0.f;
     for (std::size_t k = 0; k < n; ++k) {
@@ -144,7 +160,7 @@ float CoherentTile::tight_error(Block& b, const Entry& e) {
     const std::size_t n = b.pts.size();
     float error = 0.f;
     for (std::size_t k = 0; k < n; ++k)
-        error = fmax(error, cuts_.entry(b.pts[k], e.tree, e.node, b.mgv[e.slot * n + k]).key);
+        error = fmax(error, cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]).key);
     return error;
 }
 
@@ -161,7 +177,7 @@ float CoherentTile::threshold_min(const Block& b) const {
 bool CoherentTile::coherent(Block& b, const Entry& e) {
     const std::size_t n = b.pts.size();
     for (uint32_t k : b.samples) {
-        const CutEntry own = cuts_.entry(b.pts[k], e.tree, e.node, b.mgv[e.slot * n + k]);
+        const CutEntry own = cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]);
         if (!(own.key > cuts_.threshold_at(&b.L[3 * k]))) return false;
     }
     return true;
@@ -190,11 +206,11 @@ void CoherentTile::hand_off(Block& b, bool active) {
         for (const Entry& e : b.heap) {
             const Vec3 mgv = b.mgv[e.slot * n + k];
             if (e.tight || (active && e.error > threshold)) {
-                heap.push_back(cuts_.entry(i, e.tree, e.node, mgv));
+                heap.push_back(cuts_.entry(i, e.node, mgv));
             } else {
-                const Vec3 intensity = load3(cuts_.trees()[e.tree].intensity + 3 * e.node);
+                const Vec3 intensity = cuts_.forest()[e.node].intensity;
                 const float est = dot(mgv * intensity, params_.luminance);
-                heap.push_back({fmax(est, dot(e.upper, params_.luminance) - est), e.tree, e.node, mgv, e.upper});
+                heap.push_back({error_key(est, dot(e.upper, params_.luminance)), e.node, mgv, e.upper});
             }
         }
         cuts_.seed(i, std::move(heap), L, b.cut, active);
@@ -210,6 +226,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
     record_built(b, h);
     const std::size_t n = b.pts.size();
     for (int q = 0; q < 4; ++q) {
+        const auto t0 = Clock::now();
         Block c;
         c.x0 = b.x0 + (q % 2) * h;
         c.y0 = b.y0 + (q / 2) * h;
@@ -219,7 +236,10 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             const int64_t x = px_[b.pts[k]], y = py_[b.pts[k]];
             if (x >= c.x0 && x < c.x0 + h && y >= c.y0 && y < c.y0 + h) local.push_back(k);
         }
-        if (local.empty()) continue;
+        if (local.empty()) {
+            cuts_.counters_mut().error_s += seconds_since(t0);
+            continue;
+        }
         const std::size_t m = local.size();
         for (std::size_t k : local) {
             c.pts.push_back(b.pts[k]);
@@ -235,12 +255,13 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             entry.slot = static_cast<uint32_t>(e);
             if (entry.error > t_min) {  // eq. 1; the old E stays a valid bound, keep the smaller
                 Vec3 upper;
-                const float fresh = block_error(c, entry.tree, entry.node, entry.slot, &upper);
-                if (fresh < entry.error) entry = {fresh, entry.tree, entry.node, upper, entry.slot, false};
+                const float fresh = block_error(c, entry.node, entry.slot, &upper);
+                if (fresh < entry.error) entry = {fresh, entry.node, upper, entry.slot, false};
             }
             c.heap.push_back(entry);
         }
         std::make_heap(c.heap.begin(), c.heap.end(), by_error);
+        cuts_.counters_mut().error_s += seconds_since(t0);
         select(out, std::move(c));
     }
 }
@@ -279,6 +300,7 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     cuts_.counters_mut().error_s += seconds_since(t0);
     if (refine_top) {
         refine(b);
+        while (surely_refines(b)) refine(b);
         out.push_back(std::move(b));
         return;
     }
@@ -291,105 +313,167 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
         // renderer has one point a pixel; a direct caller of the core may give a pixel several.)
         hand_off(b, true);
     } else {
-        const auto t1 = Clock::now();
-        split(out, std::move(b));
-        cuts_.counters_mut().error_s += seconds_since(t1);
+        split(out, std::move(b));  // times its own part: the quarters select() themselves
     }
 }
 
 // Replace the worst cluster by its children for every point: the one sharing the
-// representative keeps the per-point M*G*V; the other needs one shadow ray a point.
+// representative keeps the per-point M*G*V (its E is known: it joins the heap at once); the
+// other needs one shadow ray a point.
 void CoherentTile::refine(Block& b) {
     std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
-    b.parent = b.heap.back();
+    InFlight r{b.heap.back(), -1, -1, 0, {}, 0.f};
     b.heap.pop_back();
-    const Tree& t = cuts_.trees()[b.parent.tree];
-    const int32_t left = t.left[b.parent.node], right = t.right[b.parent.node];
+    const Forest& forest = cuts_.forest();
+    const Node& p = forest[r.parent.node];
     // The child that shares the parent's representative, left or right (the tree's layout
-    // guarantees one does: the binding checks it; LightcutsTile::select tests both alike).
-    const int32_t rep = t.rep[b.parent.node];
-    if (t.rep[left] != rep && t.rep[right] != rep)
-        throw std::invalid_argument("tree " + std::to_string(b.parent.tree) + ", node " +
-                                    std::to_string(b.parent.node) + ": neither child shares its representative");
-    b.share = t.rep[left] == rep ? left : right;
-    b.other = b.share == left ? right : left;
-    b.other_slot = new_slot(b);
+    // guarantees one does: the binding checks it; LightcutsTile::refine tests both alike).
+    if (forest[p.left].rep != p.rep && forest[p.right].rep != p.rep)
+        throw std::invalid_argument("tree " + std::to_string(forest.tree_of(r.parent.node)) + ", node " +
+                                    std::to_string(forest.local(r.parent.node)) +
+                                    ": neither child shares its representative");
+    r.share = forest[p.left].rep == p.rep ? p.left : p.right;
+    r.other = r.share == p.left ? p.right : p.left;
+    r.other_slot = new_slot(b);
     const std::size_t n = b.pts.size();
-    const Vec3 i_parent = load3(t.intensity + 3 * b.parent.node);
-    const Vec3 i_other = load3(t.intensity + 3 * b.other);
-    b.ray.assign(n, -1);
+    const Node& share = forest[r.share];
+    const Node& other = forest[r.other];
+    const bool share_left = r.share == p.left;
+    const bool first = b.pending.empty();
+    b.ray.resize(b.ray.size() + n);
+    int64_t* ray = b.ray.data() + b.ray.size() - n;
+    b.L_hi.resize(3 * n);
+    float other_max = 0.f;  // the largest visible estimate of the other child (luminance)
+    // Every point's estimate changes as in LightcutsTile::refine, in the same order and in
+    // double: the parent's leaves it; the children join it left first, the shared one now
+    // and the other when its ray is answered (consume()); L_hi as if every ray is unoccluded.
+    const auto add = [](double* L, Vec3 v) { L[0] += v.x, L[1] += v.y, L[2] += v.z; };
     for (std::size_t k = 0; k < n; ++k) {
         double* L = &b.L[3 * k];
-        const Vec3 est = b.mgv[b.parent.slot * n + k] * i_parent;
-        L[0] -= est.x;
-        L[1] -= est.y;
-        L[2] -= est.z;
-        Vec3 mg = cuts_.contribution_mg(b.pts[k], t, b.other);
-        if (max_component(mg * i_other) > 0.f) {
-            b.ray[k] = static_cast<int64_t>(rays_.size());
-            append_shadow_ray(rays_, points_, vpls_, b.pts[k], t.rep[b.other], params_.ray_offset);
+        double* hi = &b.L_hi[3 * k];
+        if (first) hi[0] = L[0], hi[1] = L[1], hi[2] = L[2];
+        const Vec3 mgv = b.mgv[r.parent.slot * n + k];
+        const Vec3 est = mgv * p.intensity;
+        L[0] -= est.x, L[1] -= est.y, L[2] -= est.z;
+        hi[0] -= est.x, hi[1] -= est.y, hi[2] -= est.z;
+        Vec3 mg = cuts_.contribution(b.pts[k], r.other);
+        const Vec3 own = mg * other.intensity;
+        ray[k] = -1;
+        if (max_component(own) > 0.f) {
+            ray[k] = append_shadow_ray(rays_, cuts_.receiver(b.pts[k]), other, params_.ray_offset);
+            ++cuts_.counters_mut().shadow_rays;
+            other_max = fmax(other_max, dot(own, params_.luminance));
         } else {
             mg = {0.f, 0.f, 0.f};
         }
-        b.mgv[b.other_slot * n + k] = mg;
+        b.mgv[r.other_slot * n + k] = mg;
+        const Vec3 shared = mgv * share.intensity;
+        if (share_left) add(L, shared), add(hi, shared);
+        if (ray[k] >= 0) add(hi, own);
+        if (!share_left) add(L, shared), add(hi, shared);
     }
-    b.pending = true;
+    b.cut += 1;
+    if (!share.is_leaf()) {
+        Entry e{0.f, r.share, {}, r.parent.slot};
+        e.error = block_error(b, r.share, r.parent.slot, &e.upper);
+        b.heap.push_back(e);
+        std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+    }
+    if (!other.is_leaf()) {
+        // E = max_p max(L^_p, Y(U_B) - L^_p) <= max(max_p L^_p(visible), Y(U_B)) for any
+        // answers; bound() takes E from this U_B once they are in.
+        r.other_upper = block_upper(b, r.other);
+        r.other_hi = fmax(other_max, dot(r.other_upper, params_.luminance));
+    }
+    b.pending.push_back(r);
     ++stats_.blocks_refined;
     ++cuts_.counters_mut().refinements;
 }
 
-// Estimate phase: the other child's visibility; both children join every point's estimate,
-// one at a time and the left child first, as in LightcutsTile (so one-point blocks are it).
-void CoherentTile::consume(Block& b, const uint8_t* occluded) {
-    if (!b.pending) return;
-    const Tree& t = cuts_.trees()[b.parent.tree];
+// With refinements in flight, is the block's next step to refine its top cluster whatever the
+// answers? Then select() would do so once they are in: the top stays on top (no cluster in
+// flight can get a larger E), stays above T(min L) at the largest possible estimates, and
+// every sampled point needs it there too.
+bool CoherentTile::surely_refines(Block& b) {
+    if (b.heap.empty() || b.cut >= params_.max_cut) return false;
+    const Entry& top = b.heap.front();
+    for (const InFlight& r : b.pending)
+        if (!cuts_.forest()[r.other].is_leaf() && !by_error(Entry{r.other_hi, r.other, {}, 0}, top)) return false;
     const std::size_t n = b.pts.size();
-    const bool share_left = b.share == t.left[b.parent.node];
-    const Vec3 i_share = load3(t.intensity + 3 * b.share), i_other = load3(t.intensity + 3 * b.other);
+    double y_min = INFINITY;
     for (std::size_t k = 0; k < n; ++k) {
-        Vec3& other = b.mgv[b.other_slot * n + k];
-        if (b.ray[k] >= 0 && occluded[b.ray[k]]) other = {0.f, 0.f, 0.f};
-        const Vec3 shared = b.mgv[b.parent.slot * n + k] * i_share, own = other * i_other;
-        double* L = &b.L[3 * k];
-        for (const Vec3& est : {share_left ? shared : own, share_left ? own : shared}) {
+        const double* L = &b.L_hi[3 * k];
+        y_min = std::min(y_min, L[0] * params_.luminance.x + L[1] * params_.luminance.y + L[2] * params_.luminance.z);
+    }
+    const float t_min = params_.error * fmax(0.f, static_cast<float>(y_min)) + params_.floor;
+    if (!(top.error > t_min * kAheadMargin)) return false;
+    for (uint32_t k : b.samples) {
+        const CutEntry own = cuts_.entry(b.pts[k], top.node, b.mgv[top.slot * n + k]);
+        if (!(own.key > cuts_.threshold_at(&b.L_hi[3 * k]) * kAheadMargin)) return false;
+    }
+    return true;
+}
+
+// Estimate phase: the other children's visibility; their estimates join the points' (the
+// shared children's joined at refine()).
+void CoherentTile::consume(Block& b, const uint8_t* occluded) {
+    const std::size_t n = b.pts.size();
+    const int64_t* ray = b.ray.data();
+    for (const InFlight& r : b.pending) {
+        const Vec3 i_other = cuts_.forest()[r.other].intensity;
+        for (std::size_t k = 0; k < n; ++k) {
+            if (ray[k] < 0) continue;  // nothing to see: its estimate is 0
+            Vec3& other = b.mgv[r.other_slot * n + k];
+            if (occluded[ray[k]]) {
+                other = {0.f, 0.f, 0.f};
+                continue;
+            }
+            const Vec3 est = other * i_other;
+            double* L = &b.L[3 * k];
             L[0] += est.x;
             L[1] += est.y;
             L[2] += est.z;
         }
+        ray += n;
     }
-    b.cut += 1;
 }
 
-// Error phase: block errors of the new clusters; leaves are exact and leave the heap.
+// Error phase: block errors of the other children; leaves are exact and leave the heap.
 void CoherentTile::bound(Block& b) {
-    if (!b.pending) return;
-    const Tree& t = cuts_.trees()[b.parent.tree];
-    const std::pair<int32_t, uint32_t> share{b.share, b.parent.slot}, other{b.other, b.other_slot};
-    const bool share_left = b.share == t.left[b.parent.node];
-    for (const auto& [node, slot] : {share_left ? share : other, share_left ? other : share}) {  // left first
-        if (t.is_leaf(node)) {
-            b.free_slots.push_back(slot);
+    if (b.pending.empty()) return;
+    const Forest& forest = cuts_.forest();
+    for (const InFlight& r : b.pending) {
+        if (forest[r.share].is_leaf()) b.free_slots.push_back(r.parent.slot);
+        if (forest[r.other].is_leaf()) {
+            b.free_slots.push_back(r.other_slot);
             continue;
         }
-        Entry e{0.f, b.parent.tree, node, {}, slot};
-        e.error = block_error(b, e.tree, node, slot, &e.upper);
+        Entry e{0.f, r.other, r.other_upper, r.other_slot};
+        e.error = block_error(b, r.other, r.other_slot, r.other_upper);
         b.heap.push_back(e);
         std::push_heap(b.heap.begin(), b.heap.end(), by_error);
     }
-    b.pending = false;
     stats_.block_memory_max = std::max(stats_.block_memory_max, memory_bytes(b));
+    b.pending.clear();
+    b.ray.clear();
 }
 
 std::size_t CoherentTile::memory_bytes(const Block& b) const {
     return sizeof(Block) + (b.samples.capacity() + b.pts.capacity() + b.free_slots.capacity()) * sizeof(uint32_t) +
-           b.L.capacity() * sizeof(double) + (b.heap.capacity() + b.deferred.capacity()) * sizeof(Entry) +
-           b.mgv.capacity() * sizeof(Vec3) + b.ray.capacity() * sizeof(int64_t) + (b.cube ? sizeof(Cubemap) : 0);
+           (b.L.capacity() + b.L_hi.capacity()) * sizeof(double) +
+           (b.heap.capacity() + b.deferred.capacity()) * sizeof(Entry) + b.mgv.capacity() * sizeof(Vec3) +
+           b.ray.capacity() * sizeof(int64_t) + b.pending.capacity() * sizeof(InFlight) +
+           (b.cube ? sizeof(Cubemap) : 0);
 }
 
 const ShadowRays& CoherentTile::begin() {
+    // The engine's own precondition (the binding checks it when the tile is made): blocks are
+    // squares of non-negative pixel coordinates.
+    for (std::size_t i = 0; i < points_.count; ++i)
+        if (px_[i] < 0 || py_[i] < 0)
+            throw std::invalid_argument("pixel_x and pixel_y must be >= 0 (point " + std::to_string(i) + ")");
+    cuts_.begin();  // clears rays_ (the per-point cuts' ray buffer)
     const auto t0 = Clock::now();
-    cuts_.begin();
-    rays_.clear();
     // Initial blocks: aligned squares of side block_side_, in raster order.
     std::map<std::pair<int32_t, int32_t>, std::vector<uint32_t>> groups;
     for (std::size_t i = 0; i < points_.count; ++i)
@@ -411,43 +495,36 @@ const ShadowRays& CoherentTile::begin() {
     }
     // Each block starts from the tree roots: per-point estimates, one ray a point a root.
     blocks_.clear();
-    std::vector<std::vector<int64_t>> root_rays;
+    const Forest& forest = cuts_.forest();
     for (Block& b : initial) {
         const std::size_t n = b.pts.size();
-        for (std::size_t k = 0; k < cuts_.trees().size(); ++k) {
-            const Tree& t = cuts_.trees()[k];
-            const auto root = static_cast<int32_t>(t.count) - 1;
+        for (int32_t root : forest.roots()) {
+            const Node& d = forest[root];
             const uint32_t slot = new_slot(b);
-            std::vector<int64_t> ray(n, -1);
             for (std::size_t j = 0; j < n; ++j) {
-                Vec3 mg = cuts_.contribution_mg(b.pts[j], t, root);
-                if (max_component(mg * load3(t.intensity + 3 * root)) > 0.f) {
-                    ray[j] = static_cast<int64_t>(rays_.size());
-                    append_shadow_ray(rays_, points_, vpls_, b.pts[j], t.rep[root], params_.ray_offset);
+                Vec3 mg = cuts_.contribution(b.pts[j], root);
+                int64_t ray = -1;
+                if (max_component(mg * d.intensity) > 0.f) {
+                    ray = append_shadow_ray(rays_, cuts_.receiver(b.pts[j]), d, params_.ray_offset);
+                    ++cuts_.counters_mut().shadow_rays;
                 } else {
                     mg = {0.f, 0.f, 0.f};
                 }
                 b.mgv[slot * n + j] = mg;
+                b.ray.push_back(ray);
             }
-            b.heap.push_back({0.f, static_cast<int32_t>(k), root, {}, slot});
-            b.ray.insert(b.ray.end(), ray.begin(), ray.end());
+            b.heap.push_back({0.f, root, {}, slot});
         }
-        b.cut = static_cast<int32_t>(cuts_.trees().size());
+        b.cut = static_cast<int32_t>(forest.trees());
         blocks_.push_back(std::move(b));
     }
-    block_rays_ = rays_.size();
-    const ShadowRays& point_rays = cuts_.rays();
-    rays_.origin.insert(rays_.origin.end(), point_rays.origin.begin(), point_rays.origin.end());
-    rays_.direction.insert(rays_.direction.end(), point_rays.direction.begin(), point_rays.direction.end());
-    rays_.tfar.insert(rays_.tfar.end(), point_rays.tfar.begin(), point_rays.tfar.end());
     started_ = false;
-    cuts_.counters_mut().shadow_rays += static_cast<int64_t>(block_rays_);
     cuts_.counters_mut().estimate_s += seconds_since(t0);
     return rays_;
 }
 
 const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t count) {
-    check_answers(count, rays_.size());  // so count - block_rays_ (below) cannot wrap around
+    check_answers(count, rays_.size());
     auto t0 = Clock::now();
     if (!started_) {
         // The roots' answers: estimates and block errors of the initial cuts.
@@ -455,7 +532,7 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
             const std::size_t n = b.pts.size();
             for (std::size_t r = 0; r < b.heap.size(); ++r) {
                 const Entry& e = b.heap[r];
-                const Vec3 intensity = load3(cuts_.trees()[e.tree].intensity + 3 * e.node);
+                const Vec3 intensity = cuts_.forest()[e.node].intensity;
                 for (std::size_t k = 0; k < n; ++k) {
                     Vec3& mgv = b.mgv[e.slot * n + k];
                     const int64_t ray = b.ray[r * n + k];
@@ -473,14 +550,15 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
             std::vector<Entry> roots;
             roots.swap(b.heap);
             for (Entry& e : roots) {
-                if (cuts_.trees()[e.tree].is_leaf(e.node)) {
+                if (cuts_.forest()[e.node].is_leaf()) {
                     b.free_slots.push_back(e.slot);
                     continue;
                 }
-                e.error = block_error(b, e.tree, e.node, e.slot, &e.upper);
-                b.heap.push_back(e);  // one by one, as LightcutsTile's heaps grow
-                std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+                e.error = block_error(b, e.node, e.slot, &e.upper);
+                b.heap.push_back(e);
             }
+            std::make_heap(b.heap.begin(), b.heap.end(), by_error);
+            b.ray.clear();  // the roots' rays: answered
         }
         cuts_.counters_mut().error_s += seconds_since(t0);
         started_ = true;
@@ -491,26 +569,21 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
         for (Block& b : blocks_) bound(b);
         cuts_.counters_mut().error_s += seconds_since(t0);
     }
-    // Per-point cuts consume their answers (after the blocks' rays) and pick their next step.
-    cuts_.advance(occluded + block_rays_, count - block_rays_);
+    // Per-point cuts consume their answers and refine: their rays start the next wave.
+    rays_.clear();
+    cuts_.step(occluded);  // timed by the per-point engine
 
     // Selection: its coherence tests and splits count as error (select adds them to
-    // error_s itself); the rest, refinement set-up and hand-offs, as estimate.
+    // error_s itself); the rest, refinement set-up and hand-offs (whose points refine at
+    // once), as estimate.
     t0 = Clock::now();
-    const double error_before = cuts_.counters().error_s;
-    rays_.clear();
+    CutCounters& c = cuts_.counters_mut();
+    const double error_before = c.error_s, points_before = c.points_s;
     std::vector<Block> next;
     next.reserve(blocks_.size());
     for (Block& b : blocks_) select(next, std::move(b));
     blocks_ = std::move(next);
-    block_rays_ = rays_.size();
-    cuts_.counters_mut().shadow_rays += static_cast<int64_t>(block_rays_);
-    // Points handed off in this wave start refining in the next one.
-    const ShadowRays& point_rays = cuts_.rays();
-    rays_.origin.insert(rays_.origin.end(), point_rays.origin.begin(), point_rays.origin.end());
-    rays_.direction.insert(rays_.direction.end(), point_rays.direction.begin(), point_rays.direction.end());
-    rays_.tfar.insert(rays_.tfar.end(), point_rays.tfar.begin(), point_rays.tfar.end());
-    cuts_.counters_mut().estimate_s += seconds_since(t0) - (cuts_.counters().error_s - error_before);
+    c.estimate_s += seconds_since(t0) - (c.error_s - error_before) - (c.points_s - points_before);
     return rays_;
 }
 

@@ -5,8 +5,9 @@
 //   E = max_p max(L^_p, Y(U_B) - L^_p),   U_B = M_ub(block) * G_ub(block) * I,
 // with box-to-box bounds over the block's points (their box, their cone of normals and,
 // for glossy points, a 6x6-per-face cubemap of the glossy lobe built once per block). A
-// block of one point takes that point's own bound instead, and its estimates change as in
-// LightcutsTile (one child at a time, left first, in double): one-pixel blocks are Lightcuts.
+// block of one point takes that point's own bound instead, and every point's estimate
+// changes as in LightcutsTile (in double, in the same order: the shared child's estimate
+// at once, the other's when its ray is answered): one-pixel blocks are Lightcuts.
 // Each wave, a block either
 //   * finishes, when E of its worst cluster is at most T(min_p L_p): every point then meets
 //     its own Lightcuts criterion, since its error is at most E;
@@ -39,6 +40,13 @@
 // decide when to split (the guarantee comes from E alone); the sample costs five bound
 // evaluations, like the paper's O(1) estimate, and is exact where it looks, whereas U_min
 // from boxes underestimates the bound and splits blocks that are still coherent.
+//
+// Several refinements a wave (as in cut.hpp): while a block's rays are in flight, it
+// refines its next cluster at once if select() would do so whatever the answers: that
+// cluster stays on top (no cluster in flight can get a larger E), above T(min L) and needed
+// by every sampled point at the largest possible estimates. Clusters are ordered by E, then
+// by node id, so that the order depends on the cut alone and not on when a cluster joined
+// the heap.
 #pragma once
 #include <array>
 #include <cstdint>
@@ -53,6 +61,7 @@ namespace clc {
 struct BlockGeometry {
     Box points;                 // box of positions
     Vec3 normal_axis;           // cone of shading normals
+    Frame normal;               // its axis and basis
     float normal_cos;           // cos of its half-angle (<= -1: the whole sphere)
     Vec3 diffuse_max;           // per channel, over the points
     Vec3 specular_max;          // per channel, over the glossy points
@@ -78,8 +87,15 @@ public:
     // `px`, `py`: pixel coordinates of each point; blocks are aligned squares of side
     // `block` in pixel space (the tile is a union of such squares).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
-                 VPLs vpls, std::vector<Tree> trees, CutParams params, int32_t block,
+                 VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
                  int32_t min_points, bool cubemaps = true);
+    // The same with trees packed once for every tile of a render (see LightcutsTile).
+    CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
+                 std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
+                 bool cubemaps = true);
+    // The per-point engine writes into this tile's ray buffer: not copyable or movable.
+    CoherentTile(const CoherentTile&) = delete;
+    CoherentTile& operator=(const CoherentTile&) = delete;
 
     const ShadowRays& begin();
     // As LightcutsTile::advance: `count` must be the size of the last wave.
@@ -97,13 +113,22 @@ public:
 
     struct Entry {               // a cluster on a block's cut that may still be refined
         float error;             // E (luminance), the heap key
-        int32_t tree, node;
+        int32_t node;            // global node id (see Forest)
         Vec3 upper;              // U_B (RGB)
         uint32_t slot;           // its per-point estimates: mgv_[slot * n + k]
         bool tight = false;      // error is the max of the per-point errors, not from U_B
     };
 
 private:
+    // A refinement whose `other` child (the one with a new representative) awaits its rays;
+    // the `share` child (the parent's representative) is on the heap already.
+    struct InFlight {
+        Entry parent;
+        int32_t share, other;    // global node ids
+        uint32_t other_slot;
+        Vec3 other_upper;        // its U_B
+        float other_hi;          // the largest E it can get, whatever the answers
+    };
     struct Block {
         // int64: x0 + side reaches 2^32 for int32 pixel coordinates and block sides.
         int64_t x0, y0, side;
@@ -117,21 +142,21 @@ private:
         int32_t cut = 0;
         BlockGeometry geo;
         std::unique_ptr<Cubemap> cube;
-        // The refinement in flight: `other` child's slot awaits its rays.
-        bool pending = false;
-        Entry parent{};
-        int32_t share = -1, other = -1;
-        uint32_t other_slot = 0;
-        std::vector<int64_t> ray;  // (n,) ray index in the wave, -1 for none
+        // The refinements in flight, in order: their `other` children's rays are in the wave.
+        std::vector<InFlight> pending;
+        std::vector<int64_t> ray;  // (pending, n) ray index in the wave, -1 for none
+        std::vector<double> L_hi;  // (n, 3) the estimates if every ray in flight is unoccluded
     };
 
     void init_geometry(Block& b) const;  // also picks the coherence-test sample
     uint32_t new_slot(Block& b);
-    float block_error(Block& b, int32_t tree, int32_t node, uint32_t slot, Vec3* upper);
+    float block_error(Block& b, int32_t node, uint32_t slot, Vec3* upper);
+    float block_error(const Block& b, int32_t node, uint32_t slot, Vec3 upper) const;
     float tight_error(Block& b, const Entry& e);
-    Vec3 block_upper(Block& b, int32_t tree, int32_t node);
+    Vec3 block_upper(Block& b, int32_t node);
     float threshold_min(const Block& b) const;
     bool coherent(Block& b, const Entry& e);
+    bool surely_refines(Block& b);  // with refinements in flight: the next step is certain
     void refine(Block& b);
     void consume(Block& b, const uint8_t* occluded);
     void bound(Block& b);
@@ -148,14 +173,12 @@ private:
     const int32_t* px_;
     const int32_t* py_;
     Materials materials_;
-    VPLs vpls_;
     CutParams params_;
     int32_t block_side_, min_points_;
     bool cubemaps_;
     LightcutsTile cuts_;
     std::vector<Block> blocks_;
-    ShadowRays rays_;
-    std::size_t block_rays_ = 0;
+    ShadowRays rays_;          // the wave: blocks' rays and the per-point cuts' rays
     bool started_ = false;
     std::vector<int32_t> levels_;
     std::vector<int32_t> built_;

@@ -16,12 +16,12 @@ inline bool contains_origin(const Box& b) {
 
 // Upper bound of cos(angle(n, v)) for every n in the cone (axis, cos gamma) and v in box w:
 // with theta_min the smallest angle between the axis and w, cos(max(0, theta_min - gamma)).
-inline float cone_box_cos_bound(const Box& w, Vec3 axis, float cos_gamma) {
+inline float cone_box_cos_bound(const Box& w, const Frame& axis, float cos_gamma) {
     if (!(cos_gamma > 0.f)) return 1.f;  // a cone of 90 degrees or more: no useful bound
     const float cos_theta = box_cos_bound(w, axis);
     if (cos_theta >= cos_gamma) return 1.f;
-    const float sin_theta = std::sqrt(fmax(0.f, 1.f - cos_theta * cos_theta));
-    const float sin_gamma = std::sqrt(fmax(0.f, 1.f - cos_gamma * cos_gamma));
+    const float sin_theta = sin_from_cos(cos_theta);
+    const float sin_gamma = sin_from_cos(cos_gamma);
     return fmin(1.f, cos_theta * cos_gamma + sin_theta * sin_gamma);
 }
 
@@ -47,7 +47,7 @@ inline float block_geometric_bound(const ClusterBounds& c, const BlockGeometry& 
     float cosine = 1.f;
     if (c.kind == kOriented && c.cone_cos > 0.f) {
         const Box away{g.points.lo - c.box.hi, g.points.hi - c.box.lo};  // light -> point
-        cosine = cone_box_cos_bound(away, c.cone_axis, c.cone_cos);
+        cosine = cone_box_cos_bound(away, c.cone, c.cone_cos);
     }
     return cosine / d2;
 }
@@ -107,7 +107,7 @@ inline void build_cubemap(Cubemap& cube, const BlockGeometry& g) {
     for (int k = 0; k < Cubemap::kCells; ++k) {
         const Box& cell = cube_cells()[k];
         Box h{cell.lo + g.wo.lo - slack, cell.hi + g.wo.hi + slack};
-        const float cos_h = contains_origin(h) ? 1.f : cone_box_cos_bound(h, g.normal_axis, g.normal_cos);
+        const float cos_h = contains_origin(h) ? 1.f : cone_box_cos_bound(h, g.normal, g.normal_cos);
         cube.bound[k] = g.specular_max * (blinn_max(cos_h, g.exponent_min, g.exponent_max) * scale);
     }
 }
@@ -116,7 +116,7 @@ inline void build_cubemap(Cubemap& cube, const BlockGeometry& g) {
 inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g, const Cubemap* cube) {
     const Box w = toward_cluster(c, g);
     const bool everywhere = contains_origin(w);
-    const float cos_ub = everywhere ? 1.f : cone_box_cos_bound(w, g.normal_axis, g.normal_cos);
+    const float cos_ub = everywhere ? 1.f : cone_box_cos_bound(w, g.normal, g.normal_cos);
     if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
     Vec3 result = g.diffuse_max * (cos_ub / kPi);
     if (g.glossy) {
@@ -129,7 +129,7 @@ inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g,
         }
         const Vec3 slack{kUnitSlack, kUnitSlack, kUnitSlack};  // as material_bound's H
         Box h{unit.lo + g.wo.lo - slack, unit.hi + g.wo.hi + slack};
-        const float cos_h = (everywhere || contains_origin(h)) ? 1.f : cone_box_cos_bound(h, g.normal_axis, g.normal_cos);
+        const float cos_h = (everywhere || contains_origin(h)) ? 1.f : cone_box_cos_bound(h, g.normal, g.normal_cos);
         Vec3 direct = g.specular_max * (blinn_max(cos_h, g.exponent_min, g.exponent_max) / (4.f * g.cos_view_min));
         if (cube) {
             Box u{{-1.f, -1.f, -1.f}, {1.f, 1.f, 1.f}};

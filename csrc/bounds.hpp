@@ -14,6 +14,10 @@
 #include <algorithm>
 #include <cmath>
 
+#if defined(__SSE2__) || defined(_M_X64)
+#include <emmintrin.h>
+#endif
+
 #include "shading.hpp"
 
 namespace clc {
@@ -40,12 +44,57 @@ inline void project(const Box& b, Vec3 u, float& lo, float& hi) {
     hi = fmax(x0, x1) + fmax(y0, y1) + fmax(z0, z1);
 }
 
+// A unit axis with its orthonormal basis (t, s, axis): computed once per gather point (its
+// normal) and per light-tree node (its cone axis) rather than in every bound. Stored by
+// columns, col[3k .. 3k+2] = (t_k, s_k, axis_k) for k = x, y, z, so that the three
+// projections of a box run side by side in SIMD lanes.
+struct Frame {
+    float col[9];
+    float spare = 0.f;  // the last column is read as four floats (the fourth is ignored)
+
+    Vec3 t() const { return {col[0], col[3], col[6]}; }
+    Vec3 s() const { return {col[1], col[4], col[7]}; }
+    Vec3 axis() const { return {col[2], col[5], col[8]}; }
+};
+
+inline Frame frame(Vec3 axis) {
+    Vec3 t, s;
+    basis(axis, t, s);
+    return {{t.x, s.x, axis.x, t.y, s.y, axis.y, t.z, s.z, axis.z}};
+}
+
+// The ranges [lo, hi] of the box's projections on t, s and the axis (see project()).
+inline void project(const Box& b, const Frame& f, float lo[3], float hi[3]) {
+#if defined(__SSE2__) || defined(_M_X64)
+    // Lane k holds the projection on (t, s, axis)[k], with the very operations of the scalar
+    // project(): products, then (min_x + min_y) + min_z. Lane 3 is masked out.
+    const __m128 keep = _mm_castsi128_ps(_mm_set_epi32(0, -1, -1, -1));
+    const __m128 cx = _mm_and_ps(_mm_loadu_ps(f.col), keep);
+    const __m128 cy = _mm_and_ps(_mm_loadu_ps(f.col + 3), keep);
+    const __m128 cz = _mm_and_ps(_mm_loadu_ps(f.col + 6), keep);
+    const __m128 x0 = _mm_mul_ps(cx, _mm_set1_ps(b.lo.x)), x1 = _mm_mul_ps(cx, _mm_set1_ps(b.hi.x));
+    const __m128 y0 = _mm_mul_ps(cy, _mm_set1_ps(b.lo.y)), y1 = _mm_mul_ps(cy, _mm_set1_ps(b.hi.y));
+    const __m128 z0 = _mm_mul_ps(cz, _mm_set1_ps(b.lo.z)), z1 = _mm_mul_ps(cz, _mm_set1_ps(b.hi.z));
+    // _mm_min_ps(a, b) is a < b ? a : b, exactly fmin() above (also for NaN).
+    const __m128 l = _mm_add_ps(_mm_add_ps(_mm_min_ps(x0, x1), _mm_min_ps(y0, y1)), _mm_min_ps(z0, z1));
+    const __m128 h = _mm_add_ps(_mm_add_ps(_mm_max_ps(x0, x1), _mm_max_ps(y0, y1)), _mm_max_ps(z0, z1));
+    alignas(16) float lv[4], hv[4];
+    _mm_store_ps(lv, l);
+    _mm_store_ps(hv, h);
+    for (int k = 0; k < 3; ++k) lo[k] = lv[k], hi[k] = hv[k];
+#else
+    project(b, f.t(), lo[0], hi[0]);
+    project(b, f.s(), lo[1], hi[1]);
+    project(b, f.axis(), lo[2], hi[2]);
+#endif
+}
+
 // Upper bound of cos(angle(axis, v)) over every non-zero v in box b; 1 if b holds 0.
 // In the frame (t, s, axis) the box maps into [x] x [y] x [z]; with z_hi >= 0,
 //   cos <= z_hi / sqrt(min x^2 + min y^2 + z_hi^2),
 // and with z_hi < 0 (every vector points away), cos <= z_hi / sqrt(max x^2 + max y^2 + z_hi^2).
 // The projections are widened by a few ulps so float rounding never makes it optimistic.
-inline float box_cos_bound(const Box& box, Vec3 axis) {
+inline float box_cos_bound(const Box& box, const Frame& f) {
     // The formula is scale-invariant. Bring very small or very large boxes to unit scale, by
     // a power of two (exact), so that the squares below neither underflow (|v| < ~1e-19:
     // the bound came out -inf, or below the true cosine) nor overflow (|v| > ~1e19: it came
@@ -54,7 +103,7 @@ inline float box_cos_bound(const Box& box, Vec3 axis) {
     const float m = fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)),
                               fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
                          fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
-    if (m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m)) {
+    if (m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m)) [[unlikely]] {
         int ex;
         std::frexp(m, &ex);
         auto scale = [ex](Vec3 v) {
@@ -62,12 +111,9 @@ inline float box_cos_bound(const Box& box, Vec3 axis) {
         };
         b = {scale(b.lo), scale(b.hi)};
     }
-    Vec3 t, s;
-    basis(axis, t, s);
-    float xl, xh, yl, yh, zl, zh;
-    project(b, t, xl, xh);
-    project(b, s, yl, yh);
-    project(b, axis, zl, zh);
+    float lo[3], hi[3];
+    project(b, f, lo, hi);
+    float xl = lo[0], xh = hi[0], yl = lo[1], yh = hi[1], zl = lo[2], zh = hi[2];
     const float slack = 1e-6f * (std::fabs(xl) + std::fabs(xh) + std::fabs(yl) + std::fabs(yh) +
                                  std::fabs(zl) + std::fabs(zh));
     xl -= slack; xh += slack; yl -= slack; yh += slack; zh += slack;
@@ -80,6 +126,8 @@ inline float box_cos_bound(const Box& box, Vec3 axis) {
     const float mx = fmax(xl * xl, xh * xh), my = fmax(yl * yl, yh * yh);
     return zh / std::sqrt(mx + my + zh * zh);
 }
+
+inline float box_cos_bound(const Box& box, Vec3 axis) { return box_cos_bound(box, frame(axis)); }
 
 inline Box translate(const Box& b, Vec3 d) { return {b.lo + d, b.hi + d}; }
 inline Box negate(const Box& b) { return {b.lo * -1.f, b.hi * -1.f}; }
@@ -123,9 +171,16 @@ constexpr float kUnitSlack = 8.f * 1.1920929e-7f;
 struct ClusterBounds {
     VPLKind kind;
     Box box;            // positions, or unit directions toward the light (directional)
-    Vec3 cone_axis;     // oriented only
+    Frame cone;         // cone axis with its basis (oriented only)
     float cone_cos;     // cos of the cone half-angle; <= 0: no useful cone
+    float cone_sin;     // sqrt(max(0, 1 - cone_cos^2))
 };
+
+inline float sin_from_cos(float c) { return std::sqrt(fmax(0.f, 1.f - c * c)); }
+
+inline ClusterBounds cluster_bounds(VPLKind kind, const Box& box, Vec3 cone_axis, float cone_cos) {
+    return {kind, box, frame(cone_axis), cone_cos, sin_from_cos(cone_cos)};
+}
 
 // Upper bound of the geometric term G over the cluster, seen from x, and the box of
 // directions from x toward the cluster (unnormalised for positional kinds).
@@ -144,11 +199,11 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
     if (c.kind == kOriented && c.cone_cos > 0.f) {
         // vectors from the light to the point: x - y, y in box  ->  box (x - hi, x - lo)
         const Box away{x - c.box.hi, x - c.box.lo};
-        const float cos_theta = box_cos_bound(away, c.cone_axis);
+        const float cos_theta = box_cos_bound(away, c.cone);
         const float cos_beta = c.cone_cos;
         if (cos_theta < cos_beta) {  // theta_min > beta
-            const float sin_theta = std::sqrt(fmax(0.f, 1.f - cos_theta * cos_theta));
-            const float sin_beta = std::sqrt(fmax(0.f, 1.f - cos_beta * cos_beta));
+            const float sin_theta = sin_from_cos(cos_theta);
+            const float sin_beta = c.cone_sin;
             // cos(theta - beta); theta in (beta, pi]
             g = fmax(0.f, fmin(1.f, cos_theta * cos_beta + sin_theta * sin_beta));
         }
@@ -164,14 +219,13 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
 //             box of unit directions toward the cluster (Walter's half-angle bound),
 //             widened by kUnitSlack.
 // Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
-inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
-                           const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
+// `n`: the shading normal's frame; `nv` = max(n.wo, min_cos_view), as in material_term.
+inline Vec3 material_bound(const Material& mat, const Frame& n, Vec3 wo, float nv, const ClusterBounds& c, Vec3 x) {
     const Box toward = c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
     const float cos_ub = box_cos_bound(toward, n);
     if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
-    Vec3 result = load3(m.diffuse + 3 * id) * (cos_ub / kPi);
-    const Vec3 ks = load3(m.specular + 3 * id);
-    if (max_component(ks) > 0.f) {
+    Vec3 result = mat.kd * (cos_ub / kPi);
+    if (mat.glossy) {
         Box unit = c.box;
         if (c.kind != kDirectional) {
             const float dmin = std::sqrt(box_distance2(c.box, x));
@@ -187,18 +241,25 @@ inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo,
         h.lo = h.lo - Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
         h.hi = h.hi + Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
         const float cos_h = box_cos_bound(h, n);
-        const float e = m.exponent[id];
+        const float e = mat.exponent;
         const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(fmax(0.f, cos_h), e);
-        const float nv = fmax(sp.min_cos_view, dot(n, wo));
-        result = result + ks * (d_ub / (4.f * nv));
+        result = result + mat.ks * (d_ub / (4.f * nv));
     }
     return result;
+}
+
+inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo, const ClusterBounds& c, Vec3 x,
+                           const ShadingParams& sp) {
+    return material_bound(material(m, id), frame(n), wo, clamped_cos_view(n, wo, sp), c, x);
 }
 
 // U = M_ub * G_ub * I per channel, 0 wherever the material or the intensity is 0 (even
 // where G_ub is infinite: a receiver inside the cluster's box).
 inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
-    const auto times = [g](float mc, float ic) { return (mc == 0.f || ic == 0.f) ? 0.f : mc * g * ic; };
+    const auto times = [g](float mc, float ic) {
+        const float u = mc * g * ic;  // computed either way (branch-free), NaN for 0 * inf, then dropped
+        return (mc == 0.f) | (ic == 0.f) ? 0.f : u;
+    };
     return {times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
 }
 

@@ -12,60 +12,291 @@ namespace clc {
 
 namespace {
 
-using Clock = std::chrono::steady_clock;
-double seconds_since(Clock::time_point t0) {
-    return std::chrono::duration<double>(Clock::now() - t0).count();
+// Decisions taken ahead of the answers compare the largest error bound with T at the
+// largest possible estimate, raised by this factor: L's running sum is rounded in another
+// order than it will be when the answers are in (double, ~1e-16 relative a term), and T is a
+// float (~6e-8 relative a rounding); 1e-5 covers both with room to spare. Nearer than that,
+// the point waits for its answers and decides on its exact L.
+constexpr float kAheadMargin = 1.f + 1e-5f;
+
+void add(double* L, Vec3 v) {
+    L[0] += v.x;
+    L[1] += v.y;
+    L[2] += v.z;
+}
+
+void subtract(double* L, Vec3 v) {
+    L[0] -= v.x;
+    L[1] -= v.y;
+    L[2] -= v.z;
 }
 
 }  // namespace
 
-LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls,
-                             std::vector<Tree> trees, CutParams params, bool roots)
-    : points_(points), materials_(materials), vpls_(vpls), trees_(std::move(trees)),
-      params_(params), state_(points.count), roots_(roots) {
-    int32_t offset = 0;
-    for (const Tree& t : trees_) {
-        node_offset_.push_back(offset);
-        offset += static_cast<int32_t>(t.count);
+std::vector<Receiver> receivers(const GatherPoints& points, const Materials& materials, const CutParams& params) {
+    std::vector<Receiver> out(points.count);
+    for (std::size_t i = 0; i < points.count; ++i) {
+        Receiver& r = out[i];
+        r.x = load3(points.position + 3 * i);
+        r.origin = r.x + load3(points.geo_normal + 3 * i) * params.ray_offset;
+        r.wo = load3(points.wo + 3 * i);
+        r.n = frame(load3(points.normal + 3 * i));
+        r.nv = clamped_cos_view(load3(points.normal + 3 * i), r.wo, params.shading);
+        r.mat = material(materials, points.material[i]);
     }
+    return out;
 }
+
+uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset) {
+    const Vec3 origin = r.origin;
+    const Vec3 p = node.rep_position;
+    Vec3 dir = p;
+    float tfar = INFINITY;
+    if (node.kind() != kDirectional) {  // as in brute_force.cpp
+        const Vec3 d = p - origin;
+        const float len = length(d);
+        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
+        tfar = fmax(0.f, len - ray_offset);
+    }
+    const auto index = static_cast<uint32_t>(rays.tfar.size());
+    for (float v : {origin.x, origin.y, origin.z}) rays.origin.push_back(v);
+    for (float v : {dir.x, dir.y, dir.z}) rays.direction.push_back(v);
+    rays.tfar.push_back(tfar);
+    return index;
+}
+
+LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, const std::vector<Tree>& trees,
+                             CutParams params, bool roots)
+    : LightcutsTile(points, materials, std::make_shared<const Forest>(trees, vpls), params, roots) {
+    owns_forest_ = true;
+}
+
+LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, std::shared_ptr<const Forest> forest,
+                             CutParams params, bool roots)
+    : shared_forest_(std::move(forest)), forest_(*shared_forest_), receivers_(clc::receivers(points, materials, params)),
+      params_(params), state_(points.count), roots_(roots) {}
 
 float LightcutsTile::threshold_at(const double L[3]) const {
     return params_.error * fmax(0.f, luminance(L)) + params_.floor;
 }
 
-void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut,
-                         bool active) {
-    PointState& st = state_[i];
-    st.heap = std::move(heap);
-    std::make_heap(st.heap.begin(), st.heap.end());
-    st.pending.clear();
-    for (int c = 0; c < 3; ++c) st.L[c] = L[c];
-    st.cut = cut;
-    if (active && !st.active) ++active_;
-    if (!active && st.active) --active_;
-    st.active = active;
+bool LightcutsTile::surely_continues(const PointState& st, float top_key, const double L_hi[3]) const {
+    return st.cut < params_.max_cut && top_key > threshold_at(L_hi) * kAheadMargin;
+}
+
+float LightcutsTile::luminance(const double* c) const {
+    return static_cast<float>(c[0] * params_.luminance.x + c[1] * params_.luminance.y +
+                              c[2] * params_.luminance.z);
 }
 
 // The per-point error bound of a cluster with estimate mgv * I at point i.
-CutEntry LightcutsTile::entry(std::size_t i, int32_t tree, int32_t node, Vec3 mgv) {
-    const Tree& t = trees_[tree];
-    const Vec3 x = load3(points_.position + 3 * i);
-    const ClusterBounds c = t.bounds(node);
-    const Vec3 intensity = load3(t.intensity + 3 * node);
-    const Vec3 m = material_bound(materials_, points_.material[i], load3(points_.normal + 3 * i),
-                                  load3(points_.wo + 3 * i), c, x, params_.shading);
-    const float g = geometric_bound(c, x, params_.shading);
-    const Vec3 upper = cluster_upper(m, g, intensity);
-    const float est = luminance(mgv * intensity);
+CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
+    const uint64_t t0 = timing_ ? ticks() : 0;
+    const Receiver& r = receivers_[i];
+    const Node& d = forest_[node];
+    const ClusterBounds& c = d.cluster;
+    // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
+    const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
+    const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
+    const Vec3 upper = dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
     ++counters_.bound_evals;
-    return {fmax(est, luminance(upper) - est), tree, node, mgv, upper};  // paper eq. 6
+    const CutEntry e{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
+    if (timing_) {
+        split_.bounds += split_.since(t0);
+        ++reads_;
+    }
+    return e;
+}
+
+// Runs `work` (one point's visit); one visit in SampledSplit::kSampleEvery is timed part by
+// part (entry() and send() add their parts while timing_ is set).
+template <typename F>
+void LightcutsTile::sampled(F&& work) {
+    timing_ = split_.sample();
+    if (!timing_) return work();
+    reads_ = 0;
+    const uint64_t t0 = ticks();
+    work();
+    const uint64_t inner = 2ull * reads_ * split_.read_cost, d = split_.since(t0);
+    split_.total += d > inner ? d - inner : 0;
+    timing_ = false;
+}
+
+CutCounters LightcutsTile::counters() const {
+    CutCounters c = counters_;
+    c.estimate_s += c.points_s * split_.shading_share();
+    c.error_s += c.points_s * split_.bounds_share();
+    return c;
+}
+
+void LightcutsTile::push(PointState& st, const CutEntry& e) {
+    st.heap.push_back(e);
+    std::push_heap(st.heap.begin(), st.heap.end());
+}
+
+void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut, bool active) {
+    PointState& st = state_[i];
+    st.heap = std::move(heap);
+    std::make_heap(st.heap.begin(), st.heap.end());
+    for (int c = 0; c < 3; ++c) st.L[c] = L[c];
+    st.cut = cut;
+    st.count = 0;
+    st.active = active;
+    if (active) {
+        const auto t0 = Clock::now();
+        sampled([&] { refine(i); });
+        counters_.points_s += seconds_since(t0);
+    }
+}
+
+// Point i starts from the tree roots; it refines once their rays are answered (at once if
+// none is needed).
+void LightcutsTile::start(std::size_t i) {
+    PointState& st = state_[i];
+    st.active = true;
+    st.first = static_cast<uint32_t>(records_.size());
+    for (int32_t root : forest_.roots()) {
+        st.cut += 1;
+        if (!send(i, root)) {
+            if (!forest_[root].is_leaf()) push(st, entry(i, root, {0.f, 0.f, 0.f}));  // nothing to see
+        }
+    }
+    st.count = static_cast<uint32_t>(records_.size()) - st.first;
+    if (st.count == 0) {
+        refine(i);
+    } else {
+        active_.push_back(static_cast<uint32_t>(i));
+    }
+}
+
+// A cluster with a new representative joins point i's cut: if its estimate can be non-zero,
+// its shadow ray joins the wave (returns true); otherwise its estimate is 0 and no ray is needed.
+bool LightcutsTile::send(std::size_t i, int32_t node) {
+    const uint64_t t0 = timing_ ? ticks() : 0;
+    const Node& d = forest_[node];
+    const Vec3 mg = contribution(i, node);
+    const Vec3 e = mg * d.intensity;
+    const bool seen = max_component(e) > 0.f;
+    const uint32_t ray = seen ? append_shadow_ray(*rays_, receivers_[i], d, params_.ray_offset) : 0;
+    if (timing_) {
+        split_.shading += split_.since(t0);
+        ++reads_;
+    }
+    if (!seen) return false;
+    InFlight f{node, ray, mg, e, {}, 0.f, 0.f, d.is_leaf()};
+    ++counters_.shadow_rays;
+    if (!f.leaf) {
+        const CutEntry visible = entry(i, node, mg);
+        f.upper = visible.upper;
+        f.key_visible = visible.key;
+        f.key_occluded = error_key(0.f, luminance(visible.upper));
+    }
+    records_.push_back(f);
+    return true;
+}
+
+const ShadowRays& LightcutsTile::begin() {
+    const auto t0 = Clock::now();
+    rays_->clear();
+    // A fresh start, also when called again: begin() twice used to add the roots twice.
+    state_.assign(receivers_.size(), PointState{});
+    records_.clear();
+    active_.clear();
+    if (roots_)
+        for (std::size_t i = 0; i < receivers_.size(); ++i) sampled([&] { start(i); });
+    counters_.points_s += seconds_since(t0);
+    return *rays_;
+}
+
+// The answers to point i's rays join its estimate and its heap; then it refines.
+void LightcutsTile::visit(std::size_t i, const uint8_t* occluded) {
+    PointState& st = state_[i];
+    for (uint32_t k = st.first; k < st.first + st.count; ++k) {
+        const InFlight& f = answered_[k];
+        const bool visible = !occluded[f.ray];
+        if (visible) add(st.L, f.est);
+        if (!f.leaf)
+            push(st, {visible ? f.key_visible : f.key_occluded, f.node, visible ? f.mg : Vec3{0.f, 0.f, 0.f}, f.upper});
+    }
+    st.count = 0;
+    refine(i);
+}
+
+// Refine point i until it is done, or until what it does next depends on rays in flight.
+void LightcutsTile::refine(std::size_t i) {
+    PointState& st = state_[i];
+    st.first = static_cast<uint32_t>(records_.size());
+    double L_hi[3] = {st.L[0], st.L[1], st.L[2]};  // the estimate if every ray in flight is unoccluded
+    bool waiting = false;
+    CutEntry pending{-INFINITY, -1, {}, {}};  // the largest error bound a cluster in flight may get
+    while (!st.heap.empty()) {
+        const CutEntry& top = st.heap.front();
+        if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
+        std::pop_heap(st.heap.begin(), st.heap.end());
+        const CutEntry parent = st.heap.back();
+        st.heap.pop_back();
+        const Node& p = forest_[parent.node];
+        const Vec3 est = parent.mgv * p.intensity;
+        subtract(st.L, est);
+        subtract(L_hi, est);
+        st.cut += 1;
+        ++counters_.refinements;
+        if (track_) st.refined.push_back(parent.node);
+        for (const int32_t child : {p.left, p.right}) {
+            const Node& d = forest_[child];
+            if (d.rep == p.rep) {  // the same representative: M*G*V known
+                const Vec3 e = parent.mgv * d.intensity;
+                add(st.L, e);
+                add(L_hi, e);
+                if (!d.is_leaf()) push(st, entry(i, child, parent.mgv));
+                continue;
+            }
+            if (!send(i, child)) {  // nothing to see: no ray, estimate 0
+                if (!d.is_leaf()) push(st, entry(i, child, {0.f, 0.f, 0.f}));
+                continue;
+            }
+            const InFlight& f = records_.back();
+            add(L_hi, f.est);
+            const CutEntry worst{fmax(f.key_visible, f.key_occluded), child, {}, {}};
+            if (!f.leaf && pending < worst) pending = worst;
+            waiting = true;
+        }
+    }
+    st.count = static_cast<uint32_t>(records_.size()) - st.first;
+    if (st.count > 0) {
+        active_.push_back(static_cast<uint32_t>(i));
+    } else {
+        st.active = false;
+    }
+}
+
+void LightcutsTile::step(const uint8_t* occluded) {
+    answered_.swap(records_);
+    records_.clear();
+    visiting_.swap(active_);
+    active_.clear();
+    const auto t0 = Clock::now();
+    for (uint32_t i : visiting_) sampled([&] { visit(i, occluded); });
+    counters_.points_s += seconds_since(t0);
+}
+
+void check_answers(std::size_t count, std::size_t rays) {
+    if (count != rays)
+        throw std::invalid_argument("advance(): " + std::to_string(count) + " answers for the " +
+                                    std::to_string(rays) + " rays of the last wave");
+}
+
+const ShadowRays& LightcutsTile::advance(const uint8_t* occluded, std::size_t count) {
+    check_answers(count, rays_->size());
+    rays_->clear();
+    step(occluded);
+    return *rays_;
 }
 
 void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, const std::vector<int32_t>& sides,
                                        int32_t* out, uint64_t* hash) const {
     const std::size_t n = state_.size(), levels = sides.size();
-    const auto roots = static_cast<int32_t>(trees_.size());
+    const auto roots = static_cast<int32_t>(forest_.trees());
     std::vector<std::vector<int32_t>> sets(n);
     for (std::size_t i = 0; i < n; ++i) {
         sets[i] = state_[i].refined;
@@ -100,159 +331,9 @@ void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>&
     for (std::size_t i = 0; i < state_.size(); ++i)
         for (const CutEntry& e : state_[i].heap) {
             point.push_back(static_cast<int32_t>(i));
-            tree.push_back(e.tree);
-            node.push_back(e.node);
+            tree.push_back(forest_.tree_of(e.node));
+            node.push_back(forest_.local(e.node));
         }
-}
-
-float LightcutsTile::luminance(const double* c) const {
-    return static_cast<float>(c[0] * params_.luminance.x + c[1] * params_.luminance.y +
-                              c[2] * params_.luminance.z);
-}
-
-// M * G of the node's representative VPL at the point (RGB, per unit intensity).
-Vec3 LightcutsTile::contribution_mg(std::size_t i, const Tree& t, int32_t node) const {
-    const int32_t j = t.rep[node];
-    const Vec3 x = load3(points_.position + 3 * i);
-    const LightSample s = sample_vpl(vpls_, j, x, params_.shading);
-    if (!(s.geometric > 0.f)) return {0.f, 0.f, 0.f};
-    const Vec3 m = material_term(materials_, points_.material[i], load3(points_.normal + 3 * i), s.wi,
-                                 load3(points_.wo + 3 * i), params_.shading);
-    return m * s.geometric;
-}
-
-// A cluster joins the point's cut: queue its shadow ray if its estimate can be non-zero.
-void LightcutsTile::add_pending(std::size_t i, int32_t tree, int32_t node, Vec3 mg, bool reuse) {
-    const Tree& t = trees_[tree];
-    int64_t ray = -1;
-    if (!reuse && max_component(mg * load3(t.intensity + 3 * node)) > 0.f) {
-        ray = static_cast<int64_t>(rays_.size());
-        append_shadow_ray(rays_, points_, vpls_, i, t.rep[node], params_.ray_offset);
-    } else if (!reuse) {
-        mg = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
-    }
-    state_[i].pending.push_back({tree, node, mg, ray, reuse});
-}
-
-void append_shadow_ray(ShadowRays& rays, const GatherPoints& points, const VPLs& vpls, std::size_t i,
-                       int32_t j, float ray_offset) {
-    const Vec3 x = load3(points.position + 3 * i);
-    const Vec3 origin = x + load3(points.geo_normal + 3 * i) * ray_offset;
-    const Vec3 p = load3(vpls.position + 3 * j);
-    Vec3 dir = p;
-    float tfar = INFINITY;
-    if (vpls.kind[j] != kDirectional) {  // as in brute_force.cpp
-        const Vec3 d = p - origin;
-        const float len = length(d);
-        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
-        tfar = fmax(0.f, len - ray_offset);
-    }
-    rays.origin.insert(rays.origin.end(), {origin.x, origin.y, origin.z});
-    rays.direction.insert(rays.direction.end(), {dir.x, dir.y, dir.z});
-    rays.tfar.push_back(tfar);
-}
-
-void LightcutsTile::start(std::size_t i) {
-    PointState& st = state_[i];
-    if (!st.active) ++active_;
-    st.active = true;
-    const std::size_t before = rays_.size();
-    for (std::size_t k = 0; k < trees_.size(); ++k) {
-        const int32_t root = static_cast<int32_t>(trees_[k].count) - 1;
-        add_pending(i, static_cast<int32_t>(k), root, contribution_mg(i, trees_[k], root), false);
-    }
-    counters_.shadow_rays += static_cast<int64_t>(rays_.size() - before);
-}
-
-const ShadowRays& LightcutsTile::begin() {
-    const auto t0 = Clock::now();
-    rays_.clear();
-    // A fresh start, also when called again: begin() twice used to add the roots twice.
-    state_.assign(points_.count, PointState{});
-    active_ = 0;
-    if (roots_)
-        for (std::size_t i = 0; i < points_.count; ++i) start(i);
-    counters_.estimate_s += seconds_since(t0);
-    return rays_;
-}
-
-// Estimate phase: visibility answers turn pending clusters into estimates.
-void LightcutsTile::consume(std::size_t i, const uint8_t* occluded) {
-    PointState& st = state_[i];
-    for (Pending& p : st.pending) {
-        if (p.ray >= 0 && occluded[p.ray]) p.mg = {0.f, 0.f, 0.f};
-        const Vec3 est = p.mg * load3(trees_[p.tree].intensity + 3 * p.node);
-        st.L[0] += est.x;
-        st.L[1] += est.y;
-        st.L[2] += est.z;
-        st.cut += 1;
-    }
-}
-
-// Error phase: bound each new cluster; leaves are exact and leave the heap.
-void LightcutsTile::bound(std::size_t i) {
-    PointState& st = state_[i];
-    for (const Pending& p : st.pending) {
-        if (trees_[p.tree].is_leaf(p.node)) continue;
-        st.heap.push_back(entry(i, p.tree, p.node, p.mg));
-        std::push_heap(st.heap.begin(), st.heap.end());
-    }
-    st.pending.clear();
-}
-
-// Pick the next refinement, or finish the point.
-void LightcutsTile::select(std::size_t i) {
-    PointState& st = state_[i];
-    const float threshold = threshold_at(st.L);
-    if (st.heap.empty() || st.cut >= params_.max_cut || !(st.heap.front().key > threshold)) {
-        st.active = false;
-        --active_;
-        return;
-    }
-    std::pop_heap(st.heap.begin(), st.heap.end());
-    const CutEntry parent = st.heap.back();
-    st.heap.pop_back();
-    const Tree& t = trees_[parent.tree];
-    const Vec3 est = parent.mgv * load3(t.intensity + 3 * parent.node);
-    st.L[0] -= est.x;
-    st.L[1] -= est.y;
-    st.L[2] -= est.z;
-    st.cut -= 1;
-    ++counters_.refinements;
-    if (track_) st.refined.push_back(node_offset_[parent.tree] + parent.node);
-    for (const int32_t child : {t.left[parent.node], t.right[parent.node]}) {
-        if (t.rep[child] == t.rep[parent.node])
-            add_pending(i, parent.tree, child, parent.mgv, true);
-        else
-            add_pending(i, parent.tree, child, contribution_mg(i, t, child), false);
-    }
-}
-
-void check_answers(std::size_t count, std::size_t rays) {
-    if (count != rays)
-        throw std::invalid_argument("advance(): " + std::to_string(count) + " answers for the " +
-                                    std::to_string(rays) + " rays of the last wave");
-}
-
-const ShadowRays& LightcutsTile::advance(const uint8_t* occluded, std::size_t count) {
-    check_answers(count, rays_.size());
-    auto t0 = Clock::now();
-    for (std::size_t i = 0; i < points_.count; ++i)
-        if (state_[i].active) consume(i, occluded);
-    counters_.estimate_s += seconds_since(t0);
-
-    t0 = Clock::now();
-    for (std::size_t i = 0; i < points_.count; ++i)
-        if (state_[i].active) bound(i);
-    counters_.error_s += seconds_since(t0);
-
-    t0 = Clock::now();
-    rays_.clear();
-    for (std::size_t i = 0; i < points_.count; ++i)
-        if (state_[i].active) select(i);
-    counters_.shadow_rays += static_cast<int64_t>(rays_.size());
-    counters_.estimate_s += seconds_since(t0);
-    return rays_;
 }
 
 void LightcutsTile::radiance(double* out) const {
@@ -264,7 +345,7 @@ void LightcutsTile::error_bound(double* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) {
         double e[3] = {0, 0, 0};
         for (const CutEntry& h : state_[i].heap) {
-            const Vec3 est = h.mgv * load3(trees_[h.tree].intensity + 3 * h.node);
+            const Vec3 est = h.mgv * forest_[h.node].intensity;
             e[0] += fmax(est.x, h.upper.x - est.x);
             e[1] += fmax(est.y, h.upper.y - est.y);
             e[2] += fmax(est.z, h.upper.z - est.z);
@@ -283,17 +364,18 @@ void LightcutsTile::largest_error(float* out) const {
 }
 
 void LightcutsTile::threshold(float* out) const {
-    for (std::size_t i = 0; i < state_.size(); ++i)
-        out[i] = threshold_at(state_[i].L);
+    for (std::size_t i = 0; i < state_.size(); ++i) out[i] = threshold_at(state_[i].L);
 }
 
 std::size_t LightcutsTile::memory_bytes() const {
-    std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState) + trees_.capacity() * sizeof(Tree) +
-                        node_offset_.capacity() * sizeof(int32_t);
+    std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState) +
+                        receivers_.capacity() * sizeof(Receiver) + (owns_forest_ ? forest_.memory_bytes() : 0) +
+                        (records_.capacity() + answered_.capacity()) * sizeof(InFlight) +
+                        (active_.capacity() + visiting_.capacity()) * sizeof(uint32_t);
     for (const PointState& s : state_)
-        bytes += s.heap.capacity() * sizeof(CutEntry) + s.pending.capacity() * sizeof(Pending) +
-                 s.refined.capacity() * sizeof(int32_t);
-    return bytes + (rays_.origin.capacity() + rays_.direction.capacity() + rays_.tfar.capacity()) * sizeof(float);
+        bytes += s.heap.capacity() * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
+    return bytes + (own_rays_.origin.capacity() + own_rays_.direction.capacity() + own_rays_.tfar.capacity()) *
+                       sizeof(float);
 }
 
 }  // namespace clc

@@ -1,37 +1,31 @@
 // Per-point cut refinement (Lightcuts, Walter et al. 2005), in waves of shadow rays.
 //
-// Every gather point of a tile starts with the cut of the tree roots. A wave advances
-// every active point by one refinement: the cluster with the largest error bound
-// (paper eq. 6) is replaced by its two children. The child that shares the parent's
-// representative reuses its M*G*V; the other needs one shadow ray. The rays of a wave
-// go to the tracer together; `advance` consumes their answers. A point is done when its
-// largest error is at most T = error * Y(L) + floor, or its cut has max_cut clusters.
+// Every gather point of a tile starts with the cut of the tree roots. A refinement replaces
+// the cluster with the largest error bound (paper eq. 6) by its two children: the child that
+// shares the parent's representative reuses its M*G*V, the other needs one shadow ray. The
+// rays of a wave go to the tracer together; `advance` consumes their answers. A point is
+// done when its largest error is at most T = error * Y(L) + floor, or its cut has max_cut
+// clusters.
+//
+// Several refinements a visit. A point waits for its rays only when their answers could
+// change what it does next: while rays are in flight, it refines its next cluster at once if
+// that cluster comes first whatever the answers (the pending children's error bounds lie
+// between their values for an occluded and a visible representative, both known) and the
+// point cannot be done under any answer (its estimate lies between its known part and the
+// sum with every pending child visible, and T grows with the estimate). Refinements happen
+// in the order and number of one refinement a wave; only the rounding of the running sum L
+// differs (its terms are added in another order), which a margin on the threshold keeps out
+// of every decision taken ahead. A point is visited once a wave: its heap stays in cache for
+// all its refinements of the wave, and a tile needs fewer, fuller waves.
 #pragma once
 #include <cstdint>
+#include <memory>
 #include <vector>
 
-#include "bounds.hpp"
+#include "forest.hpp"
+#include "timing.hpp"
 
 namespace clc {
-
-// One light tree (see light_tree.py): m nodes, leaves first, root = m - 1.
-struct Tree {
-    VPLKind kind;
-    const int32_t* left;       // (m,) -1 at leaves
-    const int32_t* right;      // (m,)
-    const int32_t* rep;        // (m,) representative VPL (global index), one of the children's
-    const float* intensity;    // (m, 3)
-    const float* box_min;      // (m, 3)
-    const float* box_max;      // (m, 3)
-    const float* cone_axis;    // (m, 3)
-    const float* cone_cos;     // (m,)
-    std::size_t count;
-
-    bool is_leaf(int32_t n) const { return left[n] < 0; }
-    ClusterBounds bounds(int32_t n) const {
-        return {kind, {load3(box_min + 3 * n), load3(box_max + 3 * n)}, load3(cone_axis + 3 * n), cone_cos[n]};
-    }
-};
 
 struct CutParams {
     float error;            // relative threshold a
@@ -51,46 +45,86 @@ struct ShadowRays {
 // Throws std::invalid_argument unless `count` answers were given for the `rays` of the wave.
 void check_answers(std::size_t count, std::size_t rays);
 
-// Appends the shadow ray from gather point i toward VPL j: from the point offset along
-// its geometric normal, stopping `ray_offset` short of a positional VPL (which lies on a
-// surface that would otherwise occlude its own light), unbounded toward a directional one.
-void append_shadow_ray(ShadowRays& rays, const GatherPoints& points, const VPLs& vpls, std::size_t i,
-                       int32_t j, float ray_offset);
+// A gather point as the refinement reads it, with what every bound and shading of it would
+// otherwise recompute: one record of two cache lines.
+struct alignas(64) Receiver {
+    Vec3 x;            // position, metres
+    Vec3 origin;       // shadow-ray origin: x offset along the geometric normal
+    Vec3 wo;           // unit direction toward the viewer
+    float nv;          // max(n.wo, min_cos_view)
+    Frame n;           // unit shading normal (facing the viewer) and its basis
+    Material mat;
+};
+
+std::vector<Receiver> receivers(const GatherPoints& points, const Materials& materials, const CutParams& params);
+
+// Appends the shadow ray from a receiver toward a node's representative: from the offset
+// origin, stopping `ray_offset` short of a positional VPL (which lies on a surface that would
+// otherwise occlude its own light), unbounded toward a directional one. Returns its index.
+uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset);
+
+// M * G of a node's representative at a receiver (RGB, per unit intensity, unoccluded).
+inline Vec3 contribution(const Receiver& r, const Node& node, const ShadingParams& sp) {
+    const LightSample s = sample_light(node.kind(), node.rep_position, node.rep_normal, r.x, sp);
+    if (!(s.geometric > 0.f)) return {0.f, 0.f, 0.f};
+    return material_term(r.mat, r.n.axis(), s.wi, r.wo, r.nv) * s.geometric;
+}
 
 struct CutCounters {
     int64_t shadow_rays = 0, bound_evals = 0, refinements = 0;
-    double estimate_s = 0, error_s = 0, rest_s = 0;
+    double estimate_s = 0, error_s = 0;   // shading (and ray set-up), bounds: seconds
+    double points_s = 0;                  // in per-point refinement, split by SampledSplit
 };
 
-// A cluster on a cut that may still be refined (leaves are exact and leave the heap).
+// A cluster on a point's cut that may still be refined (leaves are exact and leave the heap).
 struct CutEntry {
     float key;            // luminance error bound max(L^, Y(U) - L^) (heap key)
-    int32_t tree, node;
+    int32_t node;         // global node id (see Forest)
     Vec3 mgv;             // M * G * V at the representative, per unit intensity
     Vec3 upper;           // U = M_ub * G_ub * I (RGB)
 };
 
-inline bool operator<(const CutEntry& a, const CutEntry& b) { return a.key < b.key; }
+// Refinement order: the larger key first, equal keys by node id. A total order, so that the
+// order of refinements depends on the cut alone, not on the history of its heap.
+inline bool operator<(const CutEntry& a, const CutEntry& b) {
+    return a.key < b.key || (a.key == b.key && a.node < b.node);
+}
+
+// The error bound max(L^, Y(U) - L^) of an estimate of luminance `est` (paper eq. 6).
+inline float error_key(float est, float upper) { return fmax(est, upper - est); }
 
 class LightcutsTile {
 public:
     // `roots`: start every point from the cut of the tree roots; otherwise points are idle
     // until `seed` hands them a cut (Coherent Lightcuts' blocks of < 10 points).
-    LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, std::vector<Tree> trees,
+    LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, const std::vector<Tree>& trees,
                   CutParams params, bool roots = true);
+    // The same with trees packed once for every tile of a render (read-only: tiles on
+    // several threads may share it).
+    LightcutsTile(GatherPoints points, Materials materials, std::shared_ptr<const Forest> forest, CutParams params,
+                  bool roots = true);
+    // It may write into its own ray buffer (see use_rays): not copyable or movable.
+    LightcutsTile(const LightcutsTile&) = delete;
+    LightcutsTile& operator=(const LightcutsTile&) = delete;
 
     // Starts point i from the cut of the tree roots (its rays join the current wave).
     void start(std::size_t i);
-    // Gives point i a cut to continue from (or to keep, if !active); `heap` in any order.
+    // Gives point i a cut to continue from (or to keep, if !active); `heap` in any order. An
+    // active point refines at once: its rays join the current wave.
     void seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut, bool active);
 
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
-    const ShadowRays& rays() const { return rays_; }
+    const ShadowRays& rays() const { return *rays_; }
     // Consumes the answers to the last wave (one bool a ray, `count` == rays().size(), else
     // std::invalid_argument and no change) and returns the next wave.
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
-    std::size_t active() const { return active_; }
+    // The same, appending the next wave's rays to the current ray buffer (cleared by its
+    // owner): for an engine that shares one buffer with this one (see use_rays).
+    void step(const uint8_t* occluded);
+    // Emit rays into `rays` (owned by the caller) instead of this tile's own buffer.
+    void use_rays(ShadowRays* rays) { rays_ = rays; }
+    std::size_t active() const { return active_.size(); }
 
     // Results, valid once active() == 0; each (n,) or (n, 3), written into the buffers.
     void radiance(double* out) const;             // (n, 3)
@@ -107,50 +141,74 @@ public:
                             int32_t* out, uint64_t* hash) const;
     // The clusters left on every cut that are not leaves: (point, tree, node) triples.
     void remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node) const;
-    // The error bound of a cluster at point i (per-point bounds), and its estimate.
-    CutEntry entry(std::size_t i, int32_t tree, int32_t node, Vec3 mgv);
-    Vec3 contribution_mg(std::size_t point, const Tree& t, int32_t node) const;
+
+    // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
+    CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
+    Vec3 contribution(std::size_t i, int32_t node) const {
+        return clc::contribution(receivers_[i], forest_[node], params_.shading);
+    }
     float threshold_at(const double L[3]) const;
-    const std::vector<Tree>& trees() const { return trees_; }
+    const Forest& forest() const { return forest_; }
+    const Receiver& receiver(std::size_t i) const { return receivers_[i]; }
     CutCounters& counters_mut() { return counters_; }
-    const CutCounters& counters() const { return counters_; }
+    // With the time in per-point refinement split into estimate and error (the rest of it,
+    // heap and cut bookkeeping, is neither).
+    CutCounters counters() const;
     std::size_t memory_bytes() const;
 
 private:
-    struct Pending {          // a cluster that joined the cut in the last wave
-        int32_t tree, node;
-        Vec3 mg;              // M * G at its representative (unoccluded)
-        int64_t ray;          // index of its shadow ray in the wave, -1 for none
-        bool reuse;           // shares the parent's representative: mg already includes V
+    // A cluster that joined a cut with its representative's shadow ray in the wave.
+    struct InFlight {
+        int32_t node;
+        uint32_t ray;          // index in the wave
+        Vec3 mg;               // M * G at its representative (unoccluded)
+        Vec3 est;              // mg * I
+        Vec3 upper;            // U (RGB; non-leaves)
+        float key_visible;     // its error bound if the ray is not occluded
+        float key_occluded;    // and if it is
+        bool leaf;
     };
     struct PointState {
-        std::vector<CutEntry> heap;
-        std::vector<Pending> pending;
         double L[3] = {0, 0, 0};
         int32_t cut = 0;
+        uint32_t first = 0, count = 0;  // its clusters in flight: records_[first, first + count)
         bool active = false;
-        std::vector<int32_t> refined;  // node ids offset by tree (when tracking)
+        std::vector<CutEntry> heap;
+        std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
-    void add_pending(std::size_t point, int32_t tree, int32_t node, Vec3 mg, bool reuse);
-    void consume(std::size_t point, const uint8_t* occluded);  // estimate phase
-    void bound(std::size_t point);                              // error phase
-    void select(std::size_t point);                             // next refinement
+    // The stop criterion, in one place: done when the cut is full or its largest error
+    // bound is within T(L). `surely_continues`: not done under any answer to the rays in
+    // flight, for an estimate of at most L_hi (T grows with L).
+    bool done(const PointState& st, float top_key) const {
+        return st.cut >= params_.max_cut || !(top_key > threshold_at(st.L));
+    }
+    bool surely_continues(const PointState& st, float top_key, const double L_hi[3]) const;
+
+    void visit(std::size_t i, const uint8_t* occluded);  // consume the answers, then refine
+    template <typename F> void sampled(F&& work);        // runs a visit, timed if sampled
+    void refine(std::size_t i);                          // as far as the answers allow
+    bool send(std::size_t i, int32_t node);              // a new representative's ray
+    void push(PointState& st, const CutEntry& e);
     float luminance(Vec3 c) const { return dot(c, params_.luminance); }
     float luminance(const double* c) const;
 
-    GatherPoints points_;
-    Materials materials_;
-    VPLs vpls_;
-    std::vector<Tree> trees_;
+    std::shared_ptr<const Forest> shared_forest_;
+    const Forest& forest_;
+    bool owns_forest_ = false;  // built for this tile alone (counted in memory_bytes)
+    std::vector<Receiver> receivers_;
     CutParams params_;
     std::vector<PointState> state_;
-    ShadowRays rays_;
-    std::size_t active_ = 0;
+    std::vector<InFlight> records_, answered_;  // this wave's clusters in flight, the last wave's
+    std::vector<uint32_t> active_, visiting_;   // points with clusters in flight, this wave's and the last's
+    ShadowRays own_rays_;
+    ShadowRays* rays_ = &own_rays_;
     CutCounters counters_;
+    SampledSplit split_;
+    bool timing_ = false;    // the current visit is sampled
+    uint32_t reads_ = 0;     // inner intervals timed in it
     bool roots_;
     bool track_ = false;
-    std::vector<int32_t> node_offset_;  // first global node id of each tree
 };
 
 }  // namespace clc

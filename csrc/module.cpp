@@ -308,8 +308,8 @@ py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
         py::gil_scoped_release release;
         for (py::ssize_t i = 0; i < n; ++i)
             for (py::ssize_t k = 0; k < c; ++k) {
-                const ClusterBounds cb{static_cast<VPLKind>(kind[k]), {load3(lo + 3 * k), load3(hi + 3 * k)},
-                                       load3(axis + 3 * k), cone[k]};
+                const ClusterBounds cb = cluster_bounds(static_cast<VPLKind>(kind[k]), {load3(lo + 3 * k), load3(hi + 3 * k)},
+                                                        load3(axis + 3 * k), cone[k]);
                 const Vec3 x = load3(g.position + 3 * i);
                 const Vec3 mb = material_bound(m, g.material[i], load3(g.normal + 3 * i), load3(g.wo + 3 * i), cb, x, sp);
                 float* out = mo + 3 * (i * c + k);
@@ -546,6 +546,43 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
     return ts;
 }
 
+// Light trees packed once (forest.hpp) for every tile of a render: the tiles share it,
+// read-only, on any thread, and skip the trees' checks and packing. It copies what it needs.
+struct PyForest {
+    std::shared_ptr<const Forest> forest;
+    std::size_t vpls;  // the number of VPLs it was built over
+};
+
+PyForest make_forest(py::dict lights, py::list trees) {
+    lights = own(lights);
+    const VPLs v = vpls(lights);
+    py::list kept;
+    const std::vector<Tree> ts = trees_of(trees, v, kept);
+    std::shared_ptr<const Forest> forest;
+    {
+        py::gil_scoped_release release;
+        forest = std::make_shared<const Forest>(ts, v);
+    }
+    return {std::move(forest), v.count};
+}
+
+// The trees a tile factory was given: a Forest (checked against the VPLs), or a list of
+// dicts of arrays, packed for this tile alone.
+std::shared_ptr<const Forest> forest_of(const py::object& trees, const VPLs& v) {
+    if (py::isinstance<PyForest>(trees)) {
+        const PyForest& f = trees.cast<const PyForest&>();
+        if (f.vpls != v.count)
+            throw std::invalid_argument("trees: a Forest of " + std::to_string(f.vpls) + " VPLs for tiles of " +
+                                        std::to_string(v.count));
+        return f.forest;
+    }
+    if (!py::isinstance<py::list>(trees))
+        throw std::invalid_argument("trees must be a list of dicts of arrays or a Forest, got " +
+                                    py::str(py::type::of(trees).attr("__name__")).cast<std::string>());
+    py::list kept;
+    return std::make_shared<const Forest>(trees_of(trees.cast<py::list>(), v, kept), v);
+}
+
 // What every tile engine reads: copies of the argument dicts that the tile owns (the engine
 // keeps pointers into their arrays) and their validated views.
 struct TileInputs {
@@ -565,26 +602,25 @@ TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
 }
 
 std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights,
-                                                           py::list trees, float error, float floor, int32_t max_cut,
+                                                           py::object trees, float error, float floor, int32_t max_cut,
                                                            float min_cos_view, float min_distance2, float ray_offset,
                                                            py::array luminance, bool track_refinements) {
     const TileInputs in = tile_inputs(points, mats, lights);
-    py::list kept;
-    auto engine = std::make_unique<LightcutsTile>(
-        in.g, in.m, in.v, trees_of(trees, in.v, kept),
-        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance));
+    std::shared_ptr<const Forest> forest = forest_of(trees, in.v);
+    const CutParams params = cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance);
+    auto engine = std::make_unique<LightcutsTile>(in.g, in.m, std::move(forest), params);
     if (track_refinements) engine->track_refinements();
-    return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights, kept},
+    return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights},
                                                    std::move(engine), static_cast<py::ssize_t>(in.g.count));
 }
 
 std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y,
-                                                         py::dict mats, py::dict lights, py::list trees, float error,
+                                                         py::dict mats, py::dict lights, py::object trees, float error,
                                                          float floor, int32_t max_cut, int32_t block,
                                                          int32_t min_points, float min_cos_view, float min_distance2,
                                                          float ray_offset, py::array luminance, bool cubemaps) {
     const TileInputs in = tile_inputs(points, mats, lights);
-    py::list kept;
+    std::shared_ptr<const Forest> forest = forest_of(trees, in.v);
     py::dict px;
     px["pixel_x"] = pixel_x;
     px["pixel_y"] = pixel_y;
@@ -596,10 +632,10 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
     if (block < 1) throw std::invalid_argument("block must be >= 1");
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
-        in.g, x, y, in.m, in.v, trees_of(trees, in.v, kept),
+        in.g, x, y, in.m, std::move(forest),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps);
-    return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights, kept},
+    return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights},
                                                   std::move(engine), n);
 }
 
@@ -647,6 +683,15 @@ The tile holds the arrays it was given (replacing entries of the caller's dicts 
 reads them until it is freed: they must not be modified in place meanwhile. One thread at a
 time: a call while another thread is in begin() or advance() (which run without the GIL) is a
 RuntimeError, and so is every call once begin() or advance() has raised.)doc";
+    py::class_<PyForest>(mod, "Forest", R"doc(Light trees packed once for every tile of a render (``forest``).
+
+Pass it as the ``trees`` of ``lightcuts_tile`` and ``coherent_tile``: the tiles share it,
+read-only, on any thread. It holds its own copy of what it needs from the trees and VPLs.)doc")
+        .def_property_readonly("vpls", [](const PyForest& f) { return f.vpls; })
+        .def_property_readonly("nodes", [](const PyForest& f) { return f.forest->size(); })
+        .def_property_readonly("memory_bytes", [](const PyForest& f) { return f.forest->memory_bytes(); });
+    mod.def("forest", &make_forest, py::arg("vpls"), py::arg("trees"),
+            "The trees (a list of dicts of arrays, checked as a tile checks them) packed for the tiles: a Forest.");
     bind_tile<LightcutsTile>(mod, "LightcutsTile", tile_doc)
         .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
     bind_tile<CoherentTile>(mod, "CoherentTile", tile_doc)

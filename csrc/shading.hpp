@@ -62,9 +62,10 @@ struct LightSample {
     float geometric;
 };
 
-inline LightSample sample_vpl(const VPLs& vpls, std::size_t j, Vec3 x, const ShadingParams& sp) {
-    const Vec3 p = load3(vpls.position + 3 * j);
-    if (vpls.kind[j] == kDirectional) return {p, INFINITY, 1.f};
+// The same for a VPL of `kind` at `p` (position, or unit direction toward the light) with
+// emission normal `normal` (oriented VPLs only).
+inline LightSample sample_light(VPLKind kind, Vec3 p, Vec3 normal, Vec3 x, const ShadingParams& sp) {
+    if (kind == kDirectional) return {p, INFINITY, 1.f};
     const Vec3 d = p - x;
     const float dist2 = dot(d, d);
     const float dist = std::sqrt(dist2);
@@ -72,19 +73,35 @@ inline LightSample sample_vpl(const VPLs& vpls, std::size_t j, Vec3 x, const Sha
     const Vec3 wi = d * (1.f / dist);
     // The cosine divides rather than multiplies 1/d^2, which overflows to inf below
     // d ~ 5e-20 m: inf * 0 would be NaN for a point just behind an oriented VPL.
-    const float cosine = vpls.kind[j] == kOriented ? fmax(0.f, -dot(load3(vpls.normal + 3 * j), wi)) : 1.f;
+    const float cosine = kind == kOriented ? fmax(0.f, -dot(normal, wi)) : 1.f;
     return {wi, dist, cosine / fmax(dist2, sp.min_distance2)};
 }
 
-// Material term M = f_r * cos_i (RGB) for unit directions wi (to light) and wo (to viewer).
-inline Vec3 material_term(const Materials& m, int32_t id, Vec3 n, Vec3 wi, Vec3 wo,
-                          const ShadingParams& sp) {
+inline LightSample sample_vpl(const VPLs& vpls, std::size_t j, Vec3 x, const ShadingParams& sp) {
+    const auto kind = static_cast<VPLKind>(vpls.kind[j]);
+    const Vec3 normal = kind == kOriented ? load3(vpls.normal + 3 * j) : Vec3{};
+    return sample_light(kind, load3(vpls.position + 3 * j), normal, x, sp);
+}
+
+// One material, as the shading and the bounds read it.
+struct Material {
+    Vec3 kd, ks;      // rho_d, k_s
+    float exponent;   // Blinn e
+    bool glossy;      // k_s > 0 in some channel
+};
+
+inline Material material(const Materials& m, int32_t id) {
+    const Vec3 ks = load3(m.specular + 3 * id);
+    return {load3(m.diffuse + 3 * id), ks, m.exponent[id], max_component(ks) > 0.f};
+}
+
+// Material term M = f_r * cos_i (RGB) for unit directions wi (to light) and wo (to viewer);
+// `nv` = max(n.wo, min_cos_view), the clamped cos_o.
+inline Vec3 material_term(const Material& mat, Vec3 n, Vec3 wi, Vec3 wo, float nv) {
     const float cos_i = dot(n, wi);
     if (!(cos_i > 0.f)) return {0.f, 0.f, 0.f};
-    const Vec3 kd = load3(m.diffuse + 3 * id);
-    Vec3 result = kd * (cos_i / kPi);
-    const Vec3 ks = load3(m.specular + 3 * id);
-    if (max_component(ks) > 0.f) {
+    Vec3 result = mat.kd * (cos_i / kPi);
+    if (mat.glossy) {
         const Vec3 hv = wi + wo;
         const float hlen = length(hv);
         if (hlen > 0.f) {
@@ -93,14 +110,19 @@ inline Vec3 material_term(const Materials& m, int32_t id, Vec3 n, Vec3 wi, Vec3 
             // would otherwise exceed any bound built on cosines <= 1.
             const float nh = fmin(1.f, fmax(0.f, dot(n, h)));
             const float vh = fmax(1e-20f, dot(wo, h));
-            const float nv = fmax(sp.min_cos_view, dot(n, wo));
-            const float e = m.exponent[id];
+            const float e = mat.exponent;
             const float distribution = (e + 2.f) / (2.f * kPi) * std::pow(nh, e);
             const float masking = fmin(1.f, fmin(2.f * nh * nv / vh, 2.f * nh * cos_i / vh));
-            result = result + ks * (distribution * masking / (4.f * nv));
+            result = result + mat.ks * (distribution * masking / (4.f * nv));
         }
     }
     return result;
+}
+
+inline float clamped_cos_view(Vec3 n, Vec3 wo, const ShadingParams& sp) { return fmax(sp.min_cos_view, dot(n, wo)); }
+
+inline Vec3 material_term(const Materials& m, int32_t id, Vec3 n, Vec3 wi, Vec3 wo, const ShadingParams& sp) {
+    return material_term(material(m, id), n, wi, wo, clamped_cos_view(n, wo, sp));
 }
 
 }  // namespace clc

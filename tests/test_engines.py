@@ -162,23 +162,25 @@ def test_tree_layouts_other_than_leaves_first_root_last_are_value_errors(engine,
 
 # ----------------------------------------------------------------------------- one thread a tile
 def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
-    """An exception out of advance() (here the block engine's own check, reached by changing
-    a tree in place, which the tile's documentation rules out; a bad_alloc takes the same
-    path) leaves the engine half-way through a wave, its rays and the binding's count of
-    them out of step: the next advance() read answers past the end of its array. Every later
-    call is now a RuntimeError that names the first failure."""
+    """An exception out of a wave (here the block engine's own check of its pixel coordinates
+    in begin(), reached by changing them in place, which the tile's documentation rules out;
+    a bad_alloc takes the same path) leaves the engine half-way through a wave, its rays and
+    the binding's count of them out of step: the next advance() read answers past the end of
+    its array. Every later call is now a RuntimeError that names the first failure. (The
+    engines pack their own copy of the trees, points and materials: changing those in place
+    changes nothing.)"""
     points, materials, vpls, px, py, _ = lit_floor()
     tree = hand_built_tree([0, 0], vpls)
     tile = make_tile("coherent", points, materials, vpls, [tree], px, py, error=0.0, floor=0.0)
     answers = np.zeros(len(tile.begin()["tfar"]), bool)
-    tree["rep"][4] = 1  # the root's representative: neither child's (0, 2)
-    with pytest.raises(ValueError, match="neither child shares its representative"):
-        tile.advance(answers)
+    px[1] = -1  # read again by begin()
+    with pytest.raises(ValueError, match=r"pixel_x and pixel_y must be >= 0 \(point 1\)"):
+        tile.begin()
     calls = {"advance": lambda: tile.advance(answers), "begin": tile.begin, "result": tile.result,
              "remaining": tile.remaining, "counters": tile.counters, "active": lambda: tile.active,
              "built_before_split": tile.built_before_split}
     for name, call in calls.items():
-        with pytest.raises(RuntimeError, match=r"unusable after an error in advance\(\): .*neither child shares"):
+        with pytest.raises(RuntimeError, match=r"unusable after an error in begin\(\): pixel_x and pixel_y"):
             call()
             pytest.fail(name)
 
