@@ -43,6 +43,17 @@ class CutSettings:
 TABLE2_SIDES = (16, 8, 4, 2)
 
 
+def core_forest(vpls: VPLSet, trees: list[LightTree]):
+    """The trees packed once for the core (``_core.Forest``): the tiles of a render share it,
+    read-only, on any thread, instead of each checking and packing the trees again."""
+    return _core.forest(vpls.as_core(), [t.as_core() for t in trees])
+
+
+def _core_trees(trees):
+    """A ``core_forest`` as it is, a list of LightTree as the core's dicts."""
+    return trees if isinstance(trees, _core.Forest) else [t.as_core() for t in trees]
+
+
 def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
               tracer: Tracer, settings: CutSettings, return_cuts: bool = False,
               width: int | None = None, stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
@@ -51,14 +62,15 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     Per-point arrays: ``cut_size`` (n,) int32, ``error_bound`` (n, 3) float64 (Σ over the
     final cut of max(L̂, U − L̂) per channel: |L − L_exact| ≤ it), ``largest_error`` (n,)
     and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
-    reached max_cut). With ``return_cuts``, ``counters["remaining"]`` lists the clusters
+    reached max_cut). ``trees`` may also be their ``core_forest``. With ``return_cuts``,
+    ``counters["remaining"]`` lists the clusters
     left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32.
     Given the image ``width``, also per point: ``common_refinements`` (n, 4) int32, the size
     of the cut common to every pixel of its aligned square of side 16, 8, 4, 2
     (``TABLE2_SIDES``), and ``cut_hash`` (n,) uint64, equal for equal cuts. Once ``stop`` is
     set, the next wave raises ``Stopped``.
     """
-    tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
+    tile = _core.lightcuts_tile(points.as_core(), materials, vpls.as_core(), _core_trees(trees),
                                 track_refinements=width is not None, **_core_settings(settings))
     radiance, per_point, counters = _run(tile, tracer, return_cuts, stop)
     if width is not None:
@@ -81,7 +93,7 @@ def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, tree
     """
     row, col = np.divmod(points.pixel, width)
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
-                               vpls.as_core(), [t.as_core() for t in trees], block=block, min_points=min_points,
+                               vpls.as_core(), _core_trees(trees), block=block, min_points=min_points,
                                cubemaps=cubemaps, **_core_settings(settings))
     radiance, per_point, counters = _run(tile, tracer, return_cuts, stop)
     built = tile.built_before_split()

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cuts import CutSettings, coherent_lightcuts, lightcuts
+from .cuts import CutSettings, coherent_lightcuts, core_forest, lightcuts
 from .errors import RenderError, Stopped
 from .gather import GatherPoints
 from .visibility import Tracer
@@ -99,17 +99,28 @@ class SharedRender:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["tracer"] = None
+        state.pop("_forest", None)
         del state["stop"]
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state, stop=threading.Event())
 
+    def get_forest(self):
+        """The trees packed once for every tile of this render in this process (the core's
+        Forest: read-only, shared by the tiles on every thread)."""
+        with _FOREST_LOCK:
+            if getattr(self, "_forest", None) is None:
+                self._forest = core_forest(self.vpls, self.trees)
+            return self._forest
+
     def get_tracer(self) -> Tracer:
         if self.tracer is None:
             self.tracer = _process_tracer(self.token, self.vertices, self.faces)
         return self.tracer
 
+
+_FOREST_LOCK = threading.Lock()
 
 #: Tracers built in this process for shared renders that arrived pickled, by token: a
 #: worker process of a process pool builds the BVH of a scene once, not once per tile.
@@ -168,11 +179,11 @@ def render_tile(shared: SharedRender, task: TileTask):
         per_point = {"cut_size": np.full(len(points), len(shared.vpls), np.int32)}
         counters["time_estimate_s"] += counters["time_trace_s"]
     elif shared.method == "lightcuts":
-        radiance, per_point, counters = lightcuts(points, shared.materials, shared.vpls, shared.trees, tracer,
+        radiance, per_point, counters = lightcuts(points, shared.materials, shared.vpls, shared.get_forest(), tracer,
                                                   shared.cut, width=shared.width if shared.regions else None,
                                                   stop=stop)
     else:
-        radiance, per_point, counters = coherent_lightcuts(points, shared.materials, shared.vpls, shared.trees,
+        radiance, per_point, counters = coherent_lightcuts(points, shared.materials, shared.vpls, shared.get_forest(),
                                                            tracer, shared.cut, shared.width, shared.block,
                                                            stop=stop)
     counters["time_tile_s"] = time.perf_counter() - t0
