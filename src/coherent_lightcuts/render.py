@@ -13,6 +13,7 @@ import os
 import time
 import uuid
 from concurrent.futures import Executor
+from dataclasses import replace
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings
 from .gather import GatherPoints, camera_hits
 from .result import RenderResult
-from .scene import CORE_INT_MAX, METHODS, Scene
+from .scene import CORE_INT_MAX, METHODS, RenderSettings, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -57,76 +58,130 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     stochastic pre-pass). Tiles run on ``workers`` threads of this process (default: every
     core; 1 renders in the calling thread), or on ``executor``, any
     ``concurrent.futures.Executor`` or a ``dask.distributed.Client`` (``cluster.py``; not
-    both). ``optimal`` adds Table II's optimal shares and the Fig. 1 map: for Lightcuts from its own cuts, for Coherent Lightcuts from an
-    extra Lightcuts render with the same settings. ``verify`` = N > 0 adds ``stats["verify"]``,
-    the measured error at N pixels recomputed by brute force (``verify.py``; not in the times).
-    ``min_distance`` (metres, default the scene's): the VPL singularity clamp, the same in
-    every method and bound (a VPL nearer a point than this lights it as from this far).
+    both). ``optimal`` adds Table II's optimal shares and the Fig. 1 map: for Lightcuts from
+    its own cuts, for Coherent Lightcuts from an extra Lightcuts render with the same
+    settings. ``verify`` = N > 0 adds ``stats["verify"]``, the measured error at N pixels
+    recomputed by brute force (``verify.py``; not in the times). ``min_distance`` (metres,
+    default the scene's): the VPL singularity clamp, the same in every method and bound (a
+    VPL nearer a point than this lights it as from this far).
     """
     method = method or scene.render.method
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    _check_settings(error=error, max_cut=max_cut, block=block, seed=seed, width=width, height=height,
-                    workers=workers, floor_fraction=floor_fraction, adaptation_luminance=adaptation_luminance,
-                    verify=verify, min_distance=min_distance)
-    if verify and method == "brute":
-        raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
-    _check_executor(executor, workers)
-    seed = scene.render.seed if seed is None else seed
-    error = scene.render.error if error is None else error
-    max_cut = scene.render.max_cut if max_cut is None else max_cut
-    block = scene.render.block if block is None else block
-    min_distance = scene.render.min_distance if min_distance is None else float(min_distance)
+    _check_arguments(method, executor, error=error, max_cut=max_cut, block=block, seed=seed, width=width,
+                     height=height, workers=workers, floor_fraction=floor_fraction,
+                     adaptation_luminance=adaptation_luminance, verify=verify, min_distance=min_distance)
+    settings = _resolve(scene.render, method=method, error=error, max_cut=max_cut, block=block, seed=seed,
+                        min_distance=None if min_distance is None else float(min_distance))
     scene = scene.with_resolution(width, height)
-    cam = scene.camera
-    vpls = scene.vpls(seed=seed)
+    vpls = scene.vpls(seed=settings.seed)
 
     t_start = time.perf_counter()
-    reused = {"tracer": scene._derived.contains("tracer", None)}
-    tracer = scene.tracer()
-    extra = {"time_tracer_build_s": time.perf_counter() - t_start}
-    (points, direct), reused["gather_points"] = scene._derived.get("camera_hits", _camera_key(cam),
-                                                                   lambda: camera_hits(scene, tracer), keep=2)
-    materials = material_arrays(scene)
-    trees, cut = [], None
-    if method != "brute":
-        trees, cut = _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
-                                   adaptation_luminance, extra, reused, min_distance)
-    if method == "coherent":
-        extra["block"] = block
-    shared = tiles.SharedRender(method, materials, vpls, trees, cut, scene.ray_offset, cam.width, block,
-                                regions=optimal and method == "lightcuts", vertices=tracer.vertices,
-                                faces=tracer.faces, token=scene._derived.get("geometry_token", None, _token)[0],
-                                tracer=tracer, min_distance=min_distance)
+    shared, points, direct, reused, extra = _prepare(scene, settings, vpls, floor_fraction, adaptation_luminance,
+                                                     regions=optimal and method == "lightcuts")
     radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
                                                progress)
+    image = _image(scene.camera, direct, points, radiance)
+    total = time.perf_counter() - t_start
+    extra.update(_method_statistics(shared, per_point, counters))
+    stats = _statistics(method, scene, vpls, points, per_point, counters, total, settings.max_cut)
+    stats.update(seed=settings.seed, reused=reused, min_distance=settings.min_distance, **extra)
+    if verify:
+        stats["verify"] = _verify(shared, points, radiance, settings, extra, pixels=verify)
+    result = RenderResult(image, stats, _maps(scene.camera, points, per_point))
+    if optimal and method == "coherent":
+        _add_lightcuts_optimum(result, scene, settings, workers=workers, executor=executor,
+                               floor_fraction=floor_fraction, progress=progress)
+    return result
+
+
+def _check_arguments(method: str, executor, **settings) -> None:
+    """Bad arguments as a ValueError naming the argument, before any work."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    _check_settings(**settings)
+    if settings["verify"] and method == "brute":
+        raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
+    _check_executor(executor, settings["workers"])
+
+
+def _resolve(defaults: RenderSettings, **given) -> RenderSettings:
+    """The render's settings: those ``given`` (not None), else the scene's ``[render]`` table."""
+    return replace(defaults, **{name: value for name, value in given.items() if value is not None})
+
+
+def _prepare(scene: Scene, settings: RenderSettings, vpls: VPLSet, floor_fraction: float | None,
+             adaptation_luminance: float | None, regions: bool):
+    """What every tile reads (``tiles.SharedRender``), the gather points and what pixels see
+    directly; what came from the scene's earlier renders (``reused``) and the set-up's
+    statistics (``extra``)."""
+    reused: dict = {}
+    extra: dict = {}
+    tracer, points, direct = _camera_hits(scene, reused, extra)
+    materials = material_arrays(scene)
+    trees, cut = [], None
+    if settings.method != "brute":
+        trees, cut = _prepare_cuts(scene, settings, points, materials, vpls, tracer, floor_fraction,
+                                   adaptation_luminance, extra, reused)
+    if settings.method == "coherent":
+        extra["block"] = settings.block
+    shared = tiles.SharedRender(settings.method, materials, vpls, trees, cut, scene.ray_offset, scene.camera.width,
+                                settings.block, regions=regions, vertices=tracer.vertices, faces=tracer.faces,
+                                token=scene._derived.get("geometry_token", None, _token)[0], tracer=tracer,
+                                min_distance=settings.min_distance)
+    return shared, points, direct, reused, extra
+
+
+def _camera_hits(scene: Scene, reused: dict, extra: dict) -> tuple[Tracer, GatherPoints, np.ndarray]:
+    """The scene's tracer, and its camera's gather points and directly seen radiance (both
+    kept on the scene for its next render)."""
+    t0 = time.perf_counter()
+    reused["tracer"] = scene._derived.contains("tracer", None)
+    tracer = scene.tracer()
+    extra["time_tracer_build_s"] = time.perf_counter() - t0
+    (points, direct), reused["gather_points"] = scene._derived.get("camera_hits", _camera_key(scene.camera),
+                                                                   lambda: camera_hits(scene, tracer), keep=2)
+    return tracer, points, direct
+
+
+def _image(cam, direct: np.ndarray, points: GatherPoints, radiance: np.ndarray) -> np.ndarray:
+    """(h, w, 3) float32: what pixels see directly plus the VPLs' radiance, summed in float64."""
     image = direct.astype(np.float64)
     image[points.pixel] += radiance
-    image = image.reshape(cam.height, cam.width, 3).astype(np.float32)
-    total = time.perf_counter() - t_start
-    if method == "coherent":
-        extra.update(coherence_statistics(per_point, counters))
-    if shared.regions:
-        extra["table2_optimal"] = optimal_shares(per_point)
-    stats = _statistics(method, scene, vpls, points, per_point, counters, total, max_cut)
-    stats.update(seed=seed, reused=reused, min_distance=min_distance, **extra)
-    if verify:
-        from .verify import verification_report  # scipy.stats: imported only when asked for
+    return image.reshape(cam.height, cam.width, 3).astype(np.float32)
 
-        stats["verify"] = verification_report(points, radiance, materials, vpls, tracer, scene.ray_offset, cam.width,
-                                              pixels=verify, error=error, floor_fraction=extra["floor_fraction"],
-                                              adaptation_luminance=extra["adaptation_luminance"], seed=seed,
-                                              min_distance=min_distance)
-    result = RenderResult(image, stats, _maps(cam, points, per_point))
-    if optimal and method == "coherent":
-        lc = render(scene, "lightcuts", error=error, max_cut=max_cut, seed=seed, workers=workers, executor=executor,
-                    floor_fraction=floor_fraction, adaptation_luminance=stats["adaptation_luminance"],
-                    optimal=True, progress=progress, min_distance=min_distance)
-        stats["table2_optimal"] = lc.stats["table2_optimal"]
-        stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
-        stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
-        result.maps["fig1_regions"] = lc.maps["fig1_regions"]
-    return result
+
+def _method_statistics(shared: tiles.SharedRender, per_point: dict, counters: dict) -> dict:
+    """Coherent Lightcuts' block figures (Table II, detected); Table II's optimal shares of a
+    Lightcuts render that tracked its cuts' regions."""
+    out = {}
+    if shared.method == "coherent":
+        out.update(coherence_statistics(per_point, counters))
+    if shared.regions:
+        out["table2_optimal"] = optimal_shares(per_point)
+    return out
+
+
+def _verify(shared: tiles.SharedRender, points: GatherPoints, radiance: np.ndarray, settings: RenderSettings,
+            extra: dict, pixels: int) -> dict:
+    """``stats["verify"]``: the render's error measured at ``pixels`` gather points."""
+    from .verify import verification_report  # scipy.stats: imported only when asked for
+
+    return verification_report(points, radiance, shared.materials, shared.vpls, shared.tracer, shared.ray_offset,
+                               shared.width, pixels=pixels, error=settings.error,
+                               floor_fraction=extra["floor_fraction"], adaptation_luminance=extra["adaptation_luminance"],
+                               seed=settings.seed, min_distance=settings.min_distance)
+
+
+def _add_lightcuts_optimum(result: RenderResult, scene: Scene, settings: RenderSettings, **options) -> None:
+    """Table II's optimal shares and the Fig. 1 map of a Coherent render, from a Lightcuts
+    render of the same scene and settings (its L_a too)."""
+    stats = result.stats
+    lc = render(scene, "lightcuts", error=settings.error, max_cut=settings.max_cut, seed=settings.seed,
+                adaptation_luminance=stats["adaptation_luminance"], optimal=True,
+                min_distance=settings.min_distance, **options)
+    stats["table2_optimal"] = lc.stats["table2_optimal"]
+    stats["lightcuts_cut_size_mean"] = lc.stats["cut_size_mean"]
+    stats["lightcuts_time_total_s"] = lc.stats["time_total_s"]
+    result.maps["fig1_regions"] = lc.maps["fig1_regions"]
 
 
 def _token() -> str:
@@ -147,10 +202,11 @@ def _check_executor(executor, workers) -> None:
         raise ValueError("pass workers or executor, not both: the executor decides how many workers run tiles")
 
 
-def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, floor_fraction,
-                  adaptation_luminance, extra: dict, reused: dict, min_distance: float):
+def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpls, tracer, floor_fraction,
+                  adaptation_luminance, extra: dict, reused: dict):
     """Light trees and the cut settings (the threshold's floor f·L_a) of the cut methods;
     their statistics go into ``extra``, and what came from the scene's cache into ``reused``."""
+    seed, error, min_distance = settings.seed, settings.error, settings.min_distance
     t0 = time.perf_counter()
     reused["trees"] = scene._derived.contains("trees", scene._vpl_key(seed, None))
     trees = scene.light_trees(seed)
@@ -163,15 +219,15 @@ def _prepare_cuts(scene, points, materials, vpls, tracer, seed, error, max_cut, 
             lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed,
                                                   min_distance=min_distance), keep=8)
     f = error / 10 if floor_fraction is None else floor_fraction
-    cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=max_cut, ray_offset=scene.ray_offset,
-                      min_distance=min_distance)
-    extra.update(error=error, max_cut=max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
+    cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=settings.max_cut,
+                      ray_offset=scene.ray_offset, min_distance=min_distance)
+    extra.update(error=error, max_cut=settings.max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)
     return trees, cut
 
 
 def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut) -> dict:
     """The DESIGN §7 statistics. Times: total is wall-clock; the split estimate / error /
-    rest is of the core-seconds spent (summed over worker processes)."""
+    rest is of the core-seconds spent (summed over the threads or workers that ran tiles)."""
     cut_size = per_point.get("cut_size", np.zeros(0))
     busy = counters["time_tile_s"] + (total - counters["time_tiles_wall_s"])
     return {
