@@ -25,7 +25,6 @@ from coherent_lightcuts import color, load_scene, render
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.reference import brute_force
 from coherent_lightcuts.render import material_arrays
-from coherent_lightcuts.visibility import Tracer
 
 SCENES = ["cornell-direct", "shirley6", "conference", "conference-diffuse", "statues", "statues-diffuse"]
 QUICK = {"scenes": ["cornell-direct", "shirley6"], "width": 64, "height": 48, "stride": 4}
@@ -37,8 +36,8 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
     vpls = scene.vpls()
     lc = render(scene, method="lightcuts", workers=workers)
 
-    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
-    points, _ = camera_hits(scene, tracer)
+    tracer = scene.tracer()  # the render's (built once per scene)
+    points, direct = camera_hits(scene, tracer)
     row, col = np.divmod(points.pixel, width)
     pick = np.flatnonzero((row % stride == 0) & (col % stride == 0))
     subset = points.subset(pick)
@@ -48,7 +47,7 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
 
     # The image also holds what pixels see directly (emitters, environment): take it out.
     seen = lc.image.reshape(-1, 3)[subset.pixel].astype(np.float64)
-    approx = seen - _direct_radiance(scene, subset.pixel)
+    approx = seen - direct[subset.pixel]
     y_exact, y_lc = color.luminance(exact), color.luminance(approx)
     lit = y_exact > 0
     rel = np.abs(y_lc[lit] - y_exact[lit]) / y_exact[lit]
@@ -74,12 +73,6 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
         "max_cut_pixels": s["max_cut_pixels"], "shadow_rays": s["shadow_rays"],
         "tile_memory_MB": s["tile_memory_bytes_max"] / 2**20,
     }
-
-
-def _direct_radiance(scene, pixels: np.ndarray) -> np.ndarray:
-    """The radiance pixels see directly (emitters' front faces, the environment)."""
-    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
-    return camera_hits(scene, tracer)[1][pixels].astype(np.float64)
 
 
 def main() -> None:
