@@ -65,8 +65,8 @@ class Floor:
     def __init__(self, scene, seed: int = 0):
         self.scene = scene
         geo = scene.geometry
-        tracer = Tracer(geo.vertices, geo.faces)
-        self.points, _ = camera_hits(scene, tracer)
+        self.tracer = Tracer(geo.vertices, geo.faces)
+        self.points, self.direct = camera_hits(scene, self.tracer)
         self.materials = material_arrays(scene)
         self.vpls = scene.vpls()
         self.rng = np.random.default_rng(seed)
@@ -117,16 +117,15 @@ class Floor:
         return {"bvh_s": t1 - t0, "trace_s": t2 - t1, "floor_s": t2 - t0}
 
 
-def check_against_brute_force(scene, result, stride: int) -> None:
-    """Every stride-th pixel (in x and y) within its error bound of brute force."""
-    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
-    points, direct = camera_hits(scene, tracer)
-    width = scene.camera.width
-    row, col = np.divmod(points.pixel, width)
+def check_against_brute_force(floor: Floor, result, stride: int) -> None:
+    """Every stride-th pixel (in x and y) within its error bound of brute force (over the
+    floor's scene: its gather points, VPLs and tracer)."""
+    scene, points = floor.scene, floor.points
+    row, col = np.divmod(points.pixel, scene.camera.width)
     pick = np.flatnonzero((row % stride == 0) & (col % stride == 0))
     subset = points.subset(pick)
-    exact, _ = brute_force(subset, material_arrays(scene), scene.vpls(), tracer, scene.ray_offset)
-    seen = result.image.reshape(-1, 3)[subset.pixel].astype(np.float64) - direct[subset.pixel]
+    exact, _ = brute_force(subset, floor.materials, floor.vpls, floor.tracer, scene.ray_offset)
+    seen = result.image.reshape(-1, 3)[subset.pixel].astype(np.float64) - floor.direct[subset.pixel]
     bound = result.maps["error_bound"].reshape(-1, 3)[subset.pixel]
     slack = RELATIVE_SLACK * np.maximum(np.abs(seen), np.abs(exact)) + 1e-30
     bad = np.abs(seen - exact) > bound + slack
@@ -168,7 +167,7 @@ def measure(name: str, width: int, height: int, workers: int, repeat: int, strid
                 best[method]["floor"] = f
     rows = []
     for method, b in best.items():
-        check_against_brute_force(scene, b["result"], stride)
+        check_against_brute_force(floor, b["result"], stride)
         s, f = b["stats"], b["floor"]
         rows.append({
             "scene": name, "width": width, "height": height, "method": method,
