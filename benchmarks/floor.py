@@ -124,7 +124,8 @@ def check_against_brute_force(floor: Floor, result, stride: int) -> None:
     row, col = np.divmod(points.pixel, scene.camera.width)
     pick = np.flatnonzero((row % stride == 0) & (col % stride == 0))
     subset = points.subset(pick)
-    exact, _ = brute_force(subset, floor.materials, floor.vpls, floor.tracer, scene.ray_offset)
+    exact, _ = brute_force(subset, floor.materials, floor.vpls, floor.tracer, scene.ray_offset,
+                           scene.render.min_distance)
     seen = result.image.reshape(-1, 3)[subset.pixel].astype(np.float64) - floor.direct[subset.pixel]
     bound = result.maps["error_bound"].reshape(-1, 3)[subset.pixel]
     slack = RELATIVE_SLACK * np.maximum(np.abs(seen), np.abs(exact)) + 1e-30

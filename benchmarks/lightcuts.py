@@ -42,7 +42,7 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
     pick = np.flatnonzero((row % stride == 0) & (col % stride == 0))
     subset = points.subset(pick)
     t0 = time.perf_counter()
-    exact, _ = brute_force(subset, material_arrays(scene), vpls, tracer, scene.ray_offset)
+    exact, _ = brute_force(subset, material_arrays(scene), vpls, tracer, scene.ray_offset, scene.render.min_distance)
     brute_s = (time.perf_counter() - t0) * len(points) / max(len(pick), 1)
 
     # The image also holds what pixels see directly (emitters, environment): take it out.

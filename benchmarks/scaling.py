@@ -66,7 +66,7 @@ def measure(base, n: int, stride: int, workers: int, seed: int) -> dict:
     points, direct = camera_hits(scene, tracer)
     row, col = np.divmod(points.pixel, scene.camera.width)
     subset = points.subset(np.flatnonzero((row % stride == stride // 2) & (col % stride == stride // 2)))
-    exact, _ = brute_force(subset, material_arrays(scene), vpls, tracer, scene.ray_offset)
+    exact, _ = brute_force(subset, material_arrays(scene), vpls, tracer, scene.ray_offset, scene.render.min_distance)
     y_exact = color.luminance(exact)
     seen = lc.image.reshape(-1, 3)[subset.pixel].astype(np.float64) - direct[subset.pixel]
     lit = y_exact > 0
