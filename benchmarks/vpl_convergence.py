@@ -1,7 +1,7 @@
 """VPL convergence: which error dominates, the VPLs' or the cut's?
 
 For the Cornell box, brute force with N = 10², 10³, 10⁴, 10⁵ VPLs on its area light (the
-scene's area light with ``vpls`` replaced, VPL cache cleared), and the difference of each
+scene's area light with ``vpls`` replaced), and the difference of each
 image from the 10⁵ one, in luminance over the gather points, without the radiance the
 pixels see directly (the luminaire: the same in every image):
 
@@ -44,8 +44,8 @@ FIELDS = ["scene", "kind", "vpls", "width", "height", "seed", "time_s", "shadow_
 
 
 def with_vpls(scene, count: int):
-    """A copy of the scene with its (first) area light sampled by ``count`` VPLs, and an
-    empty VPL cache (the cache is keyed by seed only)."""
+    """A copy of the scene with its (first) area light sampled by ``count`` VPLs (a copy by
+    ``dataclasses.replace`` derives its VPLs afresh: nothing cached is shared)."""
     lights = [dataclasses.replace(scene.area_lights[0], vpls=count), *scene.area_lights[1:]]
     return dataclasses.replace(scene, area_lights=lights)
 
