@@ -159,13 +159,11 @@ def _render(args) -> None:
         film.write_png(args.png, result.image, args.exposure)
     if args.stats:
         film.write_stats(args.stats, result.stats)
-    s = result.stats
-    print(f"{args.out}: {s['width']}x{s['height']} {s['method']}, {sum(v for k, v in s['vpls'].items() if k != 'indirect')} VPLs, "
-          f"{s['shadow_rays']:,} shadow rays, {s['time_total_s']:.2f} s")
-    if "verify" in s:
+    print(f"{args.out}: {result.summary()}")
+    if "verify" in result.stats:
         from .verify import summary_line
 
-        print(summary_line(s["verify"]))
+        print(summary_line(result.stats["verify"]))
 
 
 @contextlib.contextmanager
