@@ -502,6 +502,10 @@ BAD = [
      '<transform name="to_world"><translate x="1"/></transform></emitter>', 'id="both"', "not both"),
     ('<shape type="rectangle" id="twice"><float name="a" value="1"/><float name="a" value="2"/></shape>',
      'value="2"', 'already has a property "a"'),
+    ('<emitter type="constant" id="squashed"><transform name="to_world"><scale y="0.5"/></transform></emitter>',
+     'id="squashed"', "must be a rotation"),
+    ('<emitter type="constant" id="mirrored"><transform name="to_world"><scale x="-1"/></transform></emitter>',
+     'id="mirrored"', "must be a rotation"),
 ]
 
 

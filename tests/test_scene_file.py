@@ -494,12 +494,24 @@ def test_envmap_with_negative_radiance(tmp_path):
     ("scale = inf", "lights[0].scale"),
     ("vpls = 0", "lights[0].vpls"),
     ("rotate_deg = [0, 90]", "lights[0].rotate_deg"),
+    ("rotation = [[2, 0, 0], [0, 2, 0], [0, 0, 2]]", "lights[0].rotation"),  # not orthonormal
+    ("rotation = [[-1, 0, 0], [0, 1, 0], [0, 0, 1]]", "lights[0].rotation"),  # a mirror
 ])
 def test_bad_envmap_key(tmp_path, extra, culprit):
     from coherent_lightcuts import film
 
     film.write_exr(tmp_path / "sky.exr", np.full((4, 8, 3), 0.5, np.float32))
     scene_error(tmp_path, scene_text(lights=_envmap("sky.exr", extra)), culprit)
+
+
+def test_is_rotation_takes_rotations_within_the_tolerance_only():
+    from coherent_lightcuts import shapes, tolerances
+
+    r = shapes.rotation_matrix([10.0, -35.0, 120.0])
+    assert shapes.is_rotation(r) and shapes.is_rotation(np.round(r, 6))  # six digits, as scene files hold
+    assert not shapes.is_rotation(r * (1 + 10 * tolerances.ROTATION))  # a scale
+    assert not shapes.is_rotation(r @ np.diag([1.0, 1.0, -1.0]))  # a mirror
+    assert not shapes.is_rotation(np.zeros((3, 3)))
 
 
 def test_good_envmap_loads(tmp_path):

@@ -1107,7 +1107,7 @@ class _Builder:
         the two differ by a half turn about y, folded into the rotation."""
         m = self._transform(obj)
         rot = np.eye(3) if m is None else m[:3, :3]
-        if not _is_rotation(rot):
+        if not shapes.is_rotation(rot):
             raise obj.error("to_world of an environment must be a rotation")
         rotation = rot @ np.diag([-1.0, 1.0, -1.0])
         if obj.type == "constant":
@@ -1130,10 +1130,6 @@ class _Builder:
         self.out.sources["envmap"].append({"file": file, "scale": float(scale), "layout": "y-up",
                                            "rotation": rotation.tolist()})
         return EnvironmentMap(image, rotation, "y-up", self.envmap_vpls, file.stem)
-
-
-def _is_rotation(m: np.ndarray) -> bool:
-    return bool(np.allclose(m.T @ m, np.eye(3), atol=tolerances.ROTATION) and np.linalg.det(m) > 0)
 
 
 def _material_name(obj: _Object) -> str:

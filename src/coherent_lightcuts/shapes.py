@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import tolerances
+
 
 def quads(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Planar quads from ``corners (n, 4, 3)``; normal = (c1 - c0) x (c2 - c0)."""
@@ -50,6 +52,13 @@ def rotation_matrix(rotate_deg) -> np.ndarray:
     ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
     rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
     return rz @ ry @ rx
+
+
+def is_rotation(m: np.ndarray) -> bool:
+    """Is the (3, 3) ``m`` a proper rotation: orthonormal (RᵀR = I within
+    ``tolerances.ROTATION``) with determinant +1 (no mirror)?"""
+    m = np.asarray(m, dtype=np.float64)
+    return bool(np.allclose(m.T @ m, np.eye(3), atol=tolerances.ROTATION) and np.linalg.det(m) > 0)
 
 
 def apply_matrix(vertices: np.ndarray, matrix: np.ndarray) -> np.ndarray:

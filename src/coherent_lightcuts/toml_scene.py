@@ -443,7 +443,7 @@ class _SceneBuilder:
             raise t.error("rotation", "excludes rotate_deg")
         if t.has("rotation"):
             rotation = t.vector("rotation", shape=(3, 3))
-            if not np.allclose(rotation.T @ rotation, np.eye(3), atol=tolerances.ROTATION) or np.linalg.det(rotation) <= 0:
+            if not shapes.is_rotation(rotation):
                 raise t.error("rotation", "must be a rotation matrix (orthonormal, determinant 1)")
         else:
             rotation = shapes.rotation_matrix(t.vector("rotate_deg", [0.0, 0.0, 0.0]))
