@@ -109,7 +109,9 @@ def task_gaps(tasks: list[dict]) -> dict:
     """From Dask's task stream of the render's tile tasks: per worker thread, the time
     between its first task's start and last task's end not spent computing a task (waiting
     for the next one, receiving its data), summed, and the tasks' own deserialization."""
-    tiles = [t for t in tasks if str(t["key"]).startswith("coherent-lightcuts-tile")]
+    from coherent_lightcuts.cluster import KEY_PREFIX
+
+    tiles = [t for t in tasks if str(t["key"]).startswith(KEY_PREFIX)]
     by_thread: dict = {}
     deserialize = 0.0
     for t in tiles:
@@ -126,7 +128,7 @@ def task_gaps(tasks: list[dict]) -> dict:
 def main(argv: list[str] | None = None) -> None:
     from distributed import Client, LocalCluster
 
-    from coherent_lightcuts import load_scene, render, tiles
+    from coherent_lightcuts import load_scene, render
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", help="default conference-diffuse-gi (--quick: cornell)")
