@@ -5,6 +5,7 @@ independent computation (the NumPy twins of the bounds, hand-built trees, brute-
 
 from __future__ import annotations
 
+import functools
 import gc
 
 import numpy as np
@@ -13,33 +14,12 @@ import pytest
 from coherent_lightcuts import _core, bounds, color, tolerances
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.vpl import DIRECTIONAL, VPLSet
+from core_tiles import f32, make_tile, run_tile
 
-LUMINANCE = color.luminance_weights().astype(np.float32)
 SCALARS = dict(error=0.02, floor=1e-3, max_cut=100, min_cos_view=tolerances.MIN_COS_VIEW, min_distance2=0.0,
                ray_offset=1e-4)
 CUT_METHODS = ["lightcuts", "coherent"]
-
-
-def f32(a) -> np.ndarray:
-    return np.ascontiguousarray(a, np.float32)
-
-
-def make_tile(engine: str, points, materials, vpls, trees, px=None, py=None, block: int = 2, min_points: int = 2,
-              **scalars):
-    settings = {**SCALARS, **scalars}
-    if engine == "lightcuts":
-        return _core.lightcuts_tile(points, materials, vpls, trees, luminance=LUMINANCE, **settings)
-    return _core.coherent_tile(points, px, py, materials, vpls, trees, block=block, min_points=min_points,
-                               luminance=LUMINANCE, **settings)
-
-
-def run_tile(tile, occluded=lambda n: np.zeros(n, bool), waves: int = 10000) -> dict:
-    rays = tile.begin()
-    for _ in range(waves):
-        if not tile.active:
-            return tile.result()
-        rays = tile.advance(occluded(len(rays["tfar"])))
-    raise AssertionError(f"the tile is still active after {waves} waves")
+make_tile = functools.partial(make_tile, defaults=SCALARS)
 
 
 def square(side: int) -> tuple[np.ndarray, np.ndarray]:

@@ -53,6 +53,7 @@ from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
+from core_tiles import LUMINANCE, make_tile, run_tile
 from oracle import Pipeline, check_cuts
 
 #: Float slack of the oracle: leaf estimates are (M·G)·I in float32 where brute force
@@ -588,9 +589,9 @@ def test_the_same_scene_scaled_gives_the_same_image(tmp_path, unit_renders, s):
 
 
 # ----------------------------------------------------------------------------- bad input: core
-LUMINANCE = color.luminance_weights().astype(np.float32)
 SCALARS = dict(error=0.02, floor=0.0, max_cut=100, min_cos_view=tolerances.MIN_COS_VIEW, min_distance2=0.0,
                ray_offset=1e-4)
+make_tile = functools.partial(make_tile, defaults=SCALARS)
 
 
 def core_setup(seed: int = 0, n: int = 12, k: int = 20):
@@ -612,24 +613,6 @@ def core_setup(seed: int = 0, n: int = 12, k: int = 20):
     trees = [t.as_core() for t in build_light_trees(vpls)]
     px, py = (np.arange(n) % 4).astype(np.int32), (np.arange(n) // 4).astype(np.int32)
     return points, materials, vpls.as_core(), trees, px, py
-
-
-def make_tile(engine: str, points, materials, vpls, trees, px, py, block: int = 2, min_points: int = 2,
-              luminance=LUMINANCE, **scalars):
-    settings_ = {**SCALARS, **scalars}
-    if engine == "lightcuts":
-        return _core.lightcuts_tile(points, materials, vpls, trees, luminance=luminance, **settings_)
-    return _core.coherent_tile(points, px, py, materials, vpls, trees, block=block, min_points=min_points,
-                               luminance=luminance, **settings_)
-
-
-def run_tile(tile, occluded=lambda n: np.zeros(n, bool), waves: int = 10000) -> dict:
-    rays = tile.begin()
-    for _ in range(waves):
-        if not tile.active:
-            return tile.result()
-        rays = tile.advance(occluded(len(rays["tfar"])))
-    raise AssertionError(f"the tile is still active after {waves} waves")
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
