@@ -40,9 +40,10 @@ class RenderResult:
 
     def _repr_mimebundle_(self, include=None, exclude=None) -> dict:
         """The preview with the summary line under it (HTML), the PNG alone, and the text."""
-        data = base64.b64encode(self._repr_png_()).decode("ascii")
+        png = self._repr_png_()
+        data = base64.b64encode(png).decode("ascii")
         return {"text/html": f'<img src="data:image/png;base64,{data}"/><br><code>{html.escape(self.summary())}</code>',
-                "image/png": self._repr_png_(), "text/plain": repr(self)}
+                "image/png": png, "text/plain": repr(self)}
 
     def save(self, path, exposure: float | None = None) -> None:
         """Write by the file's suffix: ``.exr`` the linear radiance (float32), ``.png`` an
