@@ -3,9 +3,10 @@
 For each scene variant, at 640x480, error 2%, max cut 1000, 16x16 initial blocks: a
 Lightcuts render (cut sizes, time, time split, Table II optimal shares, rays per second of
 its per-point waves) and a Coherent Lightcuts render (cut sizes, time, detected shares,
-rays per second of its block batches, cubemaps, memory per block). Both run in one worker
-process by default, as the paper's single-core times; the ratio Coherent / Lightcuts is
-measured in the same run. Before reporting, both images are checked against each other
+rays per second of its block batches, cubemaps, memory per block). Both run on one thread
+by default, as the paper's single-core times; the ratio Coherent / Lightcuts is measured in
+the same run. Each render gets a freshly loaded scene, so each pays for its own embree
+scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its next render). Before reporting, both images are checked against each other
 (they must agree within the threshold on 99% of the pixels).
 
     python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
@@ -19,11 +20,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from coherent_lightcuts import color, load_scene, render
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from floor import fresh  # noqa: E402  (a scene as loaded, VPLs generated, nothing else derived yet)
+
+from coherent_lightcuts import color, render  # noqa: E402
 
 SCENES = ["shirley6", "conference", "conference-diffuse", "conference-diffuse-gi", "statues",
           "statues-diffuse", "cornell-direct"]
@@ -33,15 +38,14 @@ QUICK = {"scenes": ["cornell-direct", "shirley6"], "width": 64, "height": 48}
 
 
 def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
-    scene = load_scene(name).with_resolution(width, height)
-    scene.vpls()  # generated once, outside the timings (as scene loading)
-    lc = render(scene, method="lightcuts", workers=workers)
-    coh = render(scene, method="coherent", block=block, workers=workers,
-                 adaptation_luminance=lc.stats["adaptation_luminance"])
+    lc = render(fresh(name, width, height), method="lightcuts", workers=workers)
+    scene = fresh(name, width, height)
+    coh = render(scene, method="coherent", block=block, workers=workers)
+    if coh.stats["adaptation_luminance"] != lc.stats["adaptation_luminance"]:  # seeded: the same pre-pass
+        raise AssertionError(f"{name}: the two renders' L_a differ, so do their thresholds")
     # Table II's optimal shares need every pixel's refinements: tracked in a third render,
     # so that tracking them does not count in the Lightcuts time.
-    optimal = render(scene, method="lightcuts", workers=workers, optimal=True,
-                     adaptation_luminance=lc.stats["adaptation_luminance"]).stats["table2_optimal"]
+    optimal = render(scene, method="lightcuts", workers=workers, optimal=True).stats["table2_optimal"]
     y_lc, y_coh = color.luminance(lc.image), color.luminance(coh.image)
     threshold = lc.stats["error"] * y_lc + lc.stats["floor_fraction"] * lc.stats["adaptation_luminance"]
     agree = float(np.mean(np.abs(y_coh - y_lc) <= threshold + 1e-12))
