@@ -158,8 +158,16 @@ def best_of(repeat: int, run, seconds):
 def measure(name: str, width: int, height: int, errors, blocks, workers: int, seed: int, bar=None,
             data_dir=None, repeat: int = 1) -> list[dict]:
     """Every row of one scene (brute force first); times are the best of ``repeat`` runs."""
-    scene = load_scene(name, data_dir=data_dir).with_resolution(width, height)
-    vpls = scene.vpls(seed=seed)  # generated once, outside the timings (as scene loading)
+    def fresh():
+        """The scene as loaded, with its VPLs (outside the timings, as scene loading): each
+        timed render pays for its own embree scene, camera rays, light trees and L_a (a
+        scene keeps them for its next render)."""
+        loaded = load_scene(name, data_dir=data_dir).with_resolution(width, height)
+        loaded.vpls(seed=seed)
+        return loaded
+
+    scene = fresh()
+    vpls = scene.vpls(seed=seed)
     n_vpls = len(vpls)
     base = {"scene": name, "width": width, "height": height, "vpls": n_vpls}
 
@@ -173,7 +181,7 @@ def measure(name: str, width: int, height: int, errors, blocks, workers: int, se
 
     step("brute force")
     total = lambda r: r.stats["time_total_s"]  # noqa: E731
-    brute = best_of(repeat, lambda: render(scene, method="brute", seed=seed, workers=workers), total)
+    brute = best_of(repeat, lambda: render(fresh(), method="brute", seed=seed, workers=workers), total)
     reference = Reference(scene, brute.image)
     s = brute.stats
     rows = [{**base, "method": "brute", "error": 0.0, "time_s": s["time_total_s"], "shadow_rays": s["shadow_rays"],
@@ -181,7 +189,7 @@ def measure(name: str, width: int, height: int, errors, blocks, workers: int, se
     done()
     for a in errors:
         step(f"lightcuts {a:.1%}")
-        lc = best_of(repeat, lambda: render(scene, method="lightcuts", error=a, seed=seed, workers=workers), total)
+        lc = best_of(repeat, lambda: render(fresh(), method="lightcuts", error=a, seed=seed, workers=workers), total)
         s = lc.stats
         floor = s["floor_fraction"] * s["adaptation_luminance"]
         lc_time = s["time_total_s"]
@@ -192,9 +200,8 @@ def measure(name: str, width: int, height: int, errors, blocks, workers: int, se
         done()
         for b in blocks:
             step(f"coherent {a:.1%} block {b}")
-            coh = best_of(repeat, lambda: render(scene, method="coherent", error=a, block=b, seed=seed,
-                                                 workers=workers, adaptation_luminance=s["adaptation_luminance"]),
-                          total)
+            coh = best_of(repeat, lambda: render(fresh(), method="coherent", error=a, block=b, seed=seed,
+                                                 workers=workers), total)
             c = coh.stats
             rows.append({**base, "method": "coherent", "error": a, "block": b, "time_s": c["time_total_s"],
                          "time_tree_build_s": c["time_tree_build_s"], "shadow_rays": c["shadow_rays"],
