@@ -123,3 +123,21 @@ def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, 
     largest = counts[counts >= 10].max()
     assert s["block_memory_bytes"] >= largest * (4 + 24 + 12 * len(pipe.trees))
     assert s["block_memory_bytes"] < 1e8
+
+
+def test_reused_says_what_came_from_the_scenes_earlier_renders(tmp_path):
+    """stats["reused"]: nothing on a scene's first render, everything on the same render
+    again; another resolution keeps the tracer and trees but traces its own camera rays
+    and pre-pass; a given L_a skips the pre-pass (no entry)."""
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE)
+    fresh = load_scene(path)
+    first = render(fresh, "lightcuts", workers=1).stats["reused"]
+    assert first == {"tracer": False, "gather_points": False, "trees": False, "adaptation_luminance": False}
+    again = render(fresh, "lightcuts", workers=1)
+    assert again.stats["reused"] == dict.fromkeys(first, True)
+    assert again.stats["time_tracer_build_s"] < 0.01
+    other = render(fresh, "coherent", width=16, height=12, workers=1).stats["reused"]
+    assert other == {"tracer": True, "gather_points": False, "trees": True, "adaptation_luminance": False}
+    seeded = render(fresh, "lightcuts", seed=7, workers=1, adaptation_luminance=0.5).stats["reused"]
+    assert seeded == {"tracer": True, "gather_points": True, "trees": False}

@@ -36,10 +36,6 @@ class DerivedCache:
                 table.popitem(last=False)
             return value, False
 
-    def contains(self, kind: str, key: Hashable) -> bool:
-        with self._lock:
-            return key in self._tables.get(kind, ())
-
     def clear(self) -> None:
         with self._lock:
             self._tables.clear()

@@ -134,8 +134,7 @@ def _camera_hits(scene: Scene, reused: dict, extra: dict) -> tuple[Tracer, Gathe
     """The scene's tracer, and its camera's gather points and directly seen radiance (both
     kept on the scene for its next render)."""
     t0 = time.perf_counter()
-    reused["tracer"] = scene._derived.contains("tracer", None)
-    tracer = scene.tracer()
+    tracer, reused["tracer"] = scene._tracer()
     extra["time_tracer_build_s"] = time.perf_counter() - t0
     (points, direct), reused["gather_points"] = scene._derived.get("camera_hits", _camera_key(scene.camera),
                                                                    lambda: camera_hits(scene, tracer), keep=2)
@@ -208,8 +207,7 @@ def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpl
     their statistics go into ``extra``, and what came from the scene's cache into ``reused``."""
     seed, error, min_distance = settings.seed, settings.error, settings.min_distance
     t0 = time.perf_counter()
-    reused["trees"] = scene._derived.contains("trees", scene._vpl_key(seed, None))
-    trees = scene.light_trees(seed)
+    trees, reused["trees"] = scene._light_trees(seed)
     extra["time_tree_build_s"] = time.perf_counter() - t0
     if adaptation_luminance is None:
         key = (_camera_key(scene.camera), scene._vpl_key(seed, None), min_distance,

@@ -247,10 +247,14 @@ class Scene:
 
     def tracer(self):
         """The scene's ``visibility.Tracer`` (one embree BVH over every triangle), built once."""
+        return self._tracer()[0]
+
+    def _tracer(self) -> tuple:
+        """(tracer, reused): reused is True if an earlier call built it."""
         from .visibility import Tracer
 
         geo = self.geometry
-        return self._derived.get("tracer", None, lambda: Tracer(geo.vertices, geo.faces))[0]
+        return self._derived.get("tracer", None, lambda: Tracer(geo.vertices, geo.faces))
 
     def vpls(self, seed: int | None = None, indirect_vpls: int | None = None):
         """The scene's VPLs (``vpl.VPLSet``), generated once per (seed, indirect count)."""
@@ -262,10 +266,14 @@ class Scene:
     def light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> list:
         """The light trees (``light_tree.LightTree``) of ``vpls(seed, indirect_vpls)``, one per
         VPL kind present, built once (the tree's representatives are drawn with ``seed``)."""
+        return self._light_trees(seed, indirect_vpls)[0]
+
+    def _light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> tuple[list, bool]:
+        """(trees, reused): reused is True if an earlier call built them."""
         from .light_tree import build_light_trees
 
         key = self._vpl_key(seed, indirect_vpls)
-        return self._derived.get("trees", key, lambda: build_light_trees(self.vpls(*key), seed=key[0]))[0]
+        return self._derived.get("trees", key, lambda: build_light_trees(self.vpls(*key), seed=key[0]))
 
     def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
         return (self.render.seed if seed is None else seed,
