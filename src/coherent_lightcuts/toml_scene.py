@@ -240,17 +240,18 @@ class _SceneBuilder:
         return self.out.register(mat)
 
     def _render(self, t: _Table) -> RenderSettings:
-        method = t.get("method", "coherent")
+        d = RenderSettings()  # the defaults
+        method = t.get("method", d.method)
         if method not in METHODS:
             raise t.error("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
         s = RenderSettings(
             method=method,
-            error=float(t.number("error", 0.02, lo=0.0)),
-            max_cut=t.number("max_cut", 1000, integer=True, lo=1, hi=CORE_INT_MAX),
-            block=t.number("block", 16, integer=True, lo=1, hi=CORE_INT_MAX),
-            seed=t.number("seed", 0, integer=True, lo=0),
-            indirect_vpls=t.number("indirect_vpls", 0, integer=True, lo=0, hi=MAX_VPLS),
-            min_distance=float(t.number("min_distance", 0.0, lo=0.0, hi=tolerances.MAX_COORDINATE)),
+            error=float(t.number("error", d.error, lo=0.0)),
+            max_cut=t.number("max_cut", d.max_cut, integer=True, lo=1, hi=CORE_INT_MAX),
+            block=t.number("block", d.block, integer=True, lo=1, hi=CORE_INT_MAX),
+            seed=t.number("seed", d.seed, integer=True, lo=0),
+            indirect_vpls=t.number("indirect_vpls", d.indirect_vpls, integer=True, lo=0, hi=MAX_VPLS),
+            min_distance=float(t.number("min_distance", d.min_distance, lo=0.0, hi=tolerances.MAX_COORDINATE)),
         )
         t.finish()
         return s
