@@ -25,6 +25,7 @@ import pytest
 from coherent_lightcuts import load_scene, render
 from coherent_lightcuts.indirect import indirect_vpls
 from coherent_lightcuts.vpl import ORIENTED
+from closed_forms import corner_irradiance
 
 RHO = np.array([0.8, 0.4, 0.2])  # q = 0.8: roulette weights ρ/q = 1, 0.5, 0.25
 
@@ -95,13 +96,6 @@ def test_indirect_light_in_a_closed_room_sums_the_geometric_series(tmp_path, kin
     # would be Φρ/(π(1 − qρ)) (red −44%); with Φ kept (no weight), Φρ/(π(1 − q)) (green +200%).
     for wrong in (flux * RHO / (np.pi * (1 - 0.8 * RHO)), flux * RHO / (np.pi * (1 - 0.8))):
         assert np.max(np.abs(wrong / expected - 1)) > 10 * sigma
-
-
-def corner_irradiance(X: float, Y: float) -> float:
-    """∫ cos θ cos θ' / r² dA over a parallel rectangle X·h by Y·h with a corner straight
-    below the point (h away): the irradiance of unit radiance, π times the form factor."""
-    a, b = np.sqrt(1 + X * X), np.sqrt(1 + Y * Y)
-    return 0.5 * (X / a * np.arctan(Y / a) + Y / b * np.arctan(X / b))
 
 
 HALF, HEIGHT = 1.0, 0.9  # floor [-1, 1]², emitter 0.9 m above it

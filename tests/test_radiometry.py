@@ -19,6 +19,7 @@ import pytest
 from coherent_lightcuts import load_scene, render
 from coherent_lightcuts.film import write_exr
 from coherent_lightcuts.shapes import rotation_matrix
+from closed_forms import corner_irradiance
 
 
 def _render_pixel(tmp_path: Path, text: str, **kwargs) -> np.ndarray:
@@ -140,12 +141,6 @@ def test_uniform_environment_furnace(tmp_path, rotate_deg, layout):
 
 
 # --------------------------------------------------------------------------- area light
-def corner_irradiance(X: float, Y: float) -> float:
-    """E / L of a point under a corner of a parallel rectangle with sides X h and Y h."""
-    a, b = np.sqrt(1 + X * X), np.sqrt(1 + Y * Y)
-    return 0.5 * (X / a * np.arctan(Y / a) + Y / b * np.arctan(X / b))
-
-
 def test_corner_formula_limits():
     """The closed form itself: an infinite quadrant receives E = π L / 4 (four: π L); a tiny
     rectangle of area A straight above, E = L A / h² (= L X Y)."""
