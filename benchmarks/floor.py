@@ -9,7 +9,7 @@ a random subset of the VPLs that light it, in point order, traced in batches of
 ``FLOOR_BATCH``. The floor is measured right after the render it is compared with.
 
 For each scene and size: a Lightcuts render, its floor, a Coherent Lightcuts render, its
-floor, with one worker (``--workers 1``); ``--repeat k`` keeps the fastest of k runs of
+floor, on one thread (``--workers 1``); ``--repeat k`` keeps the fastest of k runs of
 each. Times are wall seconds of the render (scene loading and VPL generation excluded; the
 embree scene, camera rays, light trees and the L_a pre-pass included: each render gets a
 freshly loaded scene, which has none of them cached). The split of each render's time:
@@ -53,7 +53,7 @@ QUICK = {"scenes": ["cornell-direct"], "sizes": ["64x48"]}
 RESULTS = Path(__file__).parent / "results"
 #: Rays per embreex call of the floor (the renders' waves are of a tile's points, ≤ 4096).
 FLOOR_BATCH = 1 << 16
-#: Goals of issue #8: render time / floor, one worker.
+#: Goals of issue #8: render time / floor, one thread.
 GOAL = {"lightcuts": 2.0, "coherent": 1.5}
 #: The check against brute force: float slack of the bound (see tests/test_lightcuts.py).
 RELATIVE_SLACK = 1e-5
@@ -197,7 +197,7 @@ def write(rows: list[dict], args, load: str) -> None:
         w.writeheader()
         w.writerows(rows)
     lines = [f"Render time against the shadow-ray floor (embreex alone: BVH build + the render's shadow rays), "
-             f"{args.workers} worker(s), error 2%, max cut 1000, 16x16 blocks; fastest of {args.repeat}; "
+             f"{args.workers} thread(s), error 2%, max cut 1000, 16x16 blocks; fastest of {args.repeat}; "
              f"load average at the start {load}.", "",
              "| scene | size | method | time (s) | floor (s) | × floor | goal | Coh./LC | rays | cut | "
              "setup | trace | shading | bounds | bookkeeping |",

@@ -2,7 +2,7 @@
 
 For each scene: a full Lightcuts render, and brute force on a regular subset of its
 pixels (every ``--stride``-th pixel in x and y) whose time is scaled to the whole image.
-Both run in one process here (``--workers 1``) so that the ratio compares like with like.
+Both run on one thread here (``--workers 1``) so that the ratio compares like with like.
 Relative error per pixel is |L_lc − L_brute| / L_brute in luminance, over the subset's
 pixels with L_brute > 0; a mean above 5·a fails the run before anything is reported.
 Results go to OUT/lightcuts.{md,csv} (``--out``, default benchmarks/results).

@@ -1,10 +1,10 @@
 """Scaling with the number of VPLs: Lightcuts time, cut size and tree build from 10³ to 10⁶.
 
 The conference room (diffuse variant) with its area light sampled by N VPLs (the scene's
-area light with ``vpls`` replaced, VPL cache cleared), N = 10³, 3·10³, ..., 10⁶, rendered
-by Lightcuts at 2% (max cut 1000) at a small resolution, 80x60 by default, in one worker
-process. Per N: the render's wall time (``time_s``: tree build, embree scene, camera rays,
-L_a pre-pass and cuts), the tree build (``time_tree_build_s``), the cuts themselves
+area light with ``vpls`` replaced: a copy that derives everything afresh), N = 10³, 3·10³,
+..., 10⁶, rendered by Lightcuts at 2% (max cut 1000) at a small resolution, 80x60 by
+default, on one thread. Per N: the render's wall time (``time_s``: tree build, embree
+scene, camera rays, L_a pre-pass and cuts), the tree build (``time_tree_build_s``), the cuts themselves
 (``time_cuts_s``: shading, shadow rays and bounds, the render's ``time_estimate_s`` +
 ``time_error_s``), the mean cut size, shadow rays and bound evaluations. VPL generation is
 outside the timings (as scene loading); an untimed warm-up render at the smallest N comes
