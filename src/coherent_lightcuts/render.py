@@ -2,7 +2,7 @@
 
 Tiles of pixels bound memory; they run on threads of this process by default, sharing one
 tracer, one set of light trees and the VPL and material arrays (``tiles``), or on any
-``concurrent.futures.Executor`` given. What a render derives from its scene (tracer, VPLs,
+``concurrent.futures.Executor`` or Dask ``Client`` given (``cluster``). What a render derives from its scene (tracer, VPLs,
 light trees, gather points, adaptation luminance) is kept on the scene for its next render.
 """
 
