@@ -175,12 +175,17 @@ float CoherentTile::threshold_min(const Block& b) const {
 
 // Coherence test: does every sampled point need this refinement (its own error > T)?
 bool CoherentTile::coherent(Block& b, const Entry& e) {
-    const std::size_t n = b.pts.size();
-    for (uint32_t k : b.samples) {
-        const CutEntry own = cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]);
-        if (!(own.key > cuts_.threshold_at(&b.L[3 * k]))) return false;
-    }
+    for (uint32_t k : b.samples)
+        if (!needs(b, e, k, cuts_.threshold_at(&b.L[3 * k]))) return false;
     return true;
+}
+
+// Does sampled point k need cluster e, its own error bound above `threshold`? The bound is at
+// least the estimate: an estimate above the threshold answers without evaluating it.
+bool CoherentTile::needs(Block& b, const Entry& e, uint32_t k, float threshold) {
+    const Vec3 mgv = b.mgv[e.slot * b.pts.size() + k];
+    if (dot(mgv * cuts_.forest()[e.node].intensity, params_.luminance) > threshold) return true;
+    return cuts_.entry(b.pts[k], e.node, mgv).key > threshold;
 }
 
 void CoherentTile::record_built(const Block& b, int64_t child_side) {
@@ -191,29 +196,30 @@ void CoherentTile::record_built(const Block& b, int64_t child_side) {
 }
 
 // The block's points leave it: finished (active = false) or continuing as per-point
-// Lightcuts. Their cut keeps the block's clusters with their own estimates; a cluster's
-// error is re-estimated per point only if the block's error exceeds the point's T (eq. 1),
-// otherwise it is the point's error under the block bound U_B.
+// Lightcuts. Their cut keeps the block's clusters with their own estimates. A finished
+// point's error under the block bound U_B is within its T (E <= T(min L)) except for glossy
+// clusters whose E came from per-point bounds (tight): those get the point's own bound. A
+// continuing point gets every cluster with its error under U_B, a bound on its own, which
+// it evaluates only for the clusters that come first (LightcutsTile::seed).
 void CoherentTile::hand_off(Block& b, bool active) {
     record_built(b, 1);
     const std::size_t n = b.pts.size();
     for (std::size_t k = 0; k < n; ++k) {
         const std::size_t i = b.pts[k];
         const double* L = &b.L[3 * k];
-        const float threshold = cuts_.threshold_at(L);
-        std::vector<CutEntry> heap;
-        heap.reserve(b.heap.size());
+        std::vector<CutEntry> heap, loose;
+        loose.reserve(b.heap.size());
         for (const Entry& e : b.heap) {
             const Vec3 mgv = b.mgv[e.slot * n + k];
-            if (e.tight || (active && e.error > threshold)) {
+            if (e.tight && !active) {
                 heap.push_back(cuts_.entry(i, e.node, mgv));
             } else {
                 const Vec3 intensity = cuts_.forest()[e.node].intensity;
                 const float est = dot(mgv * intensity, params_.luminance);
-                heap.push_back({error_key(est, dot(e.upper, params_.luminance)), e.node, mgv, e.upper});
+                loose.push_back({error_key(est, dot(e.upper, params_.luminance)), e.node, mgv, e.upper});
             }
         }
-        cuts_.seed(i, std::move(heap), L, b.cut, active);
+        cuts_.seed(i, std::move(heap), std::move(loose), L, b.cut, active);
     }
     if (active) stats_.points_handed_off += static_cast<int64_t>(n);
 }
@@ -407,10 +413,8 @@ bool CoherentTile::surely_refines(Block& b) {
     }
     const float t_min = params_.error * fmax(0.f, static_cast<float>(y_min)) + params_.floor;
     if (!(top.error > t_min * kAheadMargin)) return false;
-    for (uint32_t k : b.samples) {
-        const CutEntry own = cuts_.entry(b.pts[k], top.node, b.mgv[top.slot * n + k]);
-        if (!(own.key > cuts_.threshold_at(&b.L_hi[3 * k]) * kAheadMargin)) return false;
-    }
+    for (uint32_t k : b.samples)
+        if (!needs(b, top, k, cuts_.threshold_at(&b.L_hi[3 * k]) * kAheadMargin)) return false;
     return true;
 }
 

@@ -156,6 +156,7 @@ private:
     Vec3 block_upper(Block& b, int32_t node);
     float threshold_min(const Block& b) const;
     bool coherent(Block& b, const Entry& e);
+    bool needs(Block& b, const Entry& e, uint32_t k, float threshold);
     bool surely_refines(Block& b);  // with refinements in flight: the next step is certain
     void refine(Block& b);
     void consume(Block& b, const uint8_t* occluded);

@@ -134,10 +134,13 @@ void LightcutsTile::push(PointState& st, const CutEntry& e) {
     std::push_heap(st.heap.begin(), st.heap.end());
 }
 
-void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut, bool active) {
+void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::vector<CutEntry> loose, const double L[3],
+                         int32_t cut, bool active) {
     PointState& st = state_[i];
     st.heap = std::move(heap);
     std::make_heap(st.heap.begin(), st.heap.end());
+    st.loose = std::move(loose);
+    std::make_heap(st.loose.begin(), st.loose.end());
     for (int c = 0; c < 3; ++c) st.L[c] = L[c];
     st.cut = cut;
     st.count = 0;
@@ -229,7 +232,17 @@ void LightcutsTile::refine(std::size_t i) {
     double L_hi[3] = {st.L[0], st.L[1], st.L[2]};  // the estimate if every ray in flight is unoccluded
     bool waiting = false;
     CutEntry pending{-INFINITY, -1, {}, {}};  // the largest error bound a cluster in flight may get
-    while (!st.heap.empty()) {
+    while (!st.heap.empty() || !st.loose.empty()) {
+        if (!st.loose.empty() && (st.heap.empty() || st.heap.front() < st.loose.front())) {
+            // A loose key first: the point's own bound decides, unless the point is done
+            // even at the loose key (every key is at most its loose one).
+            const CutEntry l = st.loose.front();
+            if (!waiting && done(st, l.key)) break;
+            std::pop_heap(st.loose.begin(), st.loose.end());
+            st.loose.pop_back();
+            push(st, entry(i, l.node, l.mgv));
+            continue;
+        }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
         std::pop_heap(st.heap.begin(), st.heap.end());
@@ -329,11 +342,12 @@ void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, con
 void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree,
                               std::vector<int32_t>& node) const {
     for (std::size_t i = 0; i < state_.size(); ++i)
-        for (const CutEntry& e : state_[i].heap) {
-            point.push_back(static_cast<int32_t>(i));
-            tree.push_back(forest_.tree_of(e.node));
-            node.push_back(forest_.local(e.node));
-        }
+        for (const auto* heap : {&state_[i].heap, &state_[i].loose})
+            for (const CutEntry& e : *heap) {
+                point.push_back(static_cast<int32_t>(i));
+                tree.push_back(forest_.tree_of(e.node));
+                node.push_back(forest_.local(e.node));
+            }
 }
 
 void LightcutsTile::radiance(double* out) const {
@@ -344,12 +358,13 @@ void LightcutsTile::radiance(double* out) const {
 void LightcutsTile::error_bound(double* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) {
         double e[3] = {0, 0, 0};
-        for (const CutEntry& h : state_[i].heap) {
-            const Vec3 est = h.mgv * forest_[h.node].intensity;
-            e[0] += fmax(est.x, h.upper.x - est.x);
-            e[1] += fmax(est.y, h.upper.y - est.y);
-            e[2] += fmax(est.z, h.upper.z - est.z);
-        }
+        for (const auto* heap : {&state_[i].heap, &state_[i].loose})
+            for (const CutEntry& h : *heap) {
+                const Vec3 est = h.mgv * forest_[h.node].intensity;
+                e[0] += fmax(est.x, h.upper.x - est.x);
+                e[1] += fmax(est.y, h.upper.y - est.y);
+                e[2] += fmax(est.z, h.upper.z - est.z);
+            }
         for (int c = 0; c < 3; ++c) out[3 * i + c] = e[c];
     }
 }
@@ -359,8 +374,10 @@ void LightcutsTile::cut_size(int32_t* out) const {
 }
 
 void LightcutsTile::largest_error(float* out) const {
-    for (std::size_t i = 0; i < state_.size(); ++i)
-        out[i] = state_[i].heap.empty() ? 0.f : state_[i].heap.front().key;
+    for (std::size_t i = 0; i < state_.size(); ++i) {
+        const PointState& st = state_[i];
+        out[i] = fmax(st.heap.empty() ? 0.f : st.heap.front().key, st.loose.empty() ? 0.f : st.loose.front().key);
+    }
 }
 
 void LightcutsTile::threshold(float* out) const {
@@ -373,7 +390,7 @@ std::size_t LightcutsTile::memory_bytes() const {
                         (records_.capacity() + answered_.capacity()) * sizeof(InFlight) +
                         (active_.capacity() + visiting_.capacity()) * sizeof(uint32_t);
     for (const PointState& s : state_)
-        bytes += s.heap.capacity() * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
+        bytes += (s.heap.capacity() + s.loose.capacity()) * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
     return bytes + (own_rays_.origin.capacity() + own_rays_.direction.capacity() + own_rays_.tfar.capacity()) *
                        sizeof(float);
 }

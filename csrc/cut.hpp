@@ -109,9 +109,12 @@ public:
 
     // Starts point i from the cut of the tree roots (its rays join the current wave).
     void start(std::size_t i);
-    // Gives point i a cut to continue from (or to keep, if !active); `heap` in any order. An
-    // active point refines at once: its rays join the current wave.
-    void seed(std::size_t i, std::vector<CutEntry> heap, const double L[3], int32_t cut, bool active);
+    // Gives point i a cut to continue from (or to keep, if !active), in any order: `heap`
+    // with the point's own error bounds, `loose` with keys that bound them from above (a
+    // block's), evaluated for the point only if one comes first. An active point refines at
+    // once: its rays join the current wave.
+    void seed(std::size_t i, std::vector<CutEntry> heap, std::vector<CutEntry> loose, const double L[3],
+              int32_t cut, bool active);
 
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
@@ -174,6 +177,7 @@ private:
         uint32_t first = 0, count = 0;  // its clusters in flight: records_[first, first + count)
         bool active = false;
         std::vector<CutEntry> heap;
+        std::vector<CutEntry> loose;    // keys above the point's own bounds (see seed)
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
