@@ -9,8 +9,12 @@ find_package(pybind11 CONFIG REQUIRED)
 
 python_add_library(_core MODULE csrc/module.cpp csrc/brute_force.cpp csrc/cut.cpp csrc/block.cpp WITH_SOABI)
 target_link_libraries(_core PRIVATE pybind11::headers)
-# -fno-math-errno lets sqrt inline; no -ffast-math: results stay IEEE and deterministic.
-target_compile_options(_core PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -O3 -fno-math-errno>)
+# Hidden symbols: the module exports only its init function, and calls inside it go direct
+# (not through the PLT), as pybind11's own pybind11_add_module does.
+set_target_properties(_core PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
+# -fno-math-errno lets sqrt inline; no -ffast-math, and no contraction into fused multiply-adds
+# (which a -march with FMA would allow): results stay IEEE and the same on every x86-64.
+target_compile_options(_core PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -O3 -fno-math-errno -ffp-contract=off>)
 install(TARGETS _core DESTINATION coherent_lightcuts)
 
 # The built-in scenes ship inside the package so that they are usable by name after install.

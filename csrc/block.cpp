@@ -9,6 +9,7 @@
 #include <utility>
 
 #include "block_bounds.hpp"
+#include "heap.hpp"
 
 namespace clc {
 
@@ -238,6 +239,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
         c.y0 = b.y0 + (q / 2) * h;
         c.side = h;
         std::vector<std::size_t> local;
+        local.reserve(n);
         for (std::size_t k = 0; k < n; ++k) {
             const int64_t x = px_[b.pts[k]], y = py_[b.pts[k]];
             if (x >= c.x0 && x < c.x0 + h && y >= c.y0 && y < c.y0 + h) local.push_back(k);
@@ -247,6 +249,9 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             continue;
         }
         const std::size_t m = local.size();
+        c.pts.reserve(m);
+        c.L.reserve(3 * m);
+        c.heap.reserve(b.heap.size() + 2);
         for (std::size_t k : local) {
             c.pts.push_back(b.pts[k]);
             c.L.insert(c.L.end(), {b.L[3 * k], b.L[3 * k + 1], b.L[3 * k + 2]});
@@ -274,10 +279,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
 
 // Next step of a block: finish, split, or refine its worst cluster for all its points.
 void CoherentTile::undefer(Block& b) {
-    for (const Entry& e : b.deferred) {
-        b.heap.push_back(e);
-        std::push_heap(b.heap.begin(), b.heap.end(), by_error);
-    }
+    for (const Entry& e : b.deferred) heap_push(b.heap, e, by_error);
     b.deferred.clear();
 }
 
@@ -291,14 +293,11 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
             refine_top = true;
             break;
         }
-        std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
-        Entry e = b.heap.back();
-        b.heap.pop_back();
+        Entry e = heap_pop(b.heap, by_error);
         if (b.geo.glossy && !e.tight) {  // a loose glossy E: tighten, then look again
             e.error = fmin(e.error, tight_error(b, e));
             e.tight = true;
-            b.heap.push_back(e);
-            std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+            heap_push(b.heap, e, by_error);
         } else {
             b.deferred.push_back(e);
         }
@@ -327,9 +326,7 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
 // representative keeps the per-point M*G*V (its E is known: it joins the heap at once); the
 // other needs one shadow ray a point.
 void CoherentTile::refine(Block& b) {
-    std::pop_heap(b.heap.begin(), b.heap.end(), by_error);
-    InFlight r{b.heap.back(), -1, -1, 0, {}, 0.f};
-    b.heap.pop_back();
+    InFlight r{heap_pop(b.heap, by_error), -1, -1, 0, {}, 0.f};
     const Forest& forest = cuts_.forest();
     const Node& p = forest[r.parent.node];
     // The child that shares the parent's representative, left or right (the tree's layout
@@ -382,8 +379,7 @@ void CoherentTile::refine(Block& b) {
     if (!share.is_leaf()) {
         Entry e{0.f, r.share, {}, r.parent.slot};
         e.error = block_error(b, r.share, r.parent.slot, &e.upper);
-        b.heap.push_back(e);
-        std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+        heap_push(b.heap, e, by_error);
     }
     if (!other.is_leaf()) {
         // E = max_p max(L^_p, Y(U_B) - L^_p) <= max(max_p L^_p(visible), Y(U_B)) for any
@@ -454,8 +450,7 @@ void CoherentTile::bound(Block& b) {
         }
         Entry e{0.f, r.other, r.other_upper, r.other_slot};
         e.error = block_error(b, r.other, r.other_slot, r.other_upper);
-        b.heap.push_back(e);
-        std::push_heap(b.heap.begin(), b.heap.end(), by_error);
+        heap_push(b.heap, e, by_error);
     }
     stats_.block_memory_max = std::max(stats_.block_memory_max, memory_bytes(b));
     b.pending.clear();

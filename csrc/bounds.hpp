@@ -129,6 +129,71 @@ inline float box_cos_bound(const Box& box, const Frame& f) {
 
 inline float box_cos_bound(const Box& box, Vec3 axis) { return box_cos_bound(box, frame(axis)); }
 
+// Whether box_cos_bound brings the box to unit scale first (see there).
+inline bool needs_rescale(const Box& b) {
+    const float m = fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)), fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
+                         fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
+    return m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m);
+}
+
+// Four box_cos_bound(box[k], frame[k]) side by side: lane k runs the scalar's very
+// operations (so the same floats), and the long-latency square roots and divisions of the
+// four overlap. Boxes that need rescaling take the scalar path.
+inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], float out[4]) {
+#if defined(__SSE2__) || defined(_M_X64)
+    if (needs_rescale(*box[0]) || needs_rescale(*box[1]) || needs_rescale(*box[2]) || needs_rescale(*box[3])) {
+        for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
+        return;
+    }
+    const auto lanes = [](float a, float b, float c, float d) { return _mm_set_ps(d, c, b, a); };
+    const auto coord = [&](int which, int c) {  // which: 0 lo, 1 hi; c: x, y, z
+        const auto v = [&](int k) { const Vec3& p = which ? box[k]->hi : box[k]->lo; return c == 0 ? p.x : c == 1 ? p.y : p.z; };
+        return lanes(v(0), v(1), v(2), v(3));
+    };
+    const auto col = [&](int i) { return lanes(f[0]->col[i], f[1]->col[i], f[2]->col[i], f[3]->col[i]); };
+    const __m128 lx = coord(0, 0), ly = coord(0, 1), lz = coord(0, 2);
+    const __m128 hx = coord(1, 0), hy = coord(1, 1), hz = coord(1, 2);
+    // project(b, u): (min(u.x lo.x, u.x hi.x) + min(u.y lo.y, u.y hi.y)) + min(u.z lo.z, u.z hi.z)
+    const auto project = [&](__m128 ux, __m128 uy, __m128 uz, __m128& lo, __m128& hi) {
+        const __m128 x0 = _mm_mul_ps(ux, lx), x1 = _mm_mul_ps(ux, hx);
+        const __m128 y0 = _mm_mul_ps(uy, ly), y1 = _mm_mul_ps(uy, hy);
+        const __m128 z0 = _mm_mul_ps(uz, lz), z1 = _mm_mul_ps(uz, hz);
+        lo = _mm_add_ps(_mm_add_ps(_mm_min_ps(x0, x1), _mm_min_ps(y0, y1)), _mm_min_ps(z0, z1));
+        hi = _mm_add_ps(_mm_add_ps(_mm_max_ps(x0, x1), _mm_max_ps(y0, y1)), _mm_max_ps(z0, z1));
+    };
+    __m128 xl, xh, yl, yh, zl, zh;
+    project(col(0), col(3), col(6), xl, xh);  // t
+    project(col(1), col(4), col(7), yl, yh);  // s
+    project(col(2), col(5), col(8), zl, zh);  // axis
+    const __m128 sign = _mm_set1_ps(-0.f);
+    const auto abs = [&](__m128 v) { return _mm_andnot_ps(sign, v); };
+    const __m128 sum = _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(abs(xl), abs(xh)), abs(yl)), abs(yh)),
+                                             abs(zl)), abs(zh));
+    const __m128 slack = _mm_mul_ps(_mm_set1_ps(1e-6f), sum);
+    xl = _mm_sub_ps(xl, slack), xh = _mm_add_ps(xh, slack);
+    yl = _mm_sub_ps(yl, slack), yh = _mm_add_ps(yh, slack);
+    zh = _mm_add_ps(zh, slack);
+    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
+    const __m128 xl2 = _mm_mul_ps(xl, xl), xh2 = _mm_mul_ps(xh, xh), yl2 = _mm_mul_ps(yl, yl), yh2 = _mm_mul_ps(yh, yh);
+    const __m128 zh2 = _mm_mul_ps(zh, zh);
+    // zh >= 0: mx = (xl <= 0 && xh >= 0) ? 0 : fmin(xl^2, xh^2), likewise my;
+    //          den = sqrt(mx + my + zh^2), den > 0 ? fmin(1, zh / den) : 1
+    const __m128 x_in = _mm_and_ps(_mm_cmple_ps(xl, zero), _mm_cmpge_ps(xh, zero));
+    const __m128 y_in = _mm_and_ps(_mm_cmple_ps(yl, zero), _mm_cmpge_ps(yh, zero));
+    const __m128 mx = _mm_andnot_ps(x_in, _mm_min_ps(xl2, xh2)), my = _mm_andnot_ps(y_in, _mm_min_ps(yl2, yh2));
+    const __m128 den = _mm_sqrt_ps(_mm_add_ps(_mm_add_ps(mx, my), zh2));
+    const __m128 facing = _mm_min_ps(one, _mm_div_ps(zh, den));
+    const __m128 pos = _mm_cmpgt_ps(den, zero);
+    const __m128 r1 = _mm_or_ps(_mm_and_ps(pos, facing), _mm_andnot_ps(pos, one));
+    // zh < 0: zh / sqrt(fmax(xl^2, xh^2) + fmax(yl^2, yh^2) + zh^2)
+    const __m128 r2 = _mm_div_ps(zh, _mm_sqrt_ps(_mm_add_ps(_mm_add_ps(_mm_max_ps(xl2, xh2), _mm_max_ps(yl2, yh2)), zh2)));
+    const __m128 up = _mm_cmpge_ps(zh, zero);
+    _mm_storeu_ps(out, _mm_or_ps(_mm_and_ps(up, r1), _mm_andnot_ps(up, r2)));
+#else
+    for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
+#endif
+}
+
 inline Box translate(const Box& b, Vec3 d) { return {b.lo + d, b.hi + d}; }
 inline Box negate(const Box& b) { return {b.lo * -1.f, b.hi * -1.f}; }
 
@@ -189,7 +254,9 @@ inline ClusterBounds cluster_bounds(VPLKind kind, const Box& box, Vec3 cone_axis
 //                smallest angle between the cone axis and x - y (y in the box),
 //                cos_ub = 1 if theta_min <= beta, else cos(theta_min - beta)
 //   directional: G = 1
-inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
+// The same, given cos_theta = box_cos_bound of the box (x - hi, x - lo) on the cone's frame
+// (oriented clusters with a cone only).
+inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams& sp, float cos_theta) {
     if (c.kind == kDirectional) return 1.f;
     const float d2 = fmax(box_distance2(c.box, x), sp.min_distance2);
     if (!(d2 > 0.f)) return INFINITY;
@@ -197,9 +264,6 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
     // for d2 < ~3e-39, and inf * 0 would make the bound NaN for a point just behind a cone.
     float g = 1.f;
     if (c.kind == kOriented && c.cone_cos > 0.f) {
-        // vectors from the light to the point: x - y, y in box  ->  box (x - hi, x - lo)
-        const Box away{x - c.box.hi, x - c.box.lo};
-        const float cos_theta = box_cos_bound(away, c.cone);
         const float cos_beta = c.cone_cos;
         if (cos_theta < cos_beta) {  // theta_min > beta
             const float sin_theta = sin_from_cos(cos_theta);
@@ -211,6 +275,14 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
     return g / d2;
 }
 
+// vectors from the light to the point: x - y, y in box  ->  box (x - hi, x - lo)
+inline Box away_from(const ClusterBounds& c, Vec3 x) { return {x - c.box.hi, x - c.box.lo}; }
+
+inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams& sp) {
+    const bool cone = c.kind == kOriented && c.cone_cos > 0.f;
+    return geometric_bound(c, x, sp, cone ? box_cos_bound(away_from(c, x), c.cone) : 1.f);
+}
+
 // Upper bound of the material term M = f_r * cos_i (RGB) over every direction toward
 // the cluster, at a point with shading normal n and view direction wo:
 //   diffuse:  rho_d / pi * cos_ub(n, W)
@@ -219,9 +291,14 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
 //             box of unit directions toward the cluster (Walter's half-angle bound),
 //             widened by kUnitSlack.
 // Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
+// The box of (unnormalised) directions from x toward the cluster.
+inline Box toward_from(const ClusterBounds& c, Vec3 x) {
+    return c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
+}
+
 // `n`: the shading normal's frame; `nv` = max(n.wo, min_cos_view), as in material_term.
 inline Vec3 material_bound(const Material& mat, const Frame& n, Vec3 wo, float nv, const ClusterBounds& c, Vec3 x) {
-    const Box toward = c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
+    const Box toward = toward_from(c, x);
     const float cos_ub = box_cos_bound(toward, n);
     if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
     Vec3 result = mat.kd * (cos_ub / kPi);

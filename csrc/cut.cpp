@@ -1,5 +1,7 @@
 #include "cut.hpp"
 
+#include "heap.hpp"
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -18,6 +20,9 @@ namespace {
 // float (~6e-8 relative a rounding); 1e-5 covers both with room to spare. Nearer than that,
 // the point waits for its answers and decides on its exact L.
 constexpr float kAheadMargin = 1.f + 1e-5f;
+
+// Clusters a point's heap has room for from the start.
+constexpr std::size_t kHeapReserve = 64;
 
 void add(double* L, Vec3 v) {
     L[0] += v.x;
@@ -108,6 +113,42 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     return e;
 }
 
+// entry() for two clusters at once (the children of a refinement): the same values, with the
+// four box-cosine bounds of two diffuse points' material and cone terms side by side.
+void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) {
+    const Receiver& r = receivers_[i];
+    if (r.mat.glossy) {
+        ea = entry(i, a, mgv_a);
+        eb = entry(i, b, mgv_b);
+        return;
+    }
+    const uint64_t t0 = timing_ ? ticks() : 0;
+    const ClusterBounds& ca = forest_[a].cluster;
+    const ClusterBounds& cb = forest_[b].cluster;
+    const Box ta = toward_from(ca, r.x), tb = toward_from(cb, r.x);
+    const Box aa = away_from(ca, r.x), ab = away_from(cb, r.x);
+    const Box* const boxes[4] = {&ta, &aa, &tb, &ab};
+    const Frame* const frames[4] = {&r.n, &ca.cone, &r.n, &cb.cone};
+    float cosines[4];
+    box_cos_bound4(boxes, frames, cosines);
+    const auto finish = [&](int32_t node, Vec3 mgv, const ClusterBounds& c, float cos_ub, float cos_theta) {
+        // material_bound (diffuse), geometric_bound and cluster_upper as in entry().
+        const Node& d = forest_[node];
+        const Vec3 m = cos_ub > 0.f ? r.mat.kd * (cos_ub / kPi) : Vec3{0.f, 0.f, 0.f};
+        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
+        const Vec3 upper =
+            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading, cos_theta), d.intensity);
+        return CutEntry{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
+    };
+    ea = finish(a, mgv_a, ca, cosines[0], cosines[1]);
+    eb = finish(b, mgv_b, cb, cosines[2], cosines[3]);
+    counters_.bound_evals += 2;
+    if (timing_) {
+        split_.bounds += split_.since(t0);
+        ++reads_;
+    }
+}
+
 // Runs `work` (one point's visit); one visit in SampledSplit::kSampleEvery is timed part by
 // part (entry() and send() add their parts while timing_ is set).
 template <typename F>
@@ -129,10 +170,7 @@ CutCounters LightcutsTile::counters() const {
     return c;
 }
 
-void LightcutsTile::push(PointState& st, const CutEntry& e) {
-    st.heap.push_back(e);
-    std::push_heap(st.heap.begin(), st.heap.end());
-}
+void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_push(st.heap, e); }
 
 void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::vector<CutEntry> loose, const double L[3],
                          int32_t cut, bool active) {
@@ -205,8 +243,13 @@ const ShadowRays& LightcutsTile::begin() {
     state_.assign(receivers_.size(), PointState{});
     records_.clear();
     active_.clear();
-    if (roots_)
+    if (roots_) {
+        // Room for the usual cuts (a heap of ~60 clusters at a = 2%) and a wave's rays, so that
+        // the vectors rarely grow (each growth a copy, and fresh pages for the kernel to zero).
+        records_.reserve(2 * receivers_.size());
+        for (PointState& st : state_) st.heap.reserve(kHeapReserve);
         for (std::size_t i = 0; i < receivers_.size(); ++i) sampled([&] { start(i); });
+    }
     counters_.points_s += seconds_since(t0);
     return *rays_;
 }
@@ -238,16 +281,13 @@ void LightcutsTile::refine(std::size_t i) {
             // even at the loose key (every key is at most its loose one).
             const CutEntry l = st.loose.front();
             if (!waiting && done(st, l.key)) break;
-            std::pop_heap(st.loose.begin(), st.loose.end());
-            st.loose.pop_back();
+            heap_pop(st.loose);
             push(st, entry(i, l.node, l.mgv));
             continue;
         }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
-        std::pop_heap(st.heap.begin(), st.heap.end());
-        const CutEntry parent = st.heap.back();
-        st.heap.pop_back();
+        const CutEntry parent = heap_pop(st.heap);
         const Node& p = forest_[parent.node];
         const Vec3 est = parent.mgv * p.intensity;
         subtract(st.L, est);
@@ -255,23 +295,67 @@ void LightcutsTile::refine(std::size_t i) {
         st.cut += 1;
         ++counters_.refinements;
         if (track_) st.refined.push_back(parent.node);
-        for (const int32_t child : {p.left, p.right}) {
-            const Node& d = forest_[child];
-            if (d.rep == p.rep) {  // the same representative: M*G*V known
-                const Vec3 e = parent.mgv * d.intensity;
-                add(st.L, e);
-                add(L_hi, e);
-                if (!d.is_leaf()) push(st, entry(i, child, parent.mgv));
+        // The children: one shares the parent's representative (its M*G*V is known), the
+        // other needs its M*G and, if its estimate can be non-zero, a shadow ray.
+        struct Child {
+            int32_t node;
+            bool reuse, leaf, sent;
+            Vec3 mgv, est;       // M*G*V (the sent child's: unoccluded), and times I
+            uint32_t ray;
+            CutEntry bound;
+        } children[2];
+        const uint64_t t0 = timing_ ? ticks() : 0;
+        for (int k = 0; k < 2; ++k) {
+            Child& c = children[k];
+            c.node = k ? p.right : p.left;
+            const Node& d = forest_[c.node];
+            c.reuse = d.rep == p.rep;
+            c.leaf = d.is_leaf();
+            c.sent = false;
+            c.mgv = c.reuse ? parent.mgv : contribution(i, c.node);
+            c.est = c.mgv * d.intensity;
+            if (!c.reuse) {
+                c.sent = max_component(c.est) > 0.f;
+                if (c.sent) c.ray = append_shadow_ray(*rays_, receivers_[i], d, params_.ray_offset);
+                else c.mgv = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
+            }
+        }
+        if (timing_) {
+            split_.shading += split_.since(t0);
+            ++reads_;
+        }
+        if (!children[0].leaf && !children[1].leaf)
+            entries(i, children[0].node, children[0].mgv, children[1].node, children[1].mgv, children[0].bound,
+                    children[1].bound);
+        else
+            for (Child& c : children)
+                if (!c.leaf) c.bound = entry(i, c.node, c.mgv);
+        for (const Child& c : children) {
+            if (c.reuse) {
+                add(st.L, c.est);
+                add(L_hi, c.est);
+            }
+            if (!c.sent) {
+                if (!c.leaf) push(st, c.bound);
                 continue;
             }
-            if (!send(i, child)) {  // nothing to see: no ray, estimate 0
-                if (!d.is_leaf()) push(st, entry(i, child, {0.f, 0.f, 0.f}));
-                continue;
+            // Built in place (a copy from the stack, stored field by field and loaded back in
+            // wider pieces, stalled on store forwarding).
+            InFlight& f = records_.emplace_back();
+            f.node = c.node;
+            f.ray = c.ray;
+            f.mg = c.mgv;
+            f.est = c.est;
+            f.leaf = c.leaf;
+            if (!c.leaf) {
+                f.upper = c.bound.upper;
+                f.key_visible = c.bound.key;
+                f.key_occluded = error_key(0.f, luminance(c.bound.upper));
+                const CutEntry worst{fmax(f.key_visible, f.key_occluded), c.node, {}, {}};
+                if (pending < worst) pending = worst;
             }
-            const InFlight& f = records_.back();
+            ++counters_.shadow_rays;
             add(L_hi, f.est);
-            const CutEntry worst{fmax(f.key_visible, f.key_occluded), child, {}, {}};
-            if (!f.leaf && pending < worst) pending = worst;
             waiting = true;
         }
     }

@@ -147,6 +147,8 @@ public:
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
+    // The same for two clusters at once (faster; the same values).
+    void entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb);
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }

@@ -1,0 +1,68 @@
+// Binary max-heaps over a std::vector, as std::push_heap / std::pop_heap lay them out (the
+// same moves, so the same order of elements), written so that the element being placed
+// stays in registers: std::push_heap's pattern (store at the end, then load it back field by
+// field) defeated store-to-load forwarding on the 32-byte cut entries and cost more than the
+// sift itself.
+#pragma once
+#include <cstddef>
+#include <vector>
+
+namespace clc {
+
+template <typename T, typename Less>
+void heap_push(std::vector<T>& h, const T& value, Less less) {
+    std::size_t hole = h.size();
+    h.emplace_back();
+    while (hole > 0) {
+        const std::size_t parent = (hole - 1) / 2;
+        if (!less(h[parent], value)) break;
+        h[hole] = h[parent];
+        hole = parent;
+    }
+    h[hole] = value;
+}
+
+// Removes and returns the largest element (h must not be empty).
+template <typename T, typename Less>
+T heap_pop(std::vector<T>& h, Less less) {
+    const T top = h.front();
+    const T value = h.back();
+    h.pop_back();
+    const std::size_t len = h.size();
+    if (len == 0) return top;
+    // The hole goes down to a leaf along the larger children, then `value` climbs back up
+    // (libstdc++'s __adjust_heap).
+    std::size_t hole = 0, child = 0;
+    while (child < (len - 1) / 2) {
+        child = 2 * (child + 1);
+        if (less(h[child], h[child - 1])) --child;
+        h[hole] = h[child];
+        hole = child;
+    }
+    if ((len & 1) == 0 && child == (len - 2) / 2) {
+        child = 2 * (child + 1);
+        h[hole] = h[child - 1];
+        hole = child - 1;
+    }
+    while (hole > 0) {
+        const std::size_t parent = (hole - 1) / 2;
+        if (!less(h[parent], value)) break;
+        h[hole] = h[parent];
+        hole = parent;
+    }
+    h[hole] = value;
+    return top;
+}
+
+template <typename T>
+struct DefaultLess {
+    bool operator()(const T& a, const T& b) const { return a < b; }
+};
+
+template <typename T>
+void heap_push(std::vector<T>& h, const T& value) { heap_push(h, value, DefaultLess<T>{}); }
+
+template <typename T>
+T heap_pop(std::vector<T>& h) { return heap_pop(h, DefaultLess<T>{}); }
+
+}  // namespace clc
