@@ -3,7 +3,7 @@
 For each scene variant, at 640x480, error 2%, max cut 1000, 16x16 initial blocks: a
 Lightcuts render (cut sizes, time, time split, Table II optimal shares, rays per second of
 its per-point waves) and a Coherent Lightcuts render (cut sizes, time, detected shares,
-rays per second of its block batches, cubemaps, memory per block). Both run on one thread
+rays per second of its block batches, memory per block). Both run on one thread
 by default, as the paper's single-core times; the ratio Coherent / Lightcuts is measured in
 the same run. Each render gets a freshly loaded scene, so each pays for its own embree
 scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its next render). Before reporting, both images are checked against each other
@@ -61,7 +61,7 @@ def measure(name: str, width: int, height: int, block: int, workers: int) -> dic
         "lc_estimate": a["time_estimate_s"] / busy, "lc_error": a["time_error_s"] / busy, "lc_rest": a["time_rest_s"] / busy,
         "lc_bound_evals": a["bound_evals"], "coh_bound_evals": b["bound_evals"],
         "lc_rays_per_s": a["shadow_rays"] / a["time_trace_s"], "coh_rays_per_s": b["shadow_rays"] / b["time_trace_s"],
-        "cubemaps": b["cubemaps_built"], "block_memory_MB": b["block_memory_bytes"] / 2**20,
+        "block_memory_MB": b["block_memory_bytes"] / 2**20,
         "agree_within_threshold": agree,
         **{f"optimal_{s}": optimal[s] for s in SIDES},
         **{f"detected_{s}": b["table2_detected"][s] for s in SIDES},
@@ -80,13 +80,13 @@ def write(rows: list[dict], args) -> None:
     setting = (f"{args.width}x{args.height}, error 2%, max cut 1000, {args.block}x{args.block} initial blocks, "
                f"{args.workers} thread(s); times are wall seconds of the render (scene and VPLs excluded).")
     t1 = [f"Table I. {setting}", "",
-          "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | cubemaps | MB/block |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | MB/block |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         t1.append(f"| {r['scene']} | {r['polygons']:,} | {r['lights']:,} | {r['lc_cut']:.0f} | {r['lc_time_s']:.1f} | "
                   f"{r['coh_cut']:.0f} | {r['coh_time_s']:.1f} | {r['cut_diff']:+.1%} | ×{r['time_ratio']:.2f} | "
                   f"{r['lc_estimate']:.0%} | {r['lc_error']:.0%} | {r['lc_rest']:.0%} | {r['lc_rays_per_s'] / 1e6:.1f} M | "
-                  f"{r['coh_rays_per_s'] / 1e6:.1f} M | {r['cubemaps']:,} | {r['block_memory_MB']:.1f} |")
+                  f"{r['coh_rays_per_s'] / 1e6:.1f} M | {r['block_memory_MB']:.1f} |")
     t2 = [f"Table II. Share of the total cut common to s×s blocks of the Lightcuts image (optimal) and built "
           f"before the blocks of that size split (Coherent Lightcuts, detected), in %. {setting}", "",
           "| scene | " + " | ".join(f"opt. {s}" for s in SIDES) + " | " + " | ".join(f"det. {s}" for s in SIDES) + " |",

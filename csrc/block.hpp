@@ -4,7 +4,9 @@
 // every cluster. Its error for a cluster bounds the error at every point:
 //   E = max_p max(L^_p, Y(U_B) - L^_p),   U_B = M_ub(block) * G_ub(block) * I,
 // with box-to-box bounds over the block's points (their box, their cone of normals and,
-// for glossy points, a 6x6-per-face cubemap of the glossy lobe built once per block). A
+// for glossy points, optionally a 6x6-per-face cubemap of the glossy lobe built once per
+// block: off unless asked (`cubemaps`): on the glossy scenes it changed the mean cut by
+// 0.02% at most and cost 11-18% of the time (benchmarks/cubemaps.py)). A
 // block of one point takes that point's own bound instead, and every point's estimate
 // changes as in LightcutsTile (in double, in the same order: the shared child's estimate
 // at once, the other's when its ray is answered): one-pixel blocks are Lightcuts.
@@ -88,11 +90,11 @@ public:
     // `block` in pixel space (the tile is a union of such squares).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                  VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
-                 int32_t min_points, bool cubemaps = true);
+                 int32_t min_points, bool cubemaps = false);
     // The same with trees packed once for every tile of a render (see LightcutsTile).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                  std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
-                 bool cubemaps = true);
+                 bool cubemaps = false);
     // The per-point engine writes into this tile's ray buffer: not copyable or movable.
     CoherentTile(const CoherentTile&) = delete;
     CoherentTile& operator=(const CoherentTile&) = delete;

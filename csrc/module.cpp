@@ -704,6 +704,6 @@ read-only, on any thread. It holds its own copy of what it needs from the trees 
     mod.def("coherent_tile", &make_coherent_tile, py::arg("points"), py::arg("pixel_x"), py::arg("pixel_y"),
             py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"), py::arg("floor"),
             py::arg("max_cut"), py::arg("block"), py::arg("min_points"), py::arg("min_cos_view"),
-            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"), py::arg("cubemaps") = true,
+            py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"), py::arg("cubemaps") = false,
             "Coherent Lightcuts over a tile of gather points: blocks of block x block pixels (see CoherentTile).");
 }

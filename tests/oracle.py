@@ -132,10 +132,11 @@ class Pipeline:
                         width=self.width if regions else None)
         return Cuts(*out, s, coherent=False)
 
-    def coherent(self, block: int, min_points: int = 10, floor: float | None = None) -> Cuts:
+    def coherent(self, block: int, min_points: int = 10, floor: float | None = None,
+                 cubemaps: bool = False) -> Cuts:
         s = self.settings(floor)
         out = coherent_lightcuts(self.points, self.materials, self.vpls, self.trees, self.tracer, s, self.width,
-                                 block, min_points=min_points, return_cuts=True)
+                                 block, min_points=min_points, return_cuts=True, cubemaps=cubemaps)
         return Cuts(*out, s, coherent=True)
 
     def image(self, radiance: np.ndarray) -> np.ndarray:

@@ -33,8 +33,8 @@ def _has_data() -> bool:
 
 
 DATA = ["conference", "conference-diffuse", "conference-diffuse-gi", "statues", "statues-diffuse"]
-SCENES = ["cornell-direct", "shirley6"] + [
-    pytest.param(s, marks=[pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")]) for s in DATA]
+DATA_MARKS = [pytest.mark.data, pytest.mark.skipif(not _has_data(), reason="no data")]
+SCENES = ["cornell-direct", "shirley6"] + [pytest.param(s, marks=DATA_MARKS) for s in DATA]
 
 
 class Setup:
@@ -53,9 +53,9 @@ class Setup:
                                            self.scene.ray_offset, 0)
         self.settings = CutSettings(error=0.02, floor=0.002 * la, max_cut=1000, ray_offset=self.scene.ray_offset)
 
-    def coherent(self, block: int):
+    def coherent(self, block: int, cubemaps: bool = False):
         return coherent_lightcuts(self.points, self.materials, self.vpls, self.trees, self.tracer, self.settings,
-                                  self.width, block, return_cuts=True)
+                                  self.width, block, return_cuts=True, cubemaps=cubemaps)
 
     def brute(self):
         return brute_force(self.points, self.materials, self.vpls, self.tracer, self.scene.ray_offset)[0]
@@ -101,10 +101,16 @@ def per_pixel_errors(s: Setup, remaining: dict) -> tuple[np.ndarray, np.ndarray]
     return np.maximum(y_est, y_up - y_est), np.maximum(estimate, upper - estimate)
 
 
-@pytest.mark.parametrize("name", SCENES)
-def test_every_pixel_meets_the_lightcuts_criterion_with_per_pixel_bounds(name):
+CRITERION_CASES = ([("cornell-direct", False), ("shirley6", False)]
+                   + [pytest.param(s, False, marks=DATA_MARKS) for s in DATA]
+                   + [pytest.param(s, True, marks=DATA_MARKS) for s in ("conference", "statues")])
+
+
+@pytest.mark.parametrize("name, cubemaps", CRITERION_CASES)
+def test_every_pixel_meets_the_lightcuts_criterion_with_per_pixel_bounds(name, cubemaps):
     s = Setup(name)
-    radiance, per_point, counters = s.coherent(block=8)
+    radiance, per_point, counters = s.coherent(block=8, cubemaps=cubemaps)
+    assert (counters["cubemaps_built"] > 0) == (cubemaps and s.materials["specular"].max() > 0)
     exact = s.brute()
     key, channel_error = per_pixel_errors(s, counters["remaining"])
     p = counters["remaining"]["point"]
@@ -212,13 +218,16 @@ def test_coherent_is_deterministic_and_independent_of_workers():
     assert a.stats["table2_detected"] == b.stats["table2_detected"]
 
 
-def test_glossy_blocks_build_cubemaps_and_diffuse_ones_do_not():
-    glossy = render(load_scene("cornell-direct"), method="coherent", width=32, height=24, workers=1)
-    assert glossy.stats["cubemaps_built"] == 0  # the Cornell box is diffuse
+def test_cubemaps_only_when_asked_and_only_for_glossy_blocks():
     s = Setup("cornell-direct", 32, 24)
+    assert s.coherent(block=8, cubemaps=True)[2]["cubemaps_built"] == 0  # the Cornell box is diffuse
     shiny = [m if m.name != "white" else type(m)(m.name, m.diffuse * 0.5, np.full(3, 0.4), 50.0)
              for m in s.scene.materials]
     s.scene.materials[:] = shiny
     s.materials = material_arrays(s.scene)
-    _, _, counters = s.coherent(block=8)
-    assert counters["cubemaps_built"] > 0
+    assert render(s.scene, method="coherent", workers=1).stats["cubemaps_built"] == 0  # off in render()
+    _, _, off = s.coherent(block=8)
+    _, _, on = s.coherent(block=8, cubemaps=True)
+    assert off["cubemaps_built"] == 0 and on["cubemaps_built"] > 0
+    # Each cubemap counts its 216 cells; the cubemap can only tighten a block's glossy bound.
+    assert on["bound_evals"] >= 216 * on["cubemaps_built"]

@@ -9,7 +9,8 @@ What the cuts themselves fix (``tests/oracle.py`` reads them from the engines):
   shares its parent's representative: ``shadow_rays`` is that count, exactly.
 * Coherent Lightcuts bounds at least once, in some block or per point, every cluster that
   a point of an initial block refined or kept: ``bound_evals`` ≥ Σ over initial blocks of
-  the most such clusters of one of its points, plus a 216-cell cubemap a glossy block.
+  the most such clusters of one of its points, plus 216 cells a cubemap (built only when
+  asked, ``cubemaps=True``: at least one a glossy block).
 * Memory holds at least the clusters left on the cuts (36-byte entries) and, for a block,
   its points' estimates and running sums; times are positive and within the render's.
 """
@@ -106,7 +107,25 @@ def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, 
     _common(result, cuts, pipe)
     s, c = result.stats, cuts.counters
     assert c["blocks_refined"] > 0 and s["blocks_split"] == c["blocks_split"] > 0  # the block engine ran
-    # Initial blocks (aligned squares of the block side, >= 10 points), their points.
+    least, glossy_blocks, largest = _block_counts(pipe, cuts, block)
+    assert glossy_blocks > 0 and s["cubemaps_built"] == 0  # render() builds no cubemap
+    assert s["bound_evals"] >= least
+    # A block holds, per point, at least its index, its running sum L and one estimate per tree.
+    assert s["block_memory_bytes"] >= largest * (4 + 24 + 12 * len(pipe.trees))
+    assert s["block_memory_bytes"] < 1e8
+    # With the paper's cubemaps: one per glossy block at least, each counting its 216 cells.
+    on = pipe.coherent(block, cubemaps=True)
+    check_cuts(pipe, on)
+    least, glossy_blocks, _ = _block_counts(pipe, on, block)
+    built = on.counters["cubemaps_built"]
+    assert built >= glossy_blocks and on.counters["bound_evals"] >= least + 216 * built
+
+
+def _block_counts(pipe, cuts, block):
+    """The least bound evaluations of the cuts (per initial block of >= 10 points, the most
+    clusters one of its points kept or refined; per point of a smaller block, its own), the
+    number of initial blocks with a glossy point, and the most points of an initial block."""
+    c = cuts.counters
     x, y = pipe.pixel_xy()
     square = (y // block) * 1000 + x // block
     ids, members = np.unique(square, return_inverse=True)
@@ -116,13 +135,7 @@ def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, 
     least = sum(kept[members == b].max() for b in range(len(ids)) if counts[b] >= 10)
     least += kept[~engine].sum()  # points of small blocks run Lightcuts alone
     glossy = pipe.materials["specular"].max(axis=1)[pipe.points.material] > 0
-    glossy_blocks = len(np.unique(members[engine & glossy]))
-    assert glossy_blocks > 0 and s["cubemaps_built"] >= glossy_blocks
-    assert s["bound_evals"] >= least + 216 * s["cubemaps_built"]
-    # A block holds, per point, at least its index, its running sum L and one estimate per tree.
-    largest = counts[counts >= 10].max()
-    assert s["block_memory_bytes"] >= largest * (4 + 24 + 12 * len(pipe.trees))
-    assert s["block_memory_bytes"] < 1e8
+    return least, len(np.unique(members[engine & glossy])), counts[counts >= 10].max()
 
 
 def test_reused_says_what_came_from_the_scenes_earlier_renders(tmp_path):

@@ -20,7 +20,8 @@ PROG = "coherent-lightcuts"
 #: ``bench`` names and the scripts of the repository's ``benchmarks/`` folder they run.
 BENCHMARKS = {"table1": "paper_tables.py", "table2": "paper_tables.py", "tradeoff": "tradeoff.py",
               "scaling": "scaling.py", "convergence": "vpl_convergence.py", "peer": "peer.py",
-              "distributed": "distributed.py", "floor": "floor.py", "overhead": "overhead.py"}
+              "distributed": "distributed.py", "floor": "floor.py", "overhead": "overhead.py",
+              "cubemaps": "cubemaps.py"}
 #: Scripts that plot (matplotlib: the ``notebooks`` extra).
 PLOTTING = {"tradeoff.py", "scaling.py", "vpl_convergence.py", "peer.py"}
 

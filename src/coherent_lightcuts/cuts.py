@@ -83,13 +83,16 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10, return_cuts: bool = False, cubemaps: bool = True,
+                       min_points: int = 10, return_cuts: bool = False, cubemaps: bool = False,
                        stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
     int32: each point's cut size when it left its last block of side ≥ the level
-    (``counters["levels"]``), the data of Table II and Fig. 3.
+    (``counters["levels"]``), the data of Table II and Fig. 3. ``cubemaps``: also bound the
+    glossy lobe of a block by the paper's per-block cubemap (``benchmarks/cubemaps.py``: on
+    the glossy scenes it barely changes the cuts and costs time, hence off; ``render()``
+    never builds them).
     """
     row, col = np.divmod(points.pixel, width)
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
