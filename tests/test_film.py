@@ -155,8 +155,8 @@ def test_write_stats_rejects_other_objects_and_keeps_the_old_file(tmp_path):
 
 @pytest.mark.parametrize("mask", [0o022, 0o077])
 def test_written_files_get_the_mode_of_any_new_file(tmp_path, mask):
-    """The atomic write goes through a private temporary file (mode 0600); what lands must
-    have the mode the umask gives a new file, as any other program's output would."""
+    """The atomic write goes through a temporary file; what lands must have the mode the
+    umask gives a new file, as any other program's output would."""
     import os
     import stat
 
@@ -216,3 +216,19 @@ def test_render_result_summary_names_indirect_vpls_and_brute_force():
     assert brute.summary().startswith("brute 4x3: 1,000 VPLs, ") and "mean cut" not in brute.summary()
     gi = dataclasses.replace(scene, render=dataclasses.replace(scene.render, indirect_vpls=50))
     assert "1,050 VPLs (50 indirect), mean cut" in render(gi, "coherent", width=4, height=3, workers=1).summary()
+
+
+def test_writing_never_changes_the_umask(tmp_path, monkeypatch):
+    """The umask is process-wide: setting it to read it (and back) would give the files that
+    other threads create meanwhile the wrong mode."""
+    import os
+
+    def refuse(mask):
+        raise AssertionError("os.umask called")
+
+    monkeypatch.setattr(os, "umask", refuse)
+    image = np.full((2, 3, 3), 0.5, np.float32)
+    film.write_exr(tmp_path / "a.exr", image)
+    film.write_png(tmp_path / "a.png", image)
+    film.write_stats(tmp_path / "a.json", {"x": 1})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]

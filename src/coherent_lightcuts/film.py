@@ -1,42 +1,18 @@
 """Image and statistics output: EXR (OpenEXR), PNG previews and JSON (colour-science).
 
-Every file is written to a temporary name beside its target and renamed into place, so an
-interrupted render leaves any existing output intact.
+Every file is written whole or not at all (``atomic.replacing``), so an interrupted render
+leaves any existing output intact.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from . import color
-
-
-@contextmanager
-def _atomic(path: str | os.PathLike, suffix: str):
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"{path}: the folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600, else: the mode of any new file
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0)  # the only way to read it is to set it
-    os.umask(mask)
-    return mask
+from .atomic import replacing
 
 
 def _rgb(image) -> np.ndarray:
@@ -52,7 +28,7 @@ def write_exr(path, image) -> None:
 
     pixels = np.ascontiguousarray(_rgb(image), dtype=np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with _atomic(path, ".exr") as tmp:
+    with replacing(path, ".exr") as tmp:
         OpenEXR.File(header, {"RGB": pixels}).write(tmp)
 
 
@@ -89,7 +65,7 @@ def write_png(path, image, exposure: float | None = None) -> None:
     # Quantise here, rounding: colour.write_image truncates (1.0 would come out as 254).
     pixels = np.round(to_srgb(image, exposure) * 255).astype(np.uint8)
     h, w = pixels.shape[:2]
-    with _atomic(path, ".png") as tmp:
+    with replacing(path, ".png") as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None or not out.open(tmp, oiio.ImageSpec(w, h, 3, oiio.UINT8)):
             raise OSError(f"{path}: cannot write a PNG: {oiio.geterror().strip()}")
@@ -125,11 +101,11 @@ def write_stats(path, stats: dict) -> None:
             return v.tolist()
         raise TypeError(f"cannot write {type(v).__name__} to JSON")
 
-    with _atomic(path, ".json") as tmp:
+    with replacing(path, ".json") as tmp:
         Path(tmp).write_text(json.dumps(stats, indent=2, sort_keys=True, default=plain) + "\n")
 
 
 def write_text(path, text: str) -> None:
     """A text file (a scene file, say), UTF-8, written atomically as every output is."""
-    with _atomic(path, Path(path).suffix or ".txt") as tmp:
+    with replacing(path, Path(path).suffix or ".txt") as tmp:
         Path(tmp).write_text(text, encoding="utf-8")

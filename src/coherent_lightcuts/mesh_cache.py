@@ -8,8 +8,8 @@ the parse also read (an OBJ's MTL libraries, found or not) with their sizes and 
 changed file, a changed or new MTL file, or an upgrade misses. The folder is ``$COHERENT_LIGHTCUTS_CACHE`` if set, else the platform's
 user cache folder (``platformdirs``), ``meshes/`` inside it.
 
-* Writers never leave a partial entry: each writes a temporary file in the folder and
-  renames it into place (atomic), so concurrent loads of one scene are safe.
+* Writers never leave a partial entry (``atomic.replacing``), so concurrent loads of one
+  scene are safe.
 * A corrupt or truncated entry (bad zip CRC, missing or inconsistent arrays, another key)
   is ignored, and the file parsed and the entry rewritten.
 * A folder that cannot be written degrades to no cache, with one ``CacheWarning``.
@@ -20,12 +20,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import replacing
 
 ENV_VAR = "COHERENT_LIGHTCUTS_CACHE"
 
@@ -106,19 +107,10 @@ class MeshCache:
         the other files the parse read (``depends``; missing ones count too)."""
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".", suffix=".npz.tmp")
-        except OSError as e:
-            _warn_once(self.folder, e)
-            return
-        try:
-            with os.fdopen(fd, "wb") as out:
+            with replacing(self._path(key), ".npz.tmp") as tmp, open(tmp, "wb") as out:
                 np.savez(out, depends=np.array(json.dumps([_stat(Path(d)) for d in depends])), **_pack(value, key))
-            os.replace(tmp, self._path(key))
         except OSError as e:
             _warn_once(self.folder, e)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
 
 def _stat(file: Path) -> list:

@@ -1,0 +1,43 @@
+"""Files written whole or not at all: to a temporary name beside the target, then renamed.
+
+An interrupted writer (Ctrl-C, a full disk, a crash) leaves any existing file intact and no
+partial one, and two writers of one target leave one of their files, complete. Used for
+every output file (``film.py``) and the mesh cache's entries (``mesh_cache.py``).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def replacing(path: str | os.PathLike, suffix: str):
+    """Yields a temporary file's name beside ``path`` (ending in ``suffix``) to write; on a
+    normal exit it replaces ``path``, on an exception it is removed."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{path}: the folder {path.parent} does not exist")
+    tmp = _new_file(path.parent, f".{path.stem}-", suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _new_file(folder: Path, prefix: str, suffix: str) -> str:
+    """Creates an empty file of a new name in ``folder`` with the mode the umask gives any new
+    file (the kernel applies it: reading the umask means setting it, which races with other
+    threads creating files, and mkstemp's 0600 would stay on the output)."""
+    for _ in range(100):
+        name = folder / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return str(name)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{folder}: no free temporary name")
