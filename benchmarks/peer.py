@@ -15,7 +15,9 @@ per-point relative error as in ``tradeoff.py``. Times: wall seconds of the rende
 process, with ``--workers`` threads for ours and as many Dr.Jit threads for
 Mitsuba (default 1 each, the paper's single-core setting); Mitsuba's kernels are compiled
 once in a warm-up before the timed renders (``time_compile_s``: that warm-up), and its
-scene load (BVH build) is reported apart, as our scene loading is excluded.
+scene load (BVH build) is reported apart. Ours are warm alike: the brute-force render
+builds the scene's BVH, light trees, gather points and L_a, which the later renders of the
+same scene reuse (``stats["reused"]``), so both sides' timed renders exclude their BVH.
 
 Mitsuba's emitters: ``native`` (omni as ``point``, directional as ``directional``, each
 with ``sampling_weight`` = power; oriented VPLs in one Python emitter, Mitsuba having no
