@@ -9,10 +9,9 @@
 
 namespace clc {
 
+// Places `value` at `hole` or above it, moving smaller ancestors down.
 template <typename T, typename Less>
-void heap_push(std::vector<T>& h, const T& value, Less less) {
-    std::size_t hole = h.size();
-    h.emplace_back();
+void sift_up(std::vector<T>& h, std::size_t hole, const T& value, Less less) {
     while (hole > 0) {
         const std::size_t parent = (hole - 1) / 2;
         if (!less(h[parent], value)) break;
@@ -20,6 +19,13 @@ void heap_push(std::vector<T>& h, const T& value, Less less) {
         hole = parent;
     }
     h[hole] = value;
+}
+
+template <typename T, typename Less>
+void heap_push(std::vector<T>& h, const T& value, Less less) {
+    const std::size_t hole = h.size();
+    h.emplace_back();
+    sift_up(h, hole, value, less);
 }
 
 // Removes and returns the largest element (h must not be empty).
@@ -44,13 +50,7 @@ T heap_pop(std::vector<T>& h, Less less) {
         h[hole] = h[child - 1];
         hole = child - 1;
     }
-    while (hole > 0) {
-        const std::size_t parent = (hole - 1) / 2;
-        if (!less(h[parent], value)) break;
-        h[hole] = h[parent];
-        hole = parent;
-    }
-    h[hole] = value;
+    sift_up(h, hole, value, less);
     return top;
 }
 
