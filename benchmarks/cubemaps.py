@@ -24,11 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from coherent_lightcuts import load_scene
-from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts
+from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, floor_fraction
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
-from coherent_lightcuts.visibility import Tracer
 
 SCENES = ["conference", "statues"]
 RESULTS = Path(__file__).parent / "results"
@@ -40,15 +39,15 @@ FIELDS = ["scene", "width", "height", "cubemaps", "time_s", "bound_evals", "cube
 def prepare(name: str, width: int, height: int):
     scene = load_scene(name).with_resolution(width, height)
     r = scene.render
-    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
+    tracer = scene.tracer()
     points, _ = camera_hits(scene, tracer)
     materials = material_arrays(scene)
     vpls = scene.vpls(seed=r.seed)
     trees = build_light_trees(vpls, seed=r.seed)
     la = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, r.seed,
                                        min_distance=r.min_distance)
-    settings = CutSettings(error=r.error, floor=r.error / 10 * la, max_cut=r.max_cut, ray_offset=scene.ray_offset,
-                           min_distance=r.min_distance)
+    settings = CutSettings(error=r.error, floor=floor_fraction(r.error) * la, max_cut=r.max_cut,
+                           ray_offset=scene.ray_offset, min_distance=r.min_distance)
     return scene, (points, materials, vpls, trees, tracer, settings, width, r.block)
 
 

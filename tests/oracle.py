@@ -32,7 +32,7 @@ from functools import cached_property
 import numpy as np
 
 from coherent_lightcuts import _core, bounds, color, tolerances
-from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, lightcuts
+from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, floor_fraction as floor_fraction_of, lightcuts
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
@@ -103,7 +103,7 @@ class Pipeline:
         if adaptation_luminance is None:
             adaptation_luminance = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset,
                                                                  seed, min_distance=min_distance)
-        pipe = cls(scene, seed, error, max_cut, error / 10 if floor_fraction is None else floor_fraction,
+        pipe = cls(scene, seed, error, max_cut, floor_fraction_of(error, floor_fraction),
                    adaptation_luminance, tracer, points, direct, materials, vpls, build_light_trees(vpls, seed=seed),
                    min_distance)
         pipe.source = source

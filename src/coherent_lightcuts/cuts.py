@@ -39,6 +39,15 @@ class CutSettings:
     min_distance: float = 0.0
 
 
+#: f / a, the threshold's floor f·L_a as a share of the error when none is given (DESIGN.md §5).
+FLOOR_PER_ERROR = 0.1
+
+
+def floor_fraction(error: float, given: float | None = None) -> float:
+    """f: ``given``, else the default a/10."""
+    return error * FLOOR_PER_ERROR if given is None else given
+
+
 #: Block sides of Table II.
 TABLE2_SIDES = (16, 8, 4, 2)
 

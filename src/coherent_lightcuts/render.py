@@ -19,7 +19,7 @@ import numpy as np
 
 from . import color, tiles
 from .coherence import coherence_statistics, optimal_shares
-from .cuts import CutSettings
+from .cuts import CutSettings, floor_fraction as cuts_floor_fraction
 from .gather import GatherPoints, camera_hits
 from .result import RenderResult
 from .scene import CORE_INT_MAX, METHODS, RenderSettings, Scene
@@ -216,7 +216,7 @@ def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpl
             "adaptation_luminance", key,
             lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed,
                                                   min_distance=min_distance), keep=8)
-    f = error / 10 if floor_fraction is None else floor_fraction
+    f = cuts_floor_fraction(error, floor_fraction)
     cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=settings.max_cut,
                       ray_offset=scene.ray_offset, min_distance=min_distance)
     extra.update(error=error, max_cut=settings.max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)

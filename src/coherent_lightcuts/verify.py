@@ -44,6 +44,7 @@ import numpy as np
 from scipy import stats as scistats
 
 from . import color
+from .cuts import FLOOR_PER_ERROR
 from .gather import GatherPoints
 from .reference import brute_force
 from .visibility import Tracer
@@ -57,7 +58,7 @@ BOOTSTRAP_RESAMPLES = 9999
 
 def floor_luminance(error: float, floor_fraction: float, adaptation_luminance: float) -> float:
     """The floor term (f/a)·L_a of e's denominator (L_a/10 at a = 0, see the module doc)."""
-    ratio = floor_fraction / error if error > 0 else 0.1
+    ratio = floor_fraction / error if error > 0 else FLOOR_PER_ERROR
     return ratio * adaptation_luminance
 
 
