@@ -20,6 +20,11 @@ freshly loaded scene, which has none of them cached). The split of each render's
 * ``bounds``: error bounds, coherence tests, block splits and re-estimation;
 * ``bookkeeping``: everything else in the tiles (heaps, cut updates, the Python wave loop).
 
+What the goal leaves for the core: ``goal × floor − setup − trace``, the time left for
+shading, bounds and bookkeeping once the render has built its scene and traced its rays
+(at its own rays/s), against what they take now (``core``), in seconds and nanoseconds a
+shadow ray; the second table of floor.md. Where it is negative, no core reaches the goal.
+
 Before a row is reported, both images are checked against brute force on every
 ``--stride``-th pixel: each pixel within its error bound (the sum over its cut of
 max(L̂, U − L̂)), which a wrong cut or a wrong estimate would break.
@@ -145,6 +150,12 @@ def split(stats: dict) -> dict:
             "bookkeeping_s": max(0.0, stats["time_total_s"] - setup - trace - shading - bounds)}
 
 
+def core_budget(row: dict) -> dict:
+    """The core's time now and what the goal leaves for it (seconds; may be negative)."""
+    core = row["shading_s"] + row["bounds_s"] + row["bookkeeping_s"]
+    return {"core_s": core, "core_budget_s": row["goal"] * row["floor_s"] - row["setup_s"] - row["trace_s"]}
+
+
 def fresh(name: str, width: int, height: int):
     """The scene as loaded, with its VPLs: nothing derived from it yet (a scene keeps its
     tracer, trees, gather points and L_a for its next render, which would then skip them)."""
@@ -179,6 +190,7 @@ def measure(name: str, width: int, height: int, workers: int, repeat: int, strid
             "render_rays_per_s": s["shadow_rays"] / max(s["time_trace_s"], 1e-12),
             **split(s),
         })
+        rows[-1].update(core_budget(rows[-1]))
     lc, coh = rows
     coh["coh_over_lc"] = coh["time_s"] / lc["time_s"]
     lc["coh_over_lc"] = ""
@@ -187,7 +199,7 @@ def measure(name: str, width: int, height: int, workers: int, repeat: int, strid
 
 FIELDS = ["scene", "width", "height", "method", "time_s", "floor_s", "ratio", "goal", "coh_over_lc", "shadow_rays",
           "cut_mean", "floor_bvh_s", "floor_trace_s", "floor_rays_per_s", "render_rays_per_s", "setup_s", "trace_s",
-          "shading_s", "bounds_s", "bookkeeping_s"]
+          "shading_s", "bounds_s", "bookkeeping_s", "core_s", "core_budget_s"]
 
 
 def write(rows: list[dict], args, load: str) -> None:
@@ -209,6 +221,16 @@ def write(rows: list[dict], args, load: str) -> None:
                      f"{r['ratio']:.2f} | ≤ {r['goal']} | {ratio} | {r['shadow_rays'] / 1e6:.2f} M | {r['cut_mean']:.1f} | "
                      + " | ".join(f"{r[k] / t:.0%}" for k in ("setup_s", "trace_s", "shading_s", "bounds_s",
                                                             "bookkeeping_s")) + " |")
+    lines += ["", "What the goal leaves for the core (shading, bounds, bookkeeping): goal × floor − setup − trace, "
+              "against its time now; per shadow ray of the render.", "",
+              "| scene | size | method | core now (s) | goal leaves (s) | now (ns/ray) | goal leaves (ns/ray) | "
+              "core × faster needed |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        core, budget, ns = r["core_s"], r["core_budget_s"], 1e9 / max(r["shadow_rays"], 1)
+        need = f"{core / budget:.1f}" if budget > 0 else "no core reaches it"
+        lines.append(f"| {r['scene']} | {r['width']}×{r['height']} | {r['method']} | {core:.2f} | {budget:.2f} | "
+                     f"{core * ns:.0f} | {budget * ns:.0f} | {need} |")
     (args.out / "floor.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
