@@ -199,28 +199,31 @@ void CoherentTile::record_built(const Block& b, int64_t child_side) {
 // The block's points leave it: finished (active = false) or continuing as per-point
 // Lightcuts. Their cut keeps the block's clusters with their own estimates. A finished
 // point's error under the block bound U_B is within its T (E <= T(min L)) except for glossy
-// clusters whose E came from per-point bounds (tight): those get the point's own bound. A
-// continuing point gets every cluster with its error under U_B, a bound on its own, which
-// it evaluates only for the clusters that come first (LightcutsTile::seed).
+// clusters whose E came from per-point bounds (tight): those get the point's own bound. The
+// other clusters stay in one SharedCut of the block (by E, with the block's estimates), which
+// a continuing point reads from, evaluating its own bound only for the clusters that come
+// first (LightcutsTile::refine): no per-point copy of the block's cut.
 void CoherentTile::hand_off(Block& b, bool active) {
     record_built(b, 1);
     const std::size_t n = b.pts.size();
+    auto shared = std::make_shared<SharedCut>();
+    shared->points = n;
+    shared->clusters.reserve(b.heap.size());
+    for (const Entry& e : b.heap)
+        if (active || !e.tight) shared->clusters.push_back({e.error, e.node, e.upper, e.slot});
+    std::sort(shared->clusters.begin(), shared->clusters.end(),
+              [](const SharedCut::Cluster& a, const SharedCut::Cluster& c) {
+                  return a.error > c.error || (a.error == c.error && a.node > c.node);
+              });
+    shared->mgv = std::move(b.mgv);  // the block ends here
+    std::shared_ptr<const SharedCut> view;  // none for a cut without such clusters
+    if (!shared->clusters.empty()) view = shared;
     for (std::size_t k = 0; k < n; ++k) {
-        const std::size_t i = b.pts[k];
-        const double* L = &b.L[3 * k];
-        std::vector<CutEntry> heap, loose;
-        loose.reserve(b.heap.size());
-        for (const Entry& e : b.heap) {
-            const Vec3 mgv = b.mgv[e.slot * n + k];
-            if (e.tight && !active) {
-                heap.push_back(cuts_.entry(i, e.node, mgv));
-            } else {
-                const Vec3 intensity = cuts_.forest()[e.node].intensity;
-                const float est = dot(mgv * intensity, params_.luminance);
-                loose.push_back({error_key(est, dot(e.upper, params_.luminance)), e.node, mgv, e.upper});
-            }
-        }
-        cuts_.seed(i, std::move(heap), std::move(loose), L, b.cut, active);
+        std::vector<CutEntry> heap;
+        if (!active)
+            for (const Entry& e : b.heap)
+                if (e.tight) heap.push_back(cuts_.entry(b.pts[k], e.node, shared->mgv[e.slot * n + k]));
+        cuts_.seed(b.pts[k], std::move(heap), view, static_cast<uint32_t>(k), &b.L[3 * k], b.cut, active);
     }
     if (active) stats_.points_handed_off += static_cast<int64_t>(n);
 }

@@ -9,6 +9,7 @@
 #include <map>
 #include <stdexcept>
 #include <string>
+#include <unordered_set>
 
 namespace clc {
 
@@ -172,13 +173,14 @@ CutCounters LightcutsTile::counters() const {
 
 void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_push(st.heap, e); }
 
-void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::vector<CutEntry> loose, const double L[3],
-                         int32_t cut, bool active) {
+void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_ptr<const SharedCut> shared,
+                         uint32_t member, const double L[3], int32_t cut, bool active) {
     PointState& st = state_[i];
     st.heap = std::move(heap);
     std::make_heap(st.heap.begin(), st.heap.end());
-    st.loose = std::move(loose);
-    std::make_heap(st.loose.begin(), st.loose.end());
+    st.shared = std::move(shared);
+    st.member = member;
+    st.next = 0;
     for (int c = 0; c < 3; ++c) st.L[c] = L[c];
     st.cut = cut;
     st.count = 0;
@@ -188,6 +190,13 @@ void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::vector<
         sampled([&] { refine(i); });
         counters_.points_s += seconds_since(t0);
     }
+}
+
+// The point's error bound of a shared cluster under the block's U_B, with its own estimate
+// (what its results report of a cluster it never evaluated its own bound of).
+CutEntry LightcutsTile::shared_entry(const PointState& st, const SharedCut::Cluster& c) const {
+    const Vec3 mgv = st.shared->mgv_of(c, st.member);
+    return {error_key(luminance(mgv * forest_[c.node].intensity), luminance(c.upper)), c.node, mgv, c.upper};
 }
 
 // Point i starts from the tree roots; it refines once their rays are answered (at once if
@@ -275,15 +284,17 @@ void LightcutsTile::refine(std::size_t i) {
     double L_hi[3] = {st.L[0], st.L[1], st.L[2]};  // the estimate if every ray in flight is unoccluded
     bool waiting = false;
     CutEntry pending{-INFINITY, -1, {}, {}};  // the largest error bound a cluster in flight may get
-    while (!st.heap.empty() || !st.loose.empty()) {
-        if (!st.loose.empty() && (st.heap.empty() || st.heap.front() < st.loose.front())) {
-            // A loose key first: the point's own bound decides, unless the point is done
-            // even at the loose key (every key is at most its loose one).
-            const CutEntry l = st.loose.front();
-            if (!waiting && done(st, l.key)) break;
-            heap_pop(st.loose);
-            push(st, entry(i, l.node, l.mgv));
-            continue;
+    while (!st.heap.empty() || shared_left(st) > 0) {
+        if (shared_left(st) > 0) {
+            const SharedCut::Cluster& c = st.shared->clusters[st.next];
+            if (st.heap.empty() || st.heap.front() < CutEntry{c.error, c.node, {}, {}}) {
+                // A shared cluster first: the point's own bound decides, unless the point is
+                // done even at E (which bounds it).
+                if (!waiting && done(st, c.error)) break;
+                push(st, entry(i, c.node, st.shared->mgv_of(c, st.member)));
+                if (++st.next == st.shared->clusters.size()) st.shared.reset();
+                continue;
+            }
         }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
@@ -425,13 +436,16 @@ void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, con
 
 void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree,
                               std::vector<int32_t>& node) const {
-    for (std::size_t i = 0; i < state_.size(); ++i)
-        for (const auto* heap : {&state_[i].heap, &state_[i].loose})
-            for (const CutEntry& e : *heap) {
-                point.push_back(static_cast<int32_t>(i));
-                tree.push_back(forest_.tree_of(e.node));
-                node.push_back(forest_.local(e.node));
-            }
+    const auto add = [&](std::size_t i, int32_t id) {
+        point.push_back(static_cast<int32_t>(i));
+        tree.push_back(forest_.tree_of(id));
+        node.push_back(forest_.local(id));
+    };
+    for (std::size_t i = 0; i < state_.size(); ++i) {
+        const PointState& st = state_[i];
+        for (const CutEntry& e : st.heap) add(i, e.node);
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(i, st.shared->clusters[k].node);
+    }
 }
 
 void LightcutsTile::radiance(double* out) const {
@@ -442,13 +456,15 @@ void LightcutsTile::radiance(double* out) const {
 void LightcutsTile::error_bound(double* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) {
         double e[3] = {0, 0, 0};
-        for (const auto* heap : {&state_[i].heap, &state_[i].loose})
-            for (const CutEntry& h : *heap) {
-                const Vec3 est = h.mgv * forest_[h.node].intensity;
-                e[0] += fmax(est.x, h.upper.x - est.x);
-                e[1] += fmax(est.y, h.upper.y - est.y);
-                e[2] += fmax(est.z, h.upper.z - est.z);
-            }
+        const auto add = [&](const CutEntry& h) {
+            const Vec3 est = h.mgv * forest_[h.node].intensity;
+            e[0] += fmax(est.x, h.upper.x - est.x);
+            e[1] += fmax(est.y, h.upper.y - est.y);
+            e[2] += fmax(est.z, h.upper.z - est.z);
+        };
+        const PointState& st = state_[i];
+        for (const CutEntry& h : st.heap) add(h);
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(shared_entry(st, st.shared->clusters[k]));
         for (int c = 0; c < 3; ++c) out[3 * i + c] = e[c];
     }
 }
@@ -460,7 +476,10 @@ void LightcutsTile::cut_size(int32_t* out) const {
 void LightcutsTile::largest_error(float* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) {
         const PointState& st = state_[i];
-        out[i] = fmax(st.heap.empty() ? 0.f : st.heap.front().key, st.loose.empty() ? 0.f : st.loose.front().key);
+        float largest = st.heap.empty() ? 0.f : st.heap.front().key;
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k)
+            largest = fmax(largest, shared_entry(st, st.shared->clusters[k]).key);
+        out[i] = largest;
     }
 }
 
@@ -473,8 +492,11 @@ std::size_t LightcutsTile::memory_bytes() const {
                         receivers_.capacity() * sizeof(Receiver) + (owns_forest_ ? forest_.memory_bytes() : 0) +
                         (records_.capacity() + answered_.capacity()) * sizeof(InFlight) +
                         (active_.capacity() + visiting_.capacity()) * sizeof(uint32_t);
-    for (const PointState& s : state_)
-        bytes += (s.heap.capacity() + s.loose.capacity()) * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
+    std::unordered_set<const SharedCut*> shared;
+    for (const PointState& s : state_) {
+        bytes += s.heap.capacity() * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
+        if (s.shared && shared.insert(s.shared.get()).second) bytes += s.shared->memory_bytes();
+    }
     return bytes + (own_rays_.origin.capacity() + own_rays_.direction.capacity() + own_rays_.tfar.capacity()) *
                        sizeof(float);
 }

@@ -93,6 +93,26 @@ inline bool operator<(const CutEntry& a, const CutEntry& b) {
 // The error bound max(L^, Y(U) - L^) of an estimate of luminance `est` (paper eq. 6).
 inline float error_key(float est, float upper) { return fmax(est, upper - est); }
 
+// A block's cut as its points take it over (Coherent Lightcuts' hand-off), shared by them
+// and read-only: the block's clusters by decreasing (E, node), E bounding every point's own
+// error bound of the cluster, and every point's estimates. A point evaluates its own bound of
+// a cluster only when the cluster comes first (LightcutsTile::refine).
+struct SharedCut {
+    struct Cluster {
+        float error;      // E, luminance
+        int32_t node;     // global node id
+        Vec3 upper;       // U_B (RGB)
+        uint32_t slot;    // its estimates: mgv[slot * points + k] for the block's point k
+    };
+    std::vector<Cluster> clusters;
+    std::vector<Vec3> mgv;
+    std::size_t points = 0;
+    Vec3 mgv_of(const Cluster& c, uint32_t k) const { return mgv[c.slot * points + k]; }
+    std::size_t memory_bytes() const {
+        return sizeof(*this) + clusters.capacity() * sizeof(Cluster) + mgv.capacity() * sizeof(Vec3);
+    }
+};
+
 class LightcutsTile {
 public:
     // `roots`: start every point from the cut of the tree roots; otherwise points are idle
@@ -109,12 +129,12 @@ public:
 
     // Starts point i from the cut of the tree roots (its rays join the current wave).
     void start(std::size_t i);
-    // Gives point i a cut to continue from (or to keep, if !active), in any order: `heap`
-    // with the point's own error bounds, `loose` with keys that bound them from above (a
-    // block's), evaluated for the point only if one comes first. An active point refines at
-    // once: its rays join the current wave.
-    void seed(std::size_t i, std::vector<CutEntry> heap, std::vector<CutEntry> loose, const double L[3],
-              int32_t cut, bool active);
+    // Gives point i a cut to continue from (or to keep, if !active): `heap` with the point's
+    // own error bounds, in any order, and the clusters of `shared` (the point is its
+    // `member`-th point), whose own bounds are evaluated only if they come first. An active
+    // point refines at once: its rays join the current wave.
+    void seed(std::size_t i, std::vector<CutEntry> heap, std::shared_ptr<const SharedCut> shared, uint32_t member,
+              const double L[3], int32_t cut, bool active);
 
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
@@ -179,7 +199,8 @@ private:
         uint32_t first = 0, count = 0;  // its clusters in flight: records_[first, first + count)
         bool active = false;
         std::vector<CutEntry> heap;
-        std::vector<CutEntry> loose;    // keys above the point's own bounds (see seed)
+        std::shared_ptr<const SharedCut> shared;  // clusters not yet on the heap: from `next` on
+        uint32_t member = 0, next = 0;
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
@@ -196,6 +217,11 @@ private:
     void refine(std::size_t i);                          // as far as the answers allow
     bool send(std::size_t i, int32_t node);              // a new representative's ray
     void push(PointState& st, const CutEntry& e);
+    // The shared clusters a point has not taken yet, and the point's error of each under U_B.
+    static std::size_t shared_left(const PointState& st) {
+        return st.shared ? st.shared->clusters.size() - st.next : 0;
+    }
+    CutEntry shared_entry(const PointState& st, const SharedCut::Cluster& c) const;
     float luminance(Vec3 c) const { return dot(c, params_.luminance); }
     float luminance(const double* c) const;
 
