@@ -64,11 +64,20 @@ uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node
         dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
         tfar = fmax(0.f, len - ray_offset);
     }
-    const auto index = static_cast<uint32_t>(rays.tfar.size());
-    for (float v : {origin.x, origin.y, origin.z}) rays.origin.push_back(v);
-    for (float v : {dir.x, dir.y, dir.z}) rays.direction.push_back(v);
-    rays.tfar.push_back(tfar);
-    return index;
+    return rays.push(origin, dir, tfar);
+}
+
+void ShadowRays::grow() {
+    const std::size_t capacity = std::max<std::size_t>(4096, 2 * capacity_);
+    const auto moved = [&](std::unique_ptr<float[]>& old, std::size_t width) {
+        std::unique_ptr<float[]> fresh(new float[width * capacity]);
+        std::copy(old.get(), old.get() + width * size_, fresh.get());
+        old = std::move(fresh);
+    };
+    moved(origin_, 3);
+    moved(direction_, 3);
+    moved(tfar_, 1);
+    capacity_ = capacity;
 }
 
 LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, const std::vector<Tree>& trees,
@@ -497,8 +506,7 @@ std::size_t LightcutsTile::memory_bytes() const {
         bytes += s.heap.capacity() * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);
         if (s.shared && shared.insert(s.shared.get()).second) bytes += s.shared->memory_bytes();
     }
-    return bytes + (own_rays_.origin.capacity() + own_rays_.direction.capacity() + own_rays_.tfar.capacity()) *
-                       sizeof(float);
+    return bytes + own_rays_.memory_bytes();
 }
 
 }  // namespace clc

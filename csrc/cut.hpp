@@ -36,10 +36,31 @@ struct CutParams {
     Vec3 luminance;         // weights of Y = w . RGB
 };
 
-struct ShadowRays {
-    std::vector<float> origin, direction, tfar;
-    std::size_t size() const { return tfar.size(); }
-    void clear() { origin.clear(); direction.clear(); tfar.clear(); }
+// A wave's shadow rays as embreex reads them: origins and directions (n, 3), tfar (n,). The
+// buffers are kept across waves and a ray is appended with one capacity check (seven
+// std::vector push_backs, each with its own, were half the cost of setting up a ray).
+class ShadowRays {
+public:
+    std::size_t size() const { return size_; }
+    void clear() { size_ = 0; }
+    uint32_t push(Vec3 o, Vec3 d, float far) {  // returns the ray's index in the wave
+        if (size_ == capacity_) grow();
+        float* const po = origin_.get() + 3 * size_;
+        float* const pd = direction_.get() + 3 * size_;
+        po[0] = o.x, po[1] = o.y, po[2] = o.z;
+        pd[0] = d.x, pd[1] = d.y, pd[2] = d.z;
+        tfar_[size_] = far;
+        return static_cast<uint32_t>(size_++);
+    }
+    const float* origin() const { return origin_.get(); }
+    const float* direction() const { return direction_.get(); }
+    const float* tfar() const { return tfar_.get(); }
+    std::size_t memory_bytes() const { return 7 * capacity_ * sizeof(float); }
+
+private:
+    void grow();
+    std::unique_ptr<float[]> origin_, direction_, tfar_;
+    std::size_t size_ = 0, capacity_ = 0;
 };
 
 // Throws std::invalid_argument unless `count` answers were given for the `rays` of the wave.

@@ -517,9 +517,9 @@ private:
         last_rays_ = r.size();
         const auto p = static_cast<py::ssize_t>(r.size());
         py::dict out;
-        out["origin"] = py::array_t<float>({p, py::ssize_t(3)}, r.origin.data());
-        out["direction"] = py::array_t<float>({p, py::ssize_t(3)}, r.direction.data());
-        out["tfar"] = py::array_t<float>({p}, r.tfar.data());
+        out["origin"] = py::array_t<float>({p, py::ssize_t(3)}, r.origin());
+        out["direction"] = py::array_t<float>({p, py::ssize_t(3)}, r.direction());
+        out["tfar"] = py::array_t<float>({p}, r.tfar());
         return out;
     }
 
