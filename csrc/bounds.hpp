@@ -141,10 +141,6 @@ inline bool needs_rescale(const Box& b) {
 // four overlap. Boxes that need rescaling take the scalar path.
 inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], float out[4]) {
 #if defined(__SSE2__) || defined(_M_X64)
-    if (needs_rescale(*box[0]) || needs_rescale(*box[1]) || needs_rescale(*box[2]) || needs_rescale(*box[3])) {
-        for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
-        return;
-    }
     const auto lanes = [](float a, float b, float c, float d) { return _mm_set_ps(d, c, b, a); };
     const auto coord = [&](int which, int c) {  // which: 0 lo, 1 hi; c: x, y, z
         const auto v = [&](int k) { const Vec3& p = which ? box[k]->hi : box[k]->lo; return c == 0 ? p.x : c == 1 ? p.y : p.z; };
@@ -153,6 +149,21 @@ inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], flo
     const auto col = [&](int i) { return lanes(f[0]->col[i], f[1]->col[i], f[2]->col[i], f[3]->col[i]); };
     const __m128 lx = coord(0, 0), ly = coord(0, 1), lz = coord(0, 2);
     const __m128 hx = coord(1, 0), hy = coord(1, 1), hz = coord(1, 2);
+    {
+        // needs_rescale() of the four boxes, lane by lane (the largest |coordinate| is the
+        // same whatever the order of the max): any of them takes the scalar path.
+        const __m128 sign = _mm_set1_ps(-0.f);
+        const auto abs = [&](__m128 v) { return _mm_andnot_ps(sign, v); };
+        const __m128 m = _mm_max_ps(_mm_max_ps(_mm_max_ps(abs(lx), abs(hx)), _mm_max_ps(abs(ly), abs(hy))),
+                                    _mm_max_ps(abs(lz), abs(hz)));
+        const __m128 odd = _mm_or_ps(_mm_cmplt_ps(m, _mm_set1_ps(1e-15f)), _mm_cmpgt_ps(m, _mm_set1_ps(1e15f)));
+        const __m128 rescale = _mm_and_ps(_mm_and_ps(_mm_cmpgt_ps(m, _mm_setzero_ps()), odd),
+                                          _mm_cmplt_ps(m, _mm_set1_ps(INFINITY)));
+        if (_mm_movemask_ps(rescale)) [[unlikely]] {
+            for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
+            return;
+        }
+    }
     // project(b, u): (min(u.x lo.x, u.x hi.x) + min(u.y lo.y, u.y hi.y)) + min(u.z lo.z, u.z hi.z)
     const auto project = [&](__m128 ux, __m128 uy, __m128 uz, __m128& lo, __m128& hi) {
         const __m128 x0 = _mm_mul_ps(ux, lx), x1 = _mm_mul_ps(ux, hx);

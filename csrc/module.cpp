@@ -323,7 +323,8 @@ py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
     return out;
 }
 
-py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& box_max, const py::array& axis) {
+py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& box_max, const py::array& axis,
+                                    bool four) {
     py::dict d;
     d["box_min"] = box_min;
     d["box_max"] = box_max;
@@ -334,8 +335,21 @@ py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& b
     const float* ax = field<float>(d, "argument", "axis", {-1, 3}, c);
     py::array_t<float> out(c);
     float* o = out.mutable_data();
-    for (py::ssize_t k = 0; k < c; ++k)
-        o[k] = box_cos_bound({load3(lo + 3 * k), load3(hi + 3 * k)}, load3(ax + 3 * k));
+    py::ssize_t k = 0;
+    for (; four && k + 4 <= c; k += 4) {  // as the Lightcuts engine bounds two children
+        Box b[4];
+        Frame f[4];
+        const Box* bp[4];
+        const Frame* fp[4];
+        for (int j = 0; j < 4; ++j) {
+            b[j] = {load3(lo + 3 * (k + j)), load3(hi + 3 * (k + j))};
+            f[j] = frame(load3(ax + 3 * (k + j)));
+            bp[j] = &b[j];
+            fp[j] = &f[j];
+        }
+        box_cos_bound4(bp, fp, o + k);
+    }
+    for (; k < c; ++k) o[k] = box_cos_bound({load3(lo + 3 * k), load3(hi + 3 * k)}, load3(ax + 3 * k));
     return out;
 }
 
@@ -673,7 +687,9 @@ the pairs (``all_pairs`` output) whose shadow ray is not occluded ((p,) bool).)d
             R"doc(Upper bounds for every (point, cluster) pair: material (n, c, 3) and geometric (n, c),
 float32. `clusters` holds kind (c,) uint8, box_min, box_max, cone_axis (c, 3), cone_cos (c,).)doc");
     mod.def("box_cos_bound", &box_cos_bound_py, py::arg("box_min"), py::arg("box_max"), py::arg("axis"),
-            R"doc(Upper bound of cos(angle(axis, v)) over every v in each box: (c,) float32.)doc");
+            py::arg("four") = false,
+            R"doc(Upper bound of cos(angle(axis, v)) over every v in each box: (c,) float32. four: four boxes
+at a time, as the Lightcuts engine bounds a refinement's two children (the same floats).)doc");
     const char* tile_doc = R"doc(A tile of gather points refined in waves of shadow rays.
 
 Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays));

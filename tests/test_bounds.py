@@ -464,8 +464,26 @@ def test_box_cos_bound_dominates_sampled_cosines_hypothesis(corner, extent, axis
     assert got <= 1.0
 
 
+@pytest.mark.parametrize("power", [0, -140, -100, -70, -40, 40, 70, 100, 120])
+def test_four_boxes_at_a_time_are_the_scalar_bound_bit_for_bit(power):
+    """The Lightcuts engine bounds a refinement's two children four box-cosine bounds at a
+    time (SSE lanes, each the scalar's operations, and the scalar path for any box that
+    needs rescaling): the same floats as one at a time, at every scale."""
+    rng = np.random.default_rng(100 + abs(power))
+    lo, hi, axis = random_boxes(rng, 2001)  # not a multiple of 4: the tail runs scalar
+    with np.errstate(under="ignore"):
+        lo, hi = _f32(lo * 2.0**power), _f32(hi * 2.0**power)
+    # Mixed scales within a group of four: one box that needs rescaling sends all four
+    # through the scalar path.
+    lo[::7], hi[::7] = _f32(lo[::7] * 2.0**-60), _f32(hi[::7] * 2.0**-60)
+    one = _core.box_cos_bound(lo, hi, axis)
+    four = _core.box_cos_bound(lo, hi, axis, four=True)
+    assert four.tobytes() == one.tobytes(), np.flatnonzero(four != one)[:5]
+
+
+@pytest.mark.parametrize("four", [False, True])
 @pytest.mark.parametrize("power", [-140, -100, -70, -40, 40, 70, 100, 120])
-def test_box_cos_bound_at_every_scale(power):
+def test_box_cos_bound_at_every_scale(power, four):
     """The cosine is scale-invariant, and so is the bound: boxes scaled by 2^power (exactly,
     into subnormal or near-overflow float32) still bound the sampled cosines. Before the
     C++ rescaled tiny and huge boxes, squares underflowed below |v| ~ 1e-19 (the bound came
@@ -476,7 +494,7 @@ def test_box_cos_bound_at_every_scale(power):
     factor = 2.0**power
     with np.errstate(under="ignore"):
         slo, shi = _f32(lo * factor), _f32(hi * factor)
-    got = _core.box_cos_bound(slo, shi, axis).astype(np.float64)
+    got = _core.box_cos_bound(slo, shi, axis, four=four).astype(np.float64)
     assert np.all(np.isfinite(got)) and np.all(got <= 1.0)
     # Against the cosines of the float32 boxes actually passed (subnormals lose bits).
     assert np.all(got >= max_sampled_cos(slo, shi, axis) - COS_ATOL)
