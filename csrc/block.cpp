@@ -211,10 +211,11 @@ void CoherentTile::hand_off(Block& b, bool active) {
     shared->clusters.reserve(b.heap.size());
     for (const Entry& e : b.heap)
         if (active || !e.tight) shared->clusters.push_back({e.error, e.node, e.upper, e.slot});
+    // First the cluster a point's heap would take first (CutEntry's order, which refine
+    // compares the view's clusters with).
+    const auto key = [](const SharedCut::Cluster& c) { return CutEntry{c.error, c.node, {}, {}}; };
     std::sort(shared->clusters.begin(), shared->clusters.end(),
-              [](const SharedCut::Cluster& a, const SharedCut::Cluster& c) {
-                  return a.error > c.error || (a.error == c.error && a.node > c.node);
-              });
+              [&](const SharedCut::Cluster& a, const SharedCut::Cluster& c) { return key(c) < key(a); });
     shared->mgv = std::move(b.mgv);  // the block ends here
     std::shared_ptr<const SharedCut> view;  // none for a cut without such clusters
     if (!shared->clusters.empty()) view = shared;

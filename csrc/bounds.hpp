@@ -89,6 +89,19 @@ inline void project(const Box& b, const Frame& f, float lo[3], float hi[3]) {
 #endif
 }
 
+// Boxes whose largest |coordinate| lies outside [kRescaleBelow, kRescaleAbove] are brought
+// to unit scale before box_cos_bound squares their projections (see there).
+constexpr float kRescaleBelow = 1e-15f, kRescaleAbove = 1e15f;
+
+inline float largest_coordinate(const Box& b) {
+    return fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)), fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
+                fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
+}
+
+inline bool needs_rescale(float largest) {
+    return largest > 0.f && (largest < kRescaleBelow || largest > kRescaleAbove) && std::isfinite(largest);
+}
+
 // Upper bound of cos(angle(axis, v)) over every non-zero v in box b; 1 if b holds 0.
 // In the frame (t, s, axis) the box maps into [x] x [y] x [z]; with z_hi >= 0,
 //   cos <= z_hi / sqrt(min x^2 + min y^2 + z_hi^2),
@@ -100,10 +113,8 @@ inline float box_cos_bound(const Box& box, const Frame& f) {
     // the bound came out -inf, or below the true cosine) nor overflow (|v| > ~1e19: it came
     // out 0). Boxes of ordinary size skip this.
     Box b = box;
-    const float m = fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)),
-                              fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
-                         fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
-    if (m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m)) [[unlikely]] {
+    const float m = largest_coordinate(b);
+    if (needs_rescale(m)) [[unlikely]] {
         int ex;
         std::frexp(m, &ex);
         auto scale = [ex](Vec3 v) {
@@ -129,12 +140,6 @@ inline float box_cos_bound(const Box& box, const Frame& f) {
 
 inline float box_cos_bound(const Box& box, Vec3 axis) { return box_cos_bound(box, frame(axis)); }
 
-// Whether box_cos_bound brings the box to unit scale first (see there).
-inline bool needs_rescale(const Box& b) {
-    const float m = fmax(fmax(fmax(std::fabs(b.lo.x), std::fabs(b.hi.x)), fmax(std::fabs(b.lo.y), std::fabs(b.hi.y))),
-                         fmax(std::fabs(b.lo.z), std::fabs(b.hi.z)));
-    return m > 0.f && (m < 1e-15f || m > 1e15f) && std::isfinite(m);
-}
 
 // Four box_cos_bound(box[k], frame[k]) side by side: lane k runs the scalar's very
 // operations (so the same floats), and the long-latency square roots and divisions of the
@@ -150,13 +155,14 @@ inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], flo
     const __m128 lx = coord(0, 0), ly = coord(0, 1), lz = coord(0, 2);
     const __m128 hx = coord(1, 0), hy = coord(1, 1), hz = coord(1, 2);
     {
-        // needs_rescale() of the four boxes, lane by lane (the largest |coordinate| is the
-        // same whatever the order of the max): any of them takes the scalar path.
+        // needs_rescale(largest_coordinate()) of the four boxes, lane by lane (the largest
+        // |coordinate| is the same whatever the order of the max): any takes the scalar path.
         const __m128 sign = _mm_set1_ps(-0.f);
         const auto abs = [&](__m128 v) { return _mm_andnot_ps(sign, v); };
         const __m128 m = _mm_max_ps(_mm_max_ps(_mm_max_ps(abs(lx), abs(hx)), _mm_max_ps(abs(ly), abs(hy))),
                                     _mm_max_ps(abs(lz), abs(hz)));
-        const __m128 odd = _mm_or_ps(_mm_cmplt_ps(m, _mm_set1_ps(1e-15f)), _mm_cmpgt_ps(m, _mm_set1_ps(1e15f)));
+        const __m128 odd = _mm_or_ps(_mm_cmplt_ps(m, _mm_set1_ps(kRescaleBelow)),
+                                     _mm_cmpgt_ps(m, _mm_set1_ps(kRescaleAbove)));
         const __m128 rescale = _mm_and_ps(_mm_and_ps(_mm_cmpgt_ps(m, _mm_setzero_ps()), odd),
                                           _mm_cmplt_ps(m, _mm_set1_ps(INFINITY)));
         if (_mm_movemask_ps(rescale)) [[unlikely]] {
