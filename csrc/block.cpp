@@ -208,6 +208,7 @@ void CoherentTile::hand_off(Block& b, bool active) {
     const std::size_t n = b.pts.size();
     auto shared = std::make_shared<SharedCut>();
     shared->points = n;
+    shared->point = b.pts;
     shared->clusters.reserve(b.heap.size());
     for (const Entry& e : b.heap)
         if (active || !e.tight) shared->clusters.push_back({e.error, e.node, e.upper, e.slot});

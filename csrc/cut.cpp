@@ -201,13 +201,6 @@ void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_
     }
 }
 
-// The point's error bound of a shared cluster under the block's U_B, with its own estimate
-// (what its results report of a cluster it never evaluated its own bound of).
-CutEntry LightcutsTile::shared_entry(const PointState& st, const SharedCut::Cluster& c) const {
-    const Vec3 mgv = st.shared->mgv_of(c, st.member);
-    return {error_key(luminance(mgv * forest_[c.node].intensity), luminance(c.upper)), c.node, mgv, c.upper};
-}
-
 // Point i starts from the tree roots; it refines once their rays are answered (at once if
 // none is needed).
 void LightcutsTile::start(std::size_t i) {
@@ -462,34 +455,46 @@ void LightcutsTile::radiance(double* out) const {
         for (int c = 0; c < 3; ++c) out[3 * i + c] = std::max(0.0, state_[i].L[c]);
 }
 
-void LightcutsTile::error_bound(double* out) const {
+// Both error maps in one pass: each point's own clusters first, then the shared clusters it has
+// not taken, cluster by cluster over the view's points (a cluster's estimates are contiguous
+// there, a point's are a block's size apart), adding to each point's sums in the order of
+// its clusters as a pass point by point would.
+void LightcutsTile::errors(double* bound, float* largest) const {
+    const auto add = [](double* e, Vec3 est, Vec3 upper) {
+        e[0] += fmax(est.x, upper.x - est.x);
+        e[1] += fmax(est.y, upper.y - est.y);
+        e[2] += fmax(est.z, upper.z - est.z);
+    };
+    std::vector<const SharedCut*> views;
     for (std::size_t i = 0; i < state_.size(); ++i) {
-        double e[3] = {0, 0, 0};
-        const auto add = [&](const CutEntry& h) {
-            const Vec3 est = h.mgv * forest_[h.node].intensity;
-            e[0] += fmax(est.x, h.upper.x - est.x);
-            e[1] += fmax(est.y, h.upper.y - est.y);
-            e[2] += fmax(est.z, h.upper.z - est.z);
-        };
         const PointState& st = state_[i];
-        for (const CutEntry& h : st.heap) add(h);
-        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(shared_entry(st, st.shared->clusters[k]));
-        for (int c = 0; c < 3; ++c) out[3 * i + c] = e[c];
+        double* e = bound + 3 * i;
+        e[0] = e[1] = e[2] = 0.0;
+        for (const CutEntry& h : st.heap) add(e, h.mgv * forest_[h.node].intensity, h.upper);
+        largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
+        if (shared_left(st) > 0) views.push_back(st.shared.get());
+    }
+    std::sort(views.begin(), views.end());
+    views.erase(std::unique(views.begin(), views.end()), views.end());
+    for (const SharedCut* view : views) {
+        for (uint32_t j = 0; j < view->clusters.size(); ++j) {
+            const SharedCut::Cluster& c = view->clusters[j];
+            const Vec3 intensity = forest_[c.node].intensity;
+            const float y_upper = luminance(c.upper);
+            for (uint32_t k = 0; k < view->points; ++k) {
+                const uint32_t i = view->point[k];
+                const PointState& st = state_[i];
+                if (st.shared.get() != view || st.next > j) continue;  // taken, or no longer shared
+                const Vec3 est = view->mgv_of(c, k) * intensity;
+                add(bound + 3 * i, est, c.upper);
+                largest[i] = fmax(largest[i], error_key(luminance(est), y_upper));
+            }
+        }
     }
 }
 
 void LightcutsTile::cut_size(int32_t* out) const {
     for (std::size_t i = 0; i < state_.size(); ++i) out[i] = state_[i].cut;
-}
-
-void LightcutsTile::largest_error(float* out) const {
-    for (std::size_t i = 0; i < state_.size(); ++i) {
-        const PointState& st = state_[i];
-        float largest = st.heap.empty() ? 0.f : st.heap.front().key;
-        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k)
-            largest = fmax(largest, shared_entry(st, st.shared->clusters[k]).key);
-        out[i] = largest;
-    }
 }
 
 void LightcutsTile::threshold(float* out) const {

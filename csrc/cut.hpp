@@ -128,9 +128,11 @@ struct SharedCut {
     std::vector<Cluster> clusters;
     std::vector<Vec3> mgv;
     std::size_t points = 0;
+    std::vector<uint32_t> point;  // the tile's index of the block's point k
     Vec3 mgv_of(const Cluster& c, uint32_t k) const { return mgv[c.slot * points + k]; }
     std::size_t memory_bytes() const {
-        return sizeof(*this) + clusters.capacity() * sizeof(Cluster) + mgv.capacity() * sizeof(Vec3);
+        return sizeof(*this) + clusters.capacity() * sizeof(Cluster) + mgv.capacity() * sizeof(Vec3) +
+               point.capacity() * sizeof(uint32_t);
     }
 };
 
@@ -172,9 +174,10 @@ public:
 
     // Results, valid once active() == 0; each (n,) or (n, 3), written into the buffers.
     void radiance(double* out) const;             // (n, 3)
-    void error_bound(double* out) const;          // (n, 3): sum over the cut of max(L^, U - L^)
+    // (n, 3) sum over the cut of max(L^, U - L^) per channel, and (n,) the luminance error
+    // of the worst cluster left.
+    void errors(double* bound, float* largest) const;
     void cut_size(int32_t* out) const;            // (n,)
-    void largest_error(float* out) const;         // (n,) luminance error of the worst cluster left
     void threshold(float* out) const;             // (n,) T at the final estimate
     // Record every point's refined clusters (for Fig. 1 and Table II, optimal).
     void track_refinements() { track_ = true; }
@@ -238,11 +241,10 @@ private:
     void refine(std::size_t i);                          // as far as the answers allow
     bool send(std::size_t i, int32_t node);              // a new representative's ray
     void push(PointState& st, const CutEntry& e);
-    // The shared clusters a point has not taken yet, and the point's error of each under U_B.
+    // The shared clusters a point has not taken yet.
     static std::size_t shared_left(const PointState& st) {
         return st.shared ? st.shared->clusters.size() - st.next : 0;
     }
-    CutEntry shared_entry(const PointState& st, const SharedCut::Cluster& c) const;
     float luminance(Vec3 c) const { return dot(c, params_.luminance); }
     float luminance(const double* c) const;
 

@@ -408,9 +408,8 @@ public:
         py::array_t<int32_t> cut(n_);
         py::array_t<float> largest(n_), threshold(n_);
         t.radiance(radiance.mutable_data());
-        t.error_bound(bound.mutable_data());
+        t.errors(bound.mutable_data(), largest.mutable_data());
         t.cut_size(cut.mutable_data());
-        t.largest_error(largest.mutable_data());
         t.threshold(threshold.mutable_data());
         py::dict out;
         out["radiance"] = radiance;

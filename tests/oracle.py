@@ -21,7 +21,8 @@ max(L̂, Y(U*) − L̂) ≤ T(L_p) — its error under the renderer's bound is a
 also under the NumPy bound twins (``bounds.py``); the true contribution and the estimate
 both lie in [0, U]; |L_p − L_ref| ≤ Σ_C max(L̂_C, U_C − L̂_C). The reported maps are then
 checked against these recomputations (``threshold`` always; ``error_bound`` and
-``largest_error`` of Lightcuts, whose bounds are the per-point twins).
+``largest_error`` of Lightcuts, whose bounds are the per-point twins; of Coherent Lightcuts,
+that neither is below what U* allows).
 """
 
 from __future__ import annotations
@@ -330,6 +331,11 @@ def check_cuts(pipe: Pipeline, cuts: Cuts) -> dict:
     under = np.flatnonzero(np.any(pp["error_bound"] < lower * (1 - RELATIVE_SLACK) - 1e-30, axis=1))
     assert not len(under), (f"point {under[0]}: the reported error_bound {pp['error_bound'][under[0]]} is below "
                             f"the true error or the least possible bound {lower[under[0]]}")
+    least = np.zeros(n)  # the largest error left under U*, which no bound can be below
+    np.maximum.at(least, point, e_star)
+    under = np.flatnonzero(pp["largest_error"] < least * (1 - RELATIVE_SLACK) - 1e-30)
+    assert not len(under), (f"point {under[0]}: the reported largest_error {pp['largest_error'][under[0]]:.6g} is "
+                            f"below the least possible bound of a cluster left, {least[under[0]]:.6g}")
     np.testing.assert_allclose(pp["threshold"], threshold, rtol=1e-5, atol=1e-30,
                                err_msg="the threshold map is not a·Y(L) + f·L_a")
     if not cuts.coherent:  # Lightcuts' bounds are the per-point ones: its maps are the twins'
