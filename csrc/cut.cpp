@@ -67,17 +67,24 @@ uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node
     return rays.push(origin, dir, tfar);
 }
 
+void ShadowRays::clear() {
+    size_ = 0;
+    if (!now_.held()) return;
+    std::swap(now_, spare_);
+    if (now_.held()) now_ = Set{};  // both held: fresh buffers (grown at the first push)
+}
+
 void ShadowRays::grow() {
-    const std::size_t capacity = std::max<std::size_t>(4096, 2 * capacity_);
-    const auto moved = [&](std::unique_ptr<float[]>& old, std::size_t width) {
-        std::unique_ptr<float[]> fresh(new float[width * capacity]);
-        std::copy(old.get(), old.get() + width * size_, fresh.get());
+    const std::size_t capacity = std::max<std::size_t>({4096, 2 * now_.capacity, spare_.capacity});
+    const auto moved = [&](Buffer& old, std::size_t width) {
+        Buffer fresh(new float[width * capacity]);
+        if (size_ > 0) std::copy(old.get(), old.get() + width * size_, fresh.get());
         old = std::move(fresh);
     };
-    moved(origin_, 3);
-    moved(direction_, 3);
-    moved(tfar_, 1);
-    capacity_ = capacity;
+    moved(now_.origin, 3);
+    moved(now_.direction, 3);
+    moved(now_.tfar, 1);
+    now_.capacity = capacity;
 }
 
 LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls, const std::vector<Tree>& trees,

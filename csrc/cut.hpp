@@ -38,29 +38,43 @@ struct CutParams {
 
 // A wave's shadow rays as embreex reads them: origins and directions (n, 3), tfar (n,). The
 // buffers are kept across waves and a ray is appended with one capacity check (seven
-// std::vector push_backs, each with its own, were half the cost of setting up a ray).
+// std::vector push_backs, each with its own, were half the cost of setting up a ray). A
+// wave's buffers may be shared with its reader (the binding hands them to NumPy without a
+// copy): a wave that starts while the last one is still held is written into a second set,
+// the one before it, which the reader has let go of by then (or into fresh buffers).
 class ShadowRays {
 public:
+    using Buffer = std::shared_ptr<float[]>;
+
     std::size_t size() const { return size_; }
-    void clear() { size_ = 0; }
+    void clear();
     uint32_t push(Vec3 o, Vec3 d, float far) {  // returns the ray's index in the wave
-        if (size_ == capacity_) grow();
-        float* const po = origin_.get() + 3 * size_;
-        float* const pd = direction_.get() + 3 * size_;
+        if (size_ == now_.capacity) grow();
+        float* const po = now_.origin.get() + 3 * size_;
+        float* const pd = now_.direction.get() + 3 * size_;
         po[0] = o.x, po[1] = o.y, po[2] = o.z;
         pd[0] = d.x, pd[1] = d.y, pd[2] = d.z;
-        tfar_[size_] = far;
+        now_.tfar[size_] = far;
         return static_cast<uint32_t>(size_++);
     }
-    const float* origin() const { return origin_.get(); }
-    const float* direction() const { return direction_.get(); }
-    const float* tfar() const { return tfar_.get(); }
-    std::size_t memory_bytes() const { return 7 * capacity_ * sizeof(float); }
+    const float* origin() const { return now_.origin.get(); }
+    const float* direction() const { return now_.direction.get(); }
+    const float* tfar() const { return now_.tfar.get(); }
+    // The same buffers, for a reader that keeps them past the next wave (see clear()).
+    const Buffer& origin_buffer() const { return now_.origin; }
+    const Buffer& direction_buffer() const { return now_.direction; }
+    const Buffer& tfar_buffer() const { return now_.tfar; }
+    std::size_t memory_bytes() const { return 7 * (now_.capacity + spare_.capacity) * sizeof(float); }
 
 private:
+    struct Set {
+        Buffer origin, direction, tfar;
+        std::size_t capacity = 0;
+        bool held() const { return origin.use_count() > 1 || direction.use_count() > 1 || tfar.use_count() > 1; }
+    };
     void grow();
-    std::unique_ptr<float[]> origin_, direction_, tfar_;
-    std::size_t size_ = 0, capacity_ = 0;
+    Set now_, spare_;
+    std::size_t size_ = 0;
 };
 
 // Throws std::invalid_argument unless `count` answers were given for the `rays` of the wave.

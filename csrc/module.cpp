@@ -530,9 +530,19 @@ private:
         last_rays_ = r.size();
         const auto p = static_cast<py::ssize_t>(r.size());
         py::dict out;
-        out["origin"] = py::array_t<float>({p, py::ssize_t(3)}, r.origin());
-        out["direction"] = py::array_t<float>({p, py::ssize_t(3)}, r.direction());
-        out["tfar"] = py::array_t<float>({p}, r.tfar());
+        // Read-only views that keep the wave's buffers alive: the engine writes its next wave
+        // into fresh ones while these are held (ShadowRays::clear), so nothing is copied here.
+        const auto view = [](const ShadowRays::Buffer& buffer, std::vector<py::ssize_t> shape) {
+            if (!buffer) return py::array_t<float>(std::move(shape));  // no ray yet: nothing to share
+            py::capsule owner(new ShadowRays::Buffer(buffer),
+                              [](void* b) { delete static_cast<ShadowRays::Buffer*>(b); });
+            py::array_t<float> a(std::move(shape), buffer.get(), owner);
+            a.attr("flags").attr("writeable") = false;
+            return a;
+        };
+        out["origin"] = view(r.origin_buffer(), {p, py::ssize_t(3)});
+        out["direction"] = view(r.direction_buffer(), {p, py::ssize_t(3)});
+        out["tfar"] = view(r.tfar_buffer(), {p});
         return out;
     }
 

@@ -205,6 +205,29 @@ def test_a_tile_driven_by_two_threads_is_a_runtime_error(engine):
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_wave_held_by_the_caller_is_not_overwritten_by_the_next(engine):
+    """The rays of a wave are NumPy views of the engine's buffers (no copy): every wave
+    kept stays as it was returned while later waves are made, and none can be written."""
+    tile = busy_tile(engine, n=1024, k=200)
+    rng = np.random.default_rng(1)
+    kept = [tile.begin()]
+    copies = [{key: a.copy() for key, a in kept[0].items()}]
+    while tile.active:
+        occluded = rng.random(len(kept[-1]["tfar"])) < 0.3
+        kept.append(tile.advance(occluded))
+        copies.append({key: a.copy() for key, a in kept[-1].items()})
+        if len(kept) > 3:  # some waves released, so that their buffers may be reused
+            del kept[1], copies[1]
+            gc.collect()
+        for wave, copy in zip(kept, copies):
+            for key, a in wave.items():
+                np.testing.assert_array_equal(a, copy[key], err_msg=f"a kept wave's {key} changed")
+    assert len(kept[-1]["tfar"]) == 0
+    with pytest.raises(ValueError, match="read-only"):
+        kept[0]["origin"][0, 0] = 1.0
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
 def test_tiles_in_threads_of_their_own_run_at_once_as_alone(engine):
     """One thread a tile (the renderer's thread pool): no tile is refused, and each gives
     the image it gives alone."""
