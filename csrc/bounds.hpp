@@ -15,6 +15,7 @@
 #include <cmath>
 
 #if defined(__SSE2__) || defined(_M_X64)
+#define CLC_SSE2 1  // x86-64's baseline: SSE2 without -march flags
 #include <emmintrin.h>
 #endif
 
@@ -25,6 +26,7 @@ namespace clc {
 struct Box {
     Vec3 lo, hi;
 };
+static_assert(sizeof(Box) == 6 * sizeof(float), "a box is read as six contiguous floats");
 
 // Orthonormal t, s with (t, s, n) right-handed, for unit n (Duff et al. 2017).
 inline void basis(Vec3 n, Vec3& t, Vec3& s) {
@@ -65,7 +67,7 @@ inline Frame frame(Vec3 axis) {
 
 // The ranges [lo, hi] of the box's projections on t, s and the axis (see project()).
 inline void project(const Box& b, const Frame& f, float lo[3], float hi[3]) {
-#if defined(__SSE2__) || defined(_M_X64)
+#ifdef CLC_SSE2
     // Lane k holds the projection on (t, s, axis)[k], with the very operations of the scalar
     // project(): products, then (min_x + min_y) + min_z. Lane 3 is masked out.
     const __m128 keep = _mm_castsi128_ps(_mm_set_epi32(0, -1, -1, -1));
@@ -141,49 +143,44 @@ inline float box_cos_bound(const Box& box, const Frame& f) {
 inline float box_cos_bound(const Box& box, Vec3 axis) { return box_cos_bound(box, frame(axis)); }
 
 
-// Four box_cos_bound(box[k], frame[k]) side by side: lane k runs the scalar's very
-// operations (so the same floats), and the long-latency square roots and divisions of the
-// four overlap. Boxes that need rescaling take the scalar path.
-inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], float out[4]) {
-#if defined(__SSE2__) || defined(_M_X64)
-    const auto lanes = [](float a, float b, float c, float d) { return _mm_set_ps(d, c, b, a); };
-    const auto coord = [&](int which, int c) {  // which: 0 lo, 1 hi; c: x, y, z
-        const auto v = [&](int k) { const Vec3& p = which ? box[k]->hi : box[k]->lo; return c == 0 ? p.x : c == 1 ? p.y : p.z; };
-        return lanes(v(0), v(1), v(2), v(3));
-    };
-    const auto col = [&](int i) { return lanes(f[0]->col[i], f[1]->col[i], f[2]->col[i], f[3]->col[i]); };
-    const __m128 lx = coord(0, 0), ly = coord(0, 1), lz = coord(0, 2);
-    const __m128 hx = coord(1, 0), hy = coord(1, 1), hz = coord(1, 2);
-    {
-        // needs_rescale(largest_coordinate()) of the four boxes, lane by lane (the largest
-        // |coordinate| is the same whatever the order of the max): any takes the scalar path.
-        const __m128 sign = _mm_set1_ps(-0.f);
-        const auto abs = [&](__m128 v) { return _mm_andnot_ps(sign, v); };
-        const __m128 m = _mm_max_ps(_mm_max_ps(_mm_max_ps(abs(lx), abs(hx)), _mm_max_ps(abs(ly), abs(hy))),
-                                    _mm_max_ps(abs(lz), abs(hz)));
-        const __m128 odd = _mm_or_ps(_mm_cmplt_ps(m, _mm_set1_ps(kRescaleBelow)),
-                                     _mm_cmpgt_ps(m, _mm_set1_ps(kRescaleAbove)));
-        const __m128 rescale = _mm_and_ps(_mm_and_ps(_mm_cmpgt_ps(m, _mm_setzero_ps()), odd),
-                                          _mm_cmplt_ps(m, _mm_set1_ps(INFINITY)));
-        if (_mm_movemask_ps(rescale)) [[unlikely]] {
-            for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
-            return;
-        }
-    }
-    // project(b, u): (min(u.x lo.x, u.x hi.x) + min(u.y lo.y, u.y hi.y)) + min(u.z lo.z, u.z hi.z)
-    const auto project = [&](__m128 ux, __m128 uy, __m128 uz, __m128& lo, __m128& hi) {
-        const __m128 x0 = _mm_mul_ps(ux, lx), x1 = _mm_mul_ps(ux, hx);
-        const __m128 y0 = _mm_mul_ps(uy, ly), y1 = _mm_mul_ps(uy, hy);
-        const __m128 z0 = _mm_mul_ps(uz, lz), z1 = _mm_mul_ps(uz, hz);
-        lo = _mm_add_ps(_mm_add_ps(_mm_min_ps(x0, x1), _mm_min_ps(y0, y1)), _mm_min_ps(z0, z1));
-        hi = _mm_add_ps(_mm_add_ps(_mm_max_ps(x0, x1), _mm_max_ps(y0, y1)), _mm_max_ps(z0, z1));
-    };
-    __m128 xl, xh, yl, yh, zl, zh;
-    project(col(0), col(3), col(6), xl, xh);  // t
-    project(col(1), col(4), col(7), yl, yh);  // s
-    project(col(2), col(5), col(8), zl, zh);  // axis
+#ifdef CLC_SSE2
+// Four boxes in SSE lanes, lane k for box_cos_bound(box_k, frame_k): lo[c], hi[c] for c = x, y, z.
+struct BoxLanes {
+    __m128 lo[3], hi[3];
+};
+
+// box_cos_bound of each lane: lane k runs the scalar's very operations (so the same floats),
+// and the long-latency square roots and divisions of the four overlap. The frames come from
+// rows(j, col): the lanes of Frame::col[3j], col[3j + 1], col[3j + 2], asked for in the order
+// j = x, y, z, each just before the projections use it (nine columns held at once spilled).
+// False, with `out` untouched, if a box may need rescaling: the caller takes the scalar path.
+template <typename Rows>
+inline bool box_cos_bound4(const BoxLanes& b, Rows&& rows, __m128& out) {
     const __m128 sign = _mm_set1_ps(-0.f);
     const auto abs = [&](__m128 v) { return _mm_andnot_ps(sign, v); };
+    {
+        // Each lane's largest |coordinate| outside [kRescaleBelow, kRescaleAbove]: a superset
+        // of needs_rescale() (0 and inf too, which the scalar path handles alike).
+        const __m128 m = _mm_max_ps(_mm_max_ps(_mm_max_ps(abs(b.lo[0]), abs(b.hi[0])),
+                                               _mm_max_ps(abs(b.lo[1]), abs(b.hi[1]))),
+                                    _mm_max_ps(abs(b.lo[2]), abs(b.hi[2])));
+        const __m128 odd = _mm_or_ps(_mm_cmplt_ps(m, _mm_set1_ps(kRescaleBelow)),
+                                     _mm_cmpgt_ps(m, _mm_set1_ps(kRescaleAbove)));
+        if (_mm_movemask_ps(odd)) [[unlikely]] return false;
+    }
+    // project(b, u) on u = t, s, axis: (min(u.x lo.x, u.x hi.x) + min(u.y lo.y, u.y hi.y)) +
+    // min(u.z lo.z, u.z hi.z), summed row by row in that order.
+    __m128 l[3], h[3];
+    for (int j = 0; j < 3; ++j) {
+        __m128 col[3];
+        rows(j, col);
+        for (int u = 0; u < 3; ++u) {
+            const __m128 p0 = _mm_mul_ps(col[u], b.lo[j]), p1 = _mm_mul_ps(col[u], b.hi[j]);
+            l[u] = j ? _mm_add_ps(l[u], _mm_min_ps(p0, p1)) : _mm_min_ps(p0, p1);
+            h[u] = j ? _mm_add_ps(h[u], _mm_max_ps(p0, p1)) : _mm_max_ps(p0, p1);
+        }
+    }
+    __m128 xl = l[0], xh = h[0], yl = l[1], yh = h[1], zl = l[2], zh = h[2];
     const __m128 sum = _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(abs(xl), abs(xh)), abs(yl)), abs(yh)),
                                              abs(zl)), abs(zh));
     const __m128 slack = _mm_mul_ps(_mm_set1_ps(1e-6f), sum);
@@ -205,10 +202,43 @@ inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], flo
     // zh < 0: zh / sqrt(fmax(xl^2, xh^2) + fmax(yl^2, yh^2) + zh^2)
     const __m128 r2 = _mm_div_ps(zh, _mm_sqrt_ps(_mm_add_ps(_mm_add_ps(_mm_max_ps(xl2, xh2), _mm_max_ps(yl2, yh2)), zh2)));
     const __m128 up = _mm_cmpge_ps(zh, zero);
-    _mm_storeu_ps(out, _mm_or_ps(_mm_and_ps(up, r1), _mm_andnot_ps(up, r2)));
-#else
-    for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
+    out = _mm_or_ps(_mm_and_ps(up, r1), _mm_andnot_ps(up, r2));
+    return true;
+}
+
+// The lanes of four boxes anywhere in memory: two loads inside each Box (lo.x lo.y lo.z hi.x
+// and lo.z hi.x hi.y hi.z) and transposes, rather than 24 scalar inserts.
+inline BoxLanes box_lanes(const Box* const box[4]) {
+    const auto at = [&](int k, int i) { return _mm_loadu_ps(reinterpret_cast<const float*>(box[k]) + i); };
+    __m128 r0 = at(0, 0), r1 = at(1, 0), r2 = at(2, 0), r3 = at(3, 0);
+    _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+    const __m128 t0 = _mm_unpackhi_ps(at(0, 2), at(1, 2)), t1 = _mm_unpackhi_ps(at(2, 2), at(3, 2));
+    return {{r0, r1, r2}, {r3, _mm_movelh_ps(t0, t1), _mm_movehl_ps(t1, t0)}};
+}
 #endif
+
+// Four box_cos_bound(box[k], frame[k]) side by side (see the lanes' box_cos_bound4); boxes
+// that need rescaling take the scalar path.
+inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], float out[4]) {
+#ifdef CLC_SSE2
+    // Row j of the frames: their col[3j .. 3j + 3] (the fourth float is the next row's, or
+    // Frame::spare) transposed.
+    const auto rows = [&](int j, __m128 col[3]) {
+        const __m128 r0 = _mm_loadu_ps(f[0]->col + 3 * j), r1 = _mm_loadu_ps(f[1]->col + 3 * j);
+        const __m128 r2 = _mm_loadu_ps(f[2]->col + 3 * j), r3 = _mm_loadu_ps(f[3]->col + 3 * j);
+        const __m128 t0 = _mm_unpacklo_ps(r0, r1), t1 = _mm_unpacklo_ps(r2, r3);
+        const __m128 t2 = _mm_unpackhi_ps(r0, r1), t3 = _mm_unpackhi_ps(r2, r3);
+        col[0] = _mm_movelh_ps(t0, t1);
+        col[1] = _mm_movehl_ps(t1, t0);
+        col[2] = _mm_movelh_ps(t2, t3);
+    };
+    __m128 c;
+    if (box_cos_bound4(box_lanes(box), rows, c)) {
+        _mm_storeu_ps(out, c);
+        return;
+    }
+#endif
+    for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*box[k], *f[k]);
 }
 
 inline Box translate(const Box& b, Vec3 d) { return {b.lo + d, b.hi + d}; }
@@ -312,6 +342,47 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
 inline Box toward_from(const ClusterBounds& c, Vec3 x) {
     return c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
 }
+
+#ifdef CLC_SSE2
+// The boxes of two clusters a, b seen from x = (x, y, z, ignored) in lanes (toward_from(a, x),
+// away_from(a, x), toward_from(b, x), away_from(b, x)), each coordinate with the one
+// subtraction of translate() (lo + (-x) is lo - x) or away_from(); a directional cluster's
+// toward box is its box minus 0 (exact). Pairs of a and b are interleaved once, then each
+// coordinate's two operands take one unpack each.
+inline BoxLanes toward_away_lanes(const ClusterBounds& a, const ClusterBounds& b, __m128 x) {
+    const auto row = [](const Box& box, int i) { return _mm_loadu_ps(reinterpret_cast<const float*>(&box) + i); };
+    const __m128 a0 = row(a.box, 0), a1 = row(a.box, 2), b0 = row(b.box, 0), b1 = row(b.box, 2);
+    const __m128 p0 = _mm_unpacklo_ps(a0, b0);  // a.lo.x b.lo.x a.lo.y b.lo.y
+    const __m128 p1 = _mm_unpackhi_ps(a0, b0);  // a.lo.z b.lo.z a.hi.x b.hi.x
+    const __m128 p2 = _mm_unpackhi_ps(a1, b1);  // a.hi.y b.hi.y a.hi.z b.hi.z
+    // x in each pair's place: x0 = (x x y y), x1 = (z z x x), x2 = (y y z z)
+    const __m128 x0 = _mm_unpacklo_ps(x, x);
+    const __m128 x1 = _mm_shuffle_ps(x, x, _MM_SHUFFLE(0, 0, 2, 2)), x2 = _mm_shuffle_ps(x, x, _MM_SHUFFLE(2, 2, 1, 1));
+    // what the toward boxes subtract (0 for a directional cluster), likewise paired
+    const __m128 zero = _mm_setzero_ps();
+    const __m128 va = a.kind == kDirectional ? zero : x, vb = b.kind == kDirectional ? zero : x;
+    const __m128 t0 = _mm_unpacklo_ps(va, vb), tz = _mm_unpackhi_ps(va, vb);  // xa xb ya yb, za zb . .
+    const __m128 t1 = _mm_shuffle_ps(tz, t0, _MM_SHUFFLE(1, 0, 1, 0));         // za zb xa xb
+    const __m128 t2 = _mm_shuffle_ps(t0, tz, _MM_SHUFFLE(1, 0, 3, 2));         // ya yb za zb
+    // lanes (a.lo - xa, x - a.hi, b.lo - xb, x - b.hi) and (a.hi - xa, x - a.lo, b.hi - xb, x - b.lo)
+    const auto lanes = [](__m128 l, __m128 y, __m128 t, __m128 h, bool low_l, bool low_h) {
+        return _mm_sub_ps(low_l ? _mm_unpacklo_ps(l, y) : _mm_unpackhi_ps(l, y),
+                          low_h ? _mm_unpacklo_ps(t, h) : _mm_unpackhi_ps(t, h));
+    };
+    return {{lanes(p0, x0, t1, p1, true, false), lanes(p0, x0, t2, p2, false, true), lanes(p1, x1, t2, p2, true, false)},
+            {lanes(p1, x1, t0, p0, false, true), lanes(p2, x2, t0, p0, true, false), lanes(p2, x2, t1, p1, false, true)}};
+}
+
+// Row j (see box_cos_bound4) of the frames (n, a, n, b): a's and b's interleaved, then each
+// column's n put beside them.
+inline void frame_rows(const Frame& n, const Frame& a, const Frame& b, int j, __m128 col[3]) {
+    const __m128 rn = _mm_loadu_ps(n.col + 3 * j), ra = _mm_loadu_ps(a.col + 3 * j), rb = _mm_loadu_ps(b.col + 3 * j);
+    const __m128 lo = _mm_unpacklo_ps(ra, rb), hi = _mm_unpackhi_ps(ra, rb), n01 = _mm_unpacklo_ps(rn, rn);
+    col[0] = _mm_unpacklo_ps(n01, lo);
+    col[1] = _mm_unpackhi_ps(n01, lo);
+    col[2] = _mm_unpacklo_ps(_mm_unpackhi_ps(rn, rn), hi);
+}
+#endif
 
 // `n`: the shading normal's frame; `nv` = max(n.wo, min_cos_view), as in material_term.
 inline Vec3 material_bound(const Material& mat, const Frame& n, Vec3 wo, float nv, const ClusterBounds& c, Vec3 x) {

@@ -123,6 +123,36 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     return e;
 }
 
+namespace {
+
+// The scalar path of cosine_bounds (boxes that need rescaling; builds without SSE2).
+[[gnu::noinline]] void cosine_bounds_scalar(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
+                                            float out[4]) {
+    const Box ta = toward_from(a, r.x), tb = toward_from(b, r.x);
+    const Box aa = away_from(a, r.x), ab = away_from(b, r.x);
+    const Box* const boxes[4] = {&ta, &aa, &tb, &ab};
+    const Frame* const frames[4] = {&r.n, &a.cone, &r.n, &b.cone};
+    for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*boxes[k], *frames[k]);
+}
+
+// Lanes (material bound of a, cone bound of a, the same of b): the boxes toward and away
+// from the receiver on its normal's frame and on the clusters' cones.
+inline void cosine_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b, float out[4]) {
+#ifdef CLC_SSE2
+    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
+    // r.x and the float after it (r.origin.x, ignored)
+    const __m128 x = _mm_loadu_ps(&r.x.x);
+    __m128 c;
+    if (box_cos_bound4(toward_away_lanes(a, b, x), rows, c)) [[likely]] {
+        _mm_storeu_ps(out, c);
+        return;
+    }
+#endif
+    cosine_bounds_scalar(r, a, b, out);
+}
+
+}  // namespace
+
 // entry() for two clusters at once (the children of a refinement): the same values, with the
 // four box-cosine bounds of two diffuse points' material and cone terms side by side.
 void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) {
@@ -135,12 +165,8 @@ void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec
     const uint64_t t0 = timing_ ? ticks() : 0;
     const ClusterBounds& ca = forest_[a].cluster;
     const ClusterBounds& cb = forest_[b].cluster;
-    const Box ta = toward_from(ca, r.x), tb = toward_from(cb, r.x);
-    const Box aa = away_from(ca, r.x), ab = away_from(cb, r.x);
-    const Box* const boxes[4] = {&ta, &aa, &tb, &ab};
-    const Frame* const frames[4] = {&r.n, &ca.cone, &r.n, &cb.cone};
     float cosines[4];
-    box_cos_bound4(boxes, frames, cosines);
+    cosine_bounds(r, ca, cb, cosines);
     const auto finish = [&](int32_t node, Vec3 mgv, const ClusterBounds& c, float cos_ub, float cos_theta) {
         // material_bound (diffuse), geometric_bound and cluster_upper as in entry().
         const Node& d = forest_[node];
