@@ -13,6 +13,7 @@
 #pragma once
 #include <algorithm>
 #include <cmath>
+#include <cstddef>
 
 #if defined(__SSE2__) || defined(_M_X64)
 #define CLC_SSE2 1  // x86-64's baseline: SSE2 without -march flags
@@ -288,6 +289,9 @@ struct ClusterBounds {
     float cone_sin;     // sqrt(max(0, 1 - cone_cos^2))
 };
 
+static_assert(offsetof(ClusterBounds, cone_sin) == offsetof(ClusterBounds, cone_cos) + sizeof(float),
+              "cone_cos and cone_sin are read as a pair");
+
 inline float sin_from_cos(float c) { return std::sqrt(fmax(0.f, 1.f - c * c)); }
 
 inline ClusterBounds cluster_bounds(VPLKind kind, const Box& box, Vec3 cone_axis, float cone_cos) {
@@ -427,5 +431,44 @@ inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
     };
     return {times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
 }
+
+#ifdef CLC_SSE2
+inline __m128 select(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
+
+// geometric_bound(c, x, sp, cos_theta) of two clusters a, b of one kind in lanes 1 and 3:
+// `boxes` are their toward_away_lanes (box_distance2's lo - x and x - hi are the toward and
+// the away box's lo), `cos` has their cone bounds in lanes 1 and 3 (box_cos_bound4's).
+inline __m128 geometric_bounds(const ClusterBounds& a, const ClusterBounds& b, const BoxLanes& boxes, __m128 cos,
+                               const ShadingParams& sp) {
+    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
+    if (a.kind == kDirectional) return one;
+    // fmax(0, fmax(lo - x, x - hi))^2: the toward lane beside the away lane, first as in fmax
+    const auto d = [&](int c) {
+        const __m128 l = boxes.lo[c];
+        const __m128 v = _mm_max_ps(zero, _mm_max_ps(_mm_shuffle_ps(l, l, _MM_SHUFFLE(2, 3, 0, 1)), l));
+        return _mm_mul_ps(v, v);
+    };
+    const __m128 d2 = _mm_max_ps(_mm_add_ps(_mm_add_ps(d(0), d(1)), d(2)), _mm_set1_ps(sp.min_distance2));
+    __m128 g = one;
+    if (a.kind == kOriented) {
+        // cone_cos and cone_sin of a and b in lanes 0-1 and 2-3, cone_cos also in 1 and 3
+        const auto pair = [](const ClusterBounds& c) { return reinterpret_cast<const __m64*>(&c.cone_cos); };
+        const __m128 cs = _mm_loadh_pi(_mm_loadl_pi(zero, pair(a)), pair(b));
+        const __m128 cc = _mm_shuffle_ps(cs, cs, _MM_SHUFFLE(2, 2, 0, 0));
+        const __m128 sin_theta = _mm_sqrt_ps(_mm_max_ps(zero, _mm_sub_ps(one, _mm_mul_ps(cos, cos))));
+        const __m128 cone = _mm_max_ps(zero, _mm_min_ps(one, _mm_add_ps(_mm_mul_ps(cos, cc), _mm_mul_ps(sin_theta, cs))));
+        g = select(_mm_and_ps(_mm_cmpgt_ps(cc, zero), _mm_cmplt_ps(cos, cc)), cone, one);
+    }
+    return select(_mm_cmpgt_ps(d2, zero), _mm_div_ps(g, d2), _mm_set1_ps(INFINITY));
+}
+
+// cluster_upper(lit ? m : 0, g, intensity) with channels in lanes (compare masks for the
+// scalar's selects: the same floats).
+inline __m128 cluster_upper(__m128 m, __m128 lit, __m128 g, __m128 intensity) {
+    const __m128 zero = _mm_setzero_ps();
+    const __m128 keep = _mm_and_ps(lit, _mm_and_ps(_mm_cmpneq_ps(m, zero), _mm_cmpneq_ps(intensity, zero)));
+    return _mm_and_ps(keep, _mm_mul_ps(_mm_mul_ps(m, g), intensity));
+}
+#endif
 
 }  // namespace clc

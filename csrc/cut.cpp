@@ -123,66 +123,80 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     return e;
 }
 
+#ifdef CLC_SSE2
 namespace {
 
-// The scalar path of cosine_bounds (boxes that need rescaling; builds without SSE2).
-[[gnu::noinline]] void cosine_bounds_scalar(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
-                                            float out[4]) {
-    const Box ta = toward_from(a, r.x), tb = toward_from(b, r.x);
-    const Box aa = away_from(a, r.x), ab = away_from(b, r.x);
-    const Box* const boxes[4] = {&ta, &aa, &tb, &ab};
-    const Frame* const frames[4] = {&r.n, &a.cone, &r.n, &b.cone};
-    for (int k = 0; k < 4; ++k) out[k] = box_cos_bound(*boxes[k], *frames[k]);
+template <int k>
+__m128 lane(__m128 v) { return _mm_shuffle_ps(v, v, _MM_SHUFFLE(k, k, k, k)); }
+
+__m128 lanes3(const Vec3& v) {  // (x, y, z, 0)
+    return _mm_movelh_ps(_mm_loadl_pi(_mm_setzero_ps(), reinterpret_cast<const __m64*>(&v.x)), _mm_load_ss(&v.z));
 }
 
-// Lanes (material bound of a, cone bound of a, the same of b): the boxes toward and away
-// from the receiver on its normal's frame and on the clusters' cones.
-inline void cosine_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b, float out[4]) {
-#ifdef CLC_SSE2
-    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
-    // r.x and the float after it (r.origin.x, ignored)
-    const __m128 x = _mm_loadu_ps(&r.x.x);
-    __m128 c;
-    if (box_cos_bound4(toward_away_lanes(a, b, x), rows, c)) [[likely]] {
-        _mm_storeu_ps(out, c);
-        return;
-    }
-#endif
-    cosine_bounds_scalar(r, a, b, out);
+Vec3 vec3(__m128 v) {
+    alignas(16) float f[4];
+    _mm_store_ps(f, v);
+    return {f[0], f[1], f[2]};
+}
+
+// error_key(Y(e), Y(u)) of (e, u) = (mgv * I, U) of a and b, keys in lanes 0 and 2: the four
+// luminances side by side (the vectors transposed), each ((x w.x + y w.y) + z w.z) as dot().
+__m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
+    const __m128 t0 = _mm_unpacklo_ps(ea, ua), t1 = _mm_unpacklo_ps(eb, ub);
+    const __m128 t2 = _mm_unpackhi_ps(ea, ua), t3 = _mm_unpackhi_ps(eb, ub);
+    const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_movelh_ps(t0, t1), _mm_set1_ps(w.x)),
+                                           _mm_mul_ps(_mm_movehl_ps(t1, t0), _mm_set1_ps(w.y))),
+                                _mm_mul_ps(_mm_movelh_ps(t2, t3), _mm_set1_ps(w.z)));
+    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));  // fmax(est, upper - est)
 }
 
 }  // namespace
 
-// entry() for two clusters at once (the children of a refinement): the same values, with the
-// four box-cosine bounds of two diffuse points' material and cone terms side by side.
+// entries() in SSE lanes: the four box-cosine bounds, then both clusters' geometric bounds,
+// upper bounds and keys. False, with nothing written, for clusters of two kinds or boxes
+// that need rescaling.
+bool LightcutsTile::entries_sse(const Receiver& r, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea,
+                                CutEntry& eb) const {
+    const Node& na = forest_[a];
+    const Node& nb = forest_[b];
+    if (na.kind() != nb.kind()) return false;
+    // r.x and the float after it (r.origin.x, ignored)
+    const BoxLanes boxes = toward_away_lanes(na.cluster, nb.cluster, _mm_loadu_ps(&r.x.x));
+    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, na.cluster.cone, nb.cluster.cone, j, col); };
+    __m128 cos;
+    if (!box_cos_bound4(boxes, rows, cos)) [[unlikely]] return false;
+    const __m128 g = geometric_bounds(na.cluster, nb.cluster, boxes, cos, params_.shading);
+    // the diffuse material bound kd * (cos_ub / pi) where cos_ub > 0 (lanes 0 and 2)
+    const __m128 s = _mm_div_ps(cos, _mm_set1_ps(kPi)), lit = _mm_cmpgt_ps(cos, _mm_setzero_ps());
+    const __m128 kd = lanes3(r.mat.kd), ia = lanes3(na.intensity), ib = lanes3(nb.intensity);
+    const __m128 ua = cluster_upper(_mm_mul_ps(kd, lane<0>(s)), lane<0>(lit), lane<1>(g), ia);
+    const __m128 ub = cluster_upper(_mm_mul_ps(kd, lane<2>(s)), lane<2>(lit), lane<3>(g), ib);
+    const __m128 keys =
+        error_keys(_mm_mul_ps(lanes3(mgv_a), ia), ua, _mm_mul_ps(lanes3(mgv_b), ib), ub, params_.luminance);
+    ea = {_mm_cvtss_f32(keys), a, mgv_a, vec3(ua)};
+    eb = {_mm_cvtss_f32(_mm_movehl_ps(keys, keys)), b, mgv_b, vec3(ub)};
+    return true;
+}
+#endif
+
+// entry() for two clusters at once (the children of a refinement): the same values, for a
+// diffuse receiver in SSE lanes.
 void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) {
-    const Receiver& r = receivers_[i];
-    if (r.mat.glossy) {
-        ea = entry(i, a, mgv_a);
-        eb = entry(i, b, mgv_b);
-        return;
+#ifdef CLC_SSE2
+    if (!receivers_[i].mat.glossy) {
+        const uint64_t t0 = timing_ ? ticks() : 0;
+        if (entries_sse(receivers_[i], a, mgv_a, b, mgv_b, ea, eb)) [[likely]] {
+            counters_.bound_evals += 2;
+            if (timing_) {
+                split_.bounds += split_.since(t0);
+                ++reads_;
+            }
+            return;
+        }
     }
-    const uint64_t t0 = timing_ ? ticks() : 0;
-    const ClusterBounds& ca = forest_[a].cluster;
-    const ClusterBounds& cb = forest_[b].cluster;
-    float cosines[4];
-    cosine_bounds(r, ca, cb, cosines);
-    const auto finish = [&](int32_t node, Vec3 mgv, const ClusterBounds& c, float cos_ub, float cos_theta) {
-        // material_bound (diffuse), geometric_bound and cluster_upper as in entry().
-        const Node& d = forest_[node];
-        const Vec3 m = cos_ub > 0.f ? r.mat.kd * (cos_ub / kPi) : Vec3{0.f, 0.f, 0.f};
-        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
-        const Vec3 upper =
-            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading, cos_theta), d.intensity);
-        return CutEntry{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
-    };
-    ea = finish(a, mgv_a, ca, cosines[0], cosines[1]);
-    eb = finish(b, mgv_b, cb, cosines[2], cosines[3]);
-    counters_.bound_evals += 2;
-    if (timing_) {
-        split_.bounds += split_.since(t0);
-        ++reads_;
-    }
+#endif
+    ea = entry(i, a, mgv_a);
+    eb = entry(i, b, mgv_b);
 }
 
 // Runs `work` (one point's visit); one visit in SampledSplit::kSampleEvery is timed part by

@@ -225,6 +225,10 @@ private:
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
+    // entries() for a diffuse receiver in SSE lanes (false, with nothing written, where it
+    // cannot be; see there).
+    bool entries_sse(const Receiver& r, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) const;
+
     // The stop criterion, in one place: done when the cut is full or its largest error
     // bound is within T(L). `surely_continues`: not done under any answer to the rays in
     // flight, for an estimate of at most L_hi (T grows with L).
