@@ -155,8 +155,9 @@ __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
 // entries() in SSE lanes: the four box-cosine bounds, then both clusters' geometric bounds,
 // upper bounds and keys. False, with nothing written, for clusters of two kinds or boxes
 // that need rescaling.
-bool LightcutsTile::entries_sse(const Receiver& r, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea,
-                                CutEntry& eb) const {
+[[gnu::always_inline]] inline bool LightcutsTile::entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a,
+                                                              int32_t b, const Vec3& mgv_b, CutEntry& ea,
+                                                              CutEntry& eb) const {
     const Node& na = forest_[a];
     const Node& nb = forest_[b];
     if (na.kind() != nb.kind()) return false;
@@ -180,8 +181,10 @@ bool LightcutsTile::entries_sse(const Receiver& r, int32_t a, Vec3 mgv_a, int32_
 #endif
 
 // entry() for two clusters at once (the children of a refinement): the same values, for a
-// diffuse receiver in SSE lanes.
-void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) {
+// diffuse receiver in SSE lanes. (Inlined into refine(), its one caller: as calls of their
+// own, entries() and entries_sse() cost ~37 instructions a shadow ray more.)
+[[gnu::always_inline]] inline void LightcutsTile::entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b,
+                                                          const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
 #ifdef CLC_SSE2
     if (!receivers_[i].mat.glossy) {
         const uint64_t t0 = timing_ ? ticks() : 0;

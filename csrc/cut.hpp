@@ -188,8 +188,6 @@ public:
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
-    // The same for two clusters at once (faster; the same values).
-    void entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb);
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }
@@ -225,9 +223,12 @@ private:
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
+    // entry() for two clusters at once (refine()'s children; the same values).
+    void entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea, CutEntry& eb);
     // entries() for a diffuse receiver in SSE lanes (false, with nothing written, where it
     // cannot be; see there).
-    bool entries_sse(const Receiver& r, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) const;
+    bool entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea,
+                     CutEntry& eb) const;
 
     // The stop criterion, in one place: done when the cut is full or its largest error
     // bound is within T(L). `surely_continues`: not done under any answer to the rays in
