@@ -110,12 +110,20 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     const Receiver& r = receivers_[i];
     const Node& d = forest_[node];
     const ClusterBounds& c = d.cluster;
-    // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
-    const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
-    const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
-    const Vec3 upper = dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
+    CutEntry e;
+    bool done = false;
+#ifdef CLC_SSE2
+    done = !r.mat.glossy && entry_sse(r, node, mgv, e);
+#endif
+    if (!done) {
+        // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
+        const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
+        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
+        const Vec3 upper =
+            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
+        e = {error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
+    }
     ++counters_.bound_evals;
-    const CutEntry e{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
     if (timing_) {
         split_.bounds += split_.since(t0);
         ++reads_;
@@ -150,6 +158,41 @@ __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
     return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));  // fmax(est, upper - est)
 }
 
+// The same for one cluster, its key in lane 0.
+__m128 one_error_key(__m128 e, __m128 u, Vec3 w) {
+    const __m128 t0 = _mm_unpacklo_ps(e, u), t2 = _mm_unpackhi_ps(e, u);
+    const __m128 y = _mm_add_ps(
+        _mm_add_ps(_mm_mul_ps(t0, _mm_set1_ps(w.x)), _mm_mul_ps(_mm_movehl_ps(t0, t0), _mm_set1_ps(w.y))),
+        _mm_mul_ps(t2, _mm_set1_ps(w.z)));
+    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));
+}
+
+// The bounds of two clusters a, b of one kind at a diffuse receiver: box_cos_bound4 of the
+// lanes (material bound of a, cone bound of a, the same of b) in `cos`, their geometric
+// bounds in lanes 1 and 3 of `g`. False where a box needs rescaling.
+struct PairBounds {
+    __m128 cos, g;
+};
+
+[[gnu::always_inline]] inline bool pair_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
+                                               const ShadingParams& sp, PairBounds& out) {
+    // r.x and the float after it (r.origin.x, ignored)
+    const BoxLanes boxes = toward_away_lanes(a, b, _mm_loadu_ps(&r.x.x));
+    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
+    if (!box_cos_bound4(boxes, rows, out.cos)) [[unlikely]] return false;
+    out.g = geometric_bounds(a, b, boxes, out.cos, sp);
+    return true;
+}
+
+// U of the cluster of lanes k, k + 1: the diffuse material bound kd * (cos_ub / pi) where
+// cos_ub > 0, through cluster_upper.
+template <int k>
+__m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
+    const __m128 c = lane<k>(p.cos);
+    return cluster_upper(_mm_mul_ps(kd, _mm_div_ps(c, _mm_set1_ps(kPi))), _mm_cmpgt_ps(c, _mm_setzero_ps()),
+                         lane<k + 1>(p.g), intensity);
+}
+
 }  // namespace
 
 // entries() in SSE lanes: the four box-cosine bounds, then both clusters' geometric bounds,
@@ -160,22 +203,26 @@ __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
                                                               CutEntry& eb) const {
     const Node& na = forest_[a];
     const Node& nb = forest_[b];
-    if (na.kind() != nb.kind()) return false;
-    // r.x and the float after it (r.origin.x, ignored)
-    const BoxLanes boxes = toward_away_lanes(na.cluster, nb.cluster, _mm_loadu_ps(&r.x.x));
-    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, na.cluster.cone, nb.cluster.cone, j, col); };
-    __m128 cos;
-    if (!box_cos_bound4(boxes, rows, cos)) [[unlikely]] return false;
-    const __m128 g = geometric_bounds(na.cluster, nb.cluster, boxes, cos, params_.shading);
-    // the diffuse material bound kd * (cos_ub / pi) where cos_ub > 0 (lanes 0 and 2)
-    const __m128 s = _mm_div_ps(cos, _mm_set1_ps(kPi)), lit = _mm_cmpgt_ps(cos, _mm_setzero_ps());
+    PairBounds p;
+    if (na.kind() != nb.kind() || !pair_bounds(r, na.cluster, nb.cluster, params_.shading, p)) return false;
     const __m128 kd = lanes3(r.mat.kd), ia = lanes3(na.intensity), ib = lanes3(nb.intensity);
-    const __m128 ua = cluster_upper(_mm_mul_ps(kd, lane<0>(s)), lane<0>(lit), lane<1>(g), ia);
-    const __m128 ub = cluster_upper(_mm_mul_ps(kd, lane<2>(s)), lane<2>(lit), lane<3>(g), ib);
+    const __m128 ua = upper<0>(p, kd, ia), ub = upper<2>(p, kd, ib);
     const __m128 keys =
         error_keys(_mm_mul_ps(lanes3(mgv_a), ia), ua, _mm_mul_ps(lanes3(mgv_b), ib), ub, params_.luminance);
     ea = {_mm_cvtss_f32(keys), a, mgv_a, vec3(ua)};
     eb = {_mm_cvtss_f32(_mm_movehl_ps(keys, keys)), b, mgv_b, vec3(ub)};
+    return true;
+}
+
+// entry() in SSE lanes: a pair's, with the cluster twice (fewer instructions than the scalar
+// bounds one after the other: Coherent's entry() ~190 -> ~164 a shadow ray, cornell-direct).
+[[gnu::always_inline]] inline bool LightcutsTile::entry_sse(const Receiver& r, int32_t node, const Vec3& mgv,
+                                                            CutEntry& e) const {
+    const Node& d = forest_[node];
+    PairBounds p;
+    if (!pair_bounds(r, d.cluster, d.cluster, params_.shading, p)) return false;
+    const __m128 i = lanes3(d.intensity), u = upper<0>(p, lanes3(r.mat.kd), i);
+    e = {_mm_cvtss_f32(one_error_key(_mm_mul_ps(lanes3(mgv), i), u, params_.luminance)), node, mgv, vec3(u)};
     return true;
 }
 #endif

@@ -225,10 +225,11 @@ private:
 
     // entry() for two clusters at once (refine()'s children; the same values).
     void entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea, CutEntry& eb);
-    // entries() for a diffuse receiver in SSE lanes (false, with nothing written, where it
-    // cannot be; see there).
+    // entries() and entry() for a diffuse receiver in SSE lanes (false, with nothing written,
+    // where they cannot be; see there).
     bool entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea,
                      CutEntry& eb) const;
+    bool entry_sse(const Receiver& r, int32_t node, const Vec3& mgv, CutEntry& e) const;
 
     // The stop criterion, in one place: done when the cut is full or its largest error
     // bound is within T(L). `surely_continues`: not done under any answer to the rays in
