@@ -422,14 +422,33 @@ inline Vec3 material_bound(const Materials& m, int32_t id, Vec3 n, Vec3 wo, cons
     return material_bound(material(m, id), frame(n), wo, clamped_cos_view(n, wo, sp), c, x);
 }
 
+#ifdef CLC_SSE2
+// cluster_upper(lit ? m : 0, g, intensity) with channels in lanes (compare masks for the
+// scalar's selects: the same floats).
+inline __m128 cluster_upper(__m128 m, __m128 lit, __m128 g, __m128 intensity) {
+    const __m128 zero = _mm_setzero_ps();
+    const __m128 keep = _mm_and_ps(lit, _mm_and_ps(_mm_cmpneq_ps(m, zero), _mm_cmpneq_ps(intensity, zero)));
+    return _mm_and_ps(keep, _mm_mul_ps(_mm_mul_ps(m, g), intensity));
+}
+#endif
+
 // U = M_ub * G_ub * I per channel, 0 wherever the material or the intensity is 0 (even
 // where G_ub is infinite: a receiver inside the cluster's box).
 inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
+#ifdef CLC_SSE2
+    // In lanes, fewer instructions than three scalar selects (Coherent's block_upper(): ~56 ->
+    // ~52 a shadow ray, cornell-direct).
+    const auto v = [](Vec3 a) { return _mm_setr_ps(a.x, a.y, a.z, 0.f); };
+    alignas(16) float u[4];
+    _mm_store_ps(u, cluster_upper(v(m), _mm_castsi128_ps(_mm_set1_epi32(-1)), _mm_set1_ps(g), v(intensity)));
+    return {u[0], u[1], u[2]};
+#else
     const auto times = [g](float mc, float ic) {
         const float u = mc * g * ic;  // computed either way (branch-free), NaN for 0 * inf, then dropped
         return (mc == 0.f) | (ic == 0.f) ? 0.f : u;
     };
     return {times(m.x, intensity.x), times(m.y, intensity.y), times(m.z, intensity.z)};
+#endif
 }
 
 #ifdef CLC_SSE2
@@ -462,13 +481,6 @@ inline __m128 geometric_bounds(const ClusterBounds& a, const ClusterBounds& b, c
     return select(_mm_cmpgt_ps(d2, zero), _mm_div_ps(g, d2), _mm_set1_ps(INFINITY));
 }
 
-// cluster_upper(lit ? m : 0, g, intensity) with channels in lanes (compare masks for the
-// scalar's selects: the same floats).
-inline __m128 cluster_upper(__m128 m, __m128 lit, __m128 g, __m128 intensity) {
-    const __m128 zero = _mm_setzero_ps();
-    const __m128 keep = _mm_and_ps(lit, _mm_and_ps(_mm_cmpneq_ps(m, zero), _mm_cmpneq_ps(intensity, zero)));
-    return _mm_and_ps(keep, _mm_mul_ps(_mm_mul_ps(m, g), intensity));
-}
 #endif
 
 }  // namespace clc
