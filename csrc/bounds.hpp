@@ -452,7 +452,8 @@ inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
 }
 
 #ifdef CLC_SSE2
-inline __m128 select(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
+// mask ? a : b lane by lane (masks from compares: all bits or none)
+inline __m128 blend(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
 
 // geometric_bound(c, x, sp, cos_theta) of two clusters a, b of one kind in lanes 1 and 3:
 // `boxes` are their toward_away_lanes (box_distance2's lo - x and x - hi are the toward and
@@ -476,11 +477,10 @@ inline __m128 geometric_bounds(const ClusterBounds& a, const ClusterBounds& b, c
         const __m128 cc = _mm_shuffle_ps(cs, cs, _MM_SHUFFLE(2, 2, 0, 0));
         const __m128 sin_theta = _mm_sqrt_ps(_mm_max_ps(zero, _mm_sub_ps(one, _mm_mul_ps(cos, cos))));
         const __m128 cone = _mm_max_ps(zero, _mm_min_ps(one, _mm_add_ps(_mm_mul_ps(cos, cc), _mm_mul_ps(sin_theta, cs))));
-        g = select(_mm_and_ps(_mm_cmpgt_ps(cc, zero), _mm_cmplt_ps(cos, cc)), cone, one);
+        g = blend(_mm_and_ps(_mm_cmpgt_ps(cc, zero), _mm_cmplt_ps(cos, cc)), cone, one);
     }
-    return select(_mm_cmpgt_ps(d2, zero), _mm_div_ps(g, d2), _mm_set1_ps(INFINITY));
+    return blend(_mm_cmpgt_ps(d2, zero), _mm_div_ps(g, d2), _mm_set1_ps(INFINITY));
 }
-
 #endif
 
 }  // namespace clc

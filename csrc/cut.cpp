@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstddef>
 #include <iterator>
 #include <map>
 #include <stdexcept>
@@ -177,6 +178,7 @@ struct PairBounds {
 [[gnu::always_inline]] inline bool pair_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
                                                const ShadingParams& sp, PairBounds& out) {
     // r.x and the float after it (r.origin.x, ignored)
+    static_assert(offsetof(Receiver, origin) == offsetof(Receiver, x) + sizeof(Vec3), "x is read as four floats");
     const BoxLanes boxes = toward_away_lanes(a, b, _mm_loadu_ps(&r.x.x));
     const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
     if (!box_cos_bound4(boxes, rows, out.cos)) [[unlikely]] return false;
