@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstddef>
 #include <iterator>
 #include <map>
 #include <stdexcept>
@@ -117,12 +118,20 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     const Receiver& r = receivers_[i];
     const Node& d = forest_[node];
     const ClusterBounds& c = d.cluster;
-    // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
-    const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
-    const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
-    const Vec3 upper = dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
+    CutEntry e;
+    bool done = false;
+#ifdef CLC_SSE2
+    done = !r.mat.glossy && entry_sse(r, node, mgv, e);
+#endif
+    if (!done) {
+        // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
+        const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
+        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
+        const Vec3 upper =
+            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
+        e = {error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
+    }
     ++counters_.bound_evals;
-    const CutEntry e{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
     if (timing_) {
         split_.bounds += split_.since(t0);
         ++reads_;
@@ -130,40 +139,123 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     return e;
 }
 
-// entry() for two clusters at once (the children of a refinement): the same values, with the
-// four box-cosine bounds of two diffuse points' material and cone terms side by side.
-void LightcutsTile::entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb) {
-    const Receiver& r = receivers_[i];
-    if (r.mat.glossy) {
-        ea = entry(i, a, mgv_a);
-        eb = entry(i, b, mgv_b);
-        return;
+#ifdef CLC_SSE2
+namespace {
+
+template <int k>
+__m128 lane(__m128 v) { return _mm_shuffle_ps(v, v, _MM_SHUFFLE(k, k, k, k)); }
+
+__m128 lanes3(const Vec3& v) {  // (x, y, z, 0)
+    return _mm_movelh_ps(_mm_loadl_pi(_mm_setzero_ps(), reinterpret_cast<const __m64*>(&v.x)), _mm_load_ss(&v.z));
+}
+
+Vec3 vec3(__m128 v) {
+    alignas(16) float f[4];
+    _mm_store_ps(f, v);
+    return {f[0], f[1], f[2]};
+}
+
+// error_key(Y(e), Y(u)) of (e, u) = (mgv * I, U) of a and b, keys in lanes 0 and 2: the four
+// luminances side by side (the vectors transposed), each ((x w.x + y w.y) + z w.z) as dot().
+__m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
+    const __m128 t0 = _mm_unpacklo_ps(ea, ua), t1 = _mm_unpacklo_ps(eb, ub);
+    const __m128 t2 = _mm_unpackhi_ps(ea, ua), t3 = _mm_unpackhi_ps(eb, ub);
+    const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_movelh_ps(t0, t1), _mm_set1_ps(w.x)),
+                                           _mm_mul_ps(_mm_movehl_ps(t1, t0), _mm_set1_ps(w.y))),
+                                _mm_mul_ps(_mm_movelh_ps(t2, t3), _mm_set1_ps(w.z)));
+    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));  // fmax(est, upper - est)
+}
+
+// The same for one cluster, its key in lane 0.
+__m128 one_error_key(__m128 e, __m128 u, Vec3 w) {
+    const __m128 t0 = _mm_unpacklo_ps(e, u), t2 = _mm_unpackhi_ps(e, u);
+    const __m128 y = _mm_add_ps(
+        _mm_add_ps(_mm_mul_ps(t0, _mm_set1_ps(w.x)), _mm_mul_ps(_mm_movehl_ps(t0, t0), _mm_set1_ps(w.y))),
+        _mm_mul_ps(t2, _mm_set1_ps(w.z)));
+    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));
+}
+
+// The bounds of two clusters a, b of one kind at a diffuse receiver: box_cos_bound4 of the
+// lanes (material bound of a, cone bound of a, the same of b) in `cos`, their geometric
+// bounds in lanes 1 and 3 of `g`. False where a box needs rescaling.
+struct PairBounds {
+    __m128 cos, g;
+};
+
+[[gnu::always_inline]] inline bool pair_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
+                                               const ShadingParams& sp, PairBounds& out) {
+    // r.x and the float after it (r.origin.x, ignored)
+    static_assert(offsetof(Receiver, origin) == offsetof(Receiver, x) + sizeof(Vec3), "x is read as four floats");
+    const BoxLanes boxes = toward_away_lanes(a, b, _mm_loadu_ps(&r.x.x));
+    const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
+    if (!box_cos_bound4(boxes, rows, out.cos)) [[unlikely]] return false;
+    out.g = geometric_bounds(a, b, boxes, out.cos, sp);
+    return true;
+}
+
+// U of the cluster of lanes k, k + 1: the diffuse material bound kd * (cos_ub / pi) where
+// cos_ub > 0, through cluster_upper.
+template <int k>
+__m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
+    const __m128 c = lane<k>(p.cos);
+    return cluster_upper(_mm_mul_ps(kd, _mm_div_ps(c, _mm_set1_ps(kPi))), _mm_cmpgt_ps(c, _mm_setzero_ps()),
+                         lane<k + 1>(p.g), intensity);
+}
+
+}  // namespace
+
+// entries() in SSE lanes: the four box-cosine bounds, then both clusters' geometric bounds,
+// upper bounds and keys. False, with nothing written, for clusters of two kinds or boxes
+// that need rescaling.
+[[gnu::always_inline]] inline bool LightcutsTile::entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a,
+                                                              int32_t b, const Vec3& mgv_b, CutEntry& ea,
+                                                              CutEntry& eb) const {
+    const Node& na = forest_[a];
+    const Node& nb = forest_[b];
+    PairBounds p;
+    if (na.kind() != nb.kind() || !pair_bounds(r, na.cluster, nb.cluster, params_.shading, p)) return false;
+    const __m128 kd = lanes3(r.mat.kd), ia = lanes3(na.intensity), ib = lanes3(nb.intensity);
+    const __m128 ua = upper<0>(p, kd, ia), ub = upper<2>(p, kd, ib);
+    const __m128 keys =
+        error_keys(_mm_mul_ps(lanes3(mgv_a), ia), ua, _mm_mul_ps(lanes3(mgv_b), ib), ub, params_.luminance);
+    ea = {_mm_cvtss_f32(keys), a, mgv_a, vec3(ua)};
+    eb = {_mm_cvtss_f32(_mm_movehl_ps(keys, keys)), b, mgv_b, vec3(ub)};
+    return true;
+}
+
+// entry() in SSE lanes: a pair's, with the cluster twice (fewer instructions than the scalar
+// bounds one after the other: Coherent's entry() ~190 -> ~164 a shadow ray, cornell-direct).
+[[gnu::always_inline]] inline bool LightcutsTile::entry_sse(const Receiver& r, int32_t node, const Vec3& mgv,
+                                                            CutEntry& e) const {
+    const Node& d = forest_[node];
+    PairBounds p;
+    if (!pair_bounds(r, d.cluster, d.cluster, params_.shading, p)) return false;
+    const __m128 i = lanes3(d.intensity), u = upper<0>(p, lanes3(r.mat.kd), i);
+    e = {_mm_cvtss_f32(one_error_key(_mm_mul_ps(lanes3(mgv), i), u, params_.luminance)), node, mgv, vec3(u)};
+    return true;
+}
+#endif
+
+// entry() for two clusters at once (the children of a refinement): the same values, for a
+// diffuse receiver in SSE lanes. (Inlined into refine(), its one caller: as calls of their
+// own, entries() and entries_sse() cost ~37 instructions a shadow ray more.)
+[[gnu::always_inline]] inline void LightcutsTile::entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b,
+                                                          const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
+#ifdef CLC_SSE2
+    if (!receivers_[i].mat.glossy) {
+        const uint64_t t0 = timing_ ? ticks() : 0;
+        if (entries_sse(receivers_[i], a, mgv_a, b, mgv_b, ea, eb)) [[likely]] {
+            counters_.bound_evals += 2;
+            if (timing_) {
+                split_.bounds += split_.since(t0);
+                ++reads_;
+            }
+            return;
+        }
     }
-    const uint64_t t0 = timing_ ? ticks() : 0;
-    const ClusterBounds& ca = forest_[a].cluster;
-    const ClusterBounds& cb = forest_[b].cluster;
-    const Box ta = toward_from(ca, r.x), tb = toward_from(cb, r.x);
-    const Box aa = away_from(ca, r.x), ab = away_from(cb, r.x);
-    const Box* const boxes[4] = {&ta, &aa, &tb, &ab};
-    const Frame* const frames[4] = {&r.n, &ca.cone, &r.n, &cb.cone};
-    float cosines[4];
-    box_cos_bound4(boxes, frames, cosines);
-    const auto finish = [&](int32_t node, Vec3 mgv, const ClusterBounds& c, float cos_ub, float cos_theta) {
-        // material_bound (diffuse), geometric_bound and cluster_upper as in entry().
-        const Node& d = forest_[node];
-        const Vec3 m = cos_ub > 0.f ? r.mat.kd * (cos_ub / kPi) : Vec3{0.f, 0.f, 0.f};
-        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
-        const Vec3 upper =
-            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading, cos_theta), d.intensity);
-        return CutEntry{error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
-    };
-    ea = finish(a, mgv_a, ca, cosines[0], cosines[1]);
-    eb = finish(b, mgv_b, cb, cosines[2], cosines[3]);
-    counters_.bound_evals += 2;
-    if (timing_) {
-        split_.bounds += split_.since(t0);
-        ++reads_;
-    }
+#endif
+    ea = entry(i, a, mgv_a);
+    eb = entry(i, b, mgv_b);
 }
 
 // Runs `work` (one point's visit); one visit in SampledSplit::kSampleEvery is timed part by

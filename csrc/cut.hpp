@@ -205,8 +205,6 @@ public:
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
-    // The same for two clusters at once (faster; the same values).
-    void entries(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry& ea, CutEntry& eb);
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }
@@ -241,6 +239,14 @@ private:
         uint32_t member = 0, next = 0;
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
+
+    // entry() for two clusters at once (refine()'s children; the same values).
+    void entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea, CutEntry& eb);
+    // entries() and entry() for a diffuse receiver in SSE lanes (false, with nothing written,
+    // where they cannot be; see there).
+    bool entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea,
+                     CutEntry& eb) const;
+    bool entry_sse(const Receiver& r, int32_t node, const Vec3& mgv, CutEntry& e) const;
 
     // The stop criterion, in one place: done when the cut is full or its largest error
     // bound is within T(L). `surely_continues`: not done under any answer to the rays in
