@@ -56,8 +56,8 @@ SCENES = ["conference-diffuse", "statues-diffuse", "cornell-direct"]
 SIZES = ["320x240", "640x480"]
 QUICK = {"scenes": ["cornell-direct"], "sizes": ["64x48"]}
 RESULTS = Path(__file__).parent / "results"
-#: Rays per embreex call of the floor (a render's waves hold 5,000-10,000 rays, and each call
-#: has a fixed cost: docs/core-performance.md).
+#: Rays per embreex call of the floor (a render's waves hold 5,000-10,000 rays; a call costs
+#: ~10 us beyond its rays: docs/core-performance.md).
 FLOOR_BATCH = 1 << 16
 #: Goals of issue #8: render time / floor, one thread.
 GOAL = {"lightcuts": 2.0, "coherent": 1.5}

@@ -12,7 +12,14 @@ each wave in one embreex call:
 * ``by target``: the rays toward one representative together (sorted by their end point,
   stable, so by point within a target);
 * ``by direction``: sorted by a 4x4x4 grid of the direction's components, stable;
-* ``shuffled``: a random order (how much order matters at all).
+* ``shuffled``: a random order (how much order matters at all);
+
+and, to split a render's tracing against ``floor.py``'s (which traces other rays, toward
+random VPLs that light a point, in calls of 65,536):
+
+* ``in the render``: the rays per second of the render's own tracing (``time_trace_s`` of a
+  render of the same waves, unwrapped), where the core's work runs between the calls;
+* ``batched``: the same rays in emitted order, in calls of ``BATCH`` as the floor's.
 
 The permutations are computed outside the timings (a renderer would pay for them too), and
 every order must give the same answers as the emitted one before a row is reported. Rays
@@ -41,6 +48,8 @@ METHODS = ["lightcuts", "coherent"]
 RESULTS = Path(__file__).parent / "results"
 QUICK = {"scenes": ["cornell-direct"], "width": 64, "height": 48}
 ORDERS = ("emitted", "by target", "by direction", "shuffled")
+#: Rays per call of the ``batched`` row: floor.py's FLOOR_BATCH.
+BATCH = 1 << 16
 FIELDS = ["scene", "width", "height", "method", "order", "waves", "rays", "rays_per_s", "ratio"]
 
 
@@ -101,11 +110,35 @@ def measure(name: str, width: int, height: int, repeat: int, seed: int = 0) -> l
                 if not np.array_equal(got, want):
                     raise AssertionError(f"{name} {method}: the {order} order changed the answers")
             speeds[order] = rays / best
+        speeds["in the render"] = rays / own_trace_s(scene, method, rays)
+        speeds["batched"] = rays / batched_s(tracer, waves, reference, repeat)
         for order, speed in speeds.items():
             rows.append({"scene": name, "width": width, "height": height, "method": method, "order": order,
                          "waves": len(waves), "rays": rays, "rays_per_s": speed,
                          "ratio": speed / speeds["emitted"]})
     return rows
+
+
+def own_trace_s(scene, method: str, rays: int) -> float:
+    """Seconds the render spends in its tracer, rendered again without the recording wrapper."""
+    stats = render(scene, method=method, workers=1).stats
+    if stats["shadow_rays"] != rays:
+        raise AssertionError(f"{method}: {stats['shadow_rays']} rays rendered again, {rays} recorded")
+    return stats["time_trace_s"]
+
+
+def batched_s(tracer, waves, reference, repeat: int) -> float:
+    """Seconds to trace every wave's rays in emitted order, in calls of BATCH rays."""
+    origin, direction, tfar = (np.concatenate([w[i] for w in waves]) for i in range(3))
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        answers = [tracer.occluded(origin[b:b + BATCH], direction[b:b + BATCH], tfar[b:b + BATCH])
+                   for b in range(0, len(tfar), BATCH)]
+        best = min(best, time.perf_counter() - t0)
+    if not np.array_equal(np.concatenate(answers), np.concatenate(reference)):
+        raise AssertionError("the batched calls changed the answers")
+    return best
 
 
 def write(rows: list[dict], args, load: str) -> None:
@@ -115,8 +148,8 @@ def write(rows: list[dict], args, load: str) -> None:
         w.writeheader()
         w.writerows(rows)
     lines = [f"Shadow rays per second of a render's recorded waves traced in other orders (one embreex call a "
-             f"wave, one thread; fastest of {args.repeat}; load average at the start {load}). Ratio: to the order "
-             f"the core emits, same run.", "",
+             f"wave), in the render itself and in calls of {BATCH:,} (one thread; fastest of {args.repeat}; load "
+             f"average at the start {load}). Ratio: to the order the core emits, same run.", "",
              "| scene | size | method | order | waves | rays | M rays/s | ratio |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
