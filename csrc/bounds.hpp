@@ -436,8 +436,7 @@ inline __m128 cluster_upper(__m128 m, __m128 lit, __m128 g, __m128 intensity) {
 // where G_ub is infinite: a receiver inside the cluster's box).
 inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
 #ifdef CLC_SSE2
-    // In lanes, fewer instructions than three scalar selects (Coherent's block_upper(): ~56 ->
-    // ~52 a shadow ray, cornell-direct).
+    // In lanes: fewer instructions than three scalar selects.
     const auto v = [](Vec3 a) { return _mm_setr_ps(a.x, a.y, a.z, 0.f); };
     alignas(16) float u[4];
     _mm_store_ps(u, cluster_upper(v(m), _mm_castsi128_ps(_mm_set1_epi32(-1)), _mm_set1_ps(g), v(intensity)));

@@ -112,25 +112,36 @@ float LightcutsTile::luminance(const double* c) const {
                               c[2] * params_.luminance.z);
 }
 
+CutEntry LightcutsTile::scalar_entry(const Receiver& r, int32_t node, Vec3 mgv) const {
+    const Node& d = forest_[node];
+    // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
+    const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, d.cluster, r.x);
+    const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
+    const Vec3 upper =
+        dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(d.cluster, r.x, params_.shading), d.intensity);
+    return {error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
+}
+
+void LightcutsTile::entries_three_ways(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry out[6]) {
+    const CutCounters kept = counters_;
+    entries(i, a, mgv_a, b, mgv_b, out[0], out[1]);
+    out[2] = entry(i, a, mgv_a);
+    out[3] = entry(i, b, mgv_b);
+    out[4] = scalar_entry(receivers_[i], a, mgv_a);
+    out[5] = scalar_entry(receivers_[i], b, mgv_b);
+    counters_ = kept;
+}
+
 // The per-point error bound of a cluster with estimate mgv * I at point i.
 CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     const uint64_t t0 = timing_ ? ticks() : 0;
     const Receiver& r = receivers_[i];
-    const Node& d = forest_[node];
-    const ClusterBounds& c = d.cluster;
     CutEntry e;
     bool done = false;
 #ifdef CLC_SSE2
     done = !r.mat.glossy && entry_sse(r, node, mgv, e);
 #endif
-    if (!done) {
-        // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.
-        const Vec3 m = material_bound(r.mat, r.n, r.wo, r.nv, c, r.x);
-        const bool dark = m.x == 0.f && m.y == 0.f && m.z == 0.f;
-        const Vec3 upper =
-            dark ? Vec3{0.f, 0.f, 0.f} : cluster_upper(m, geometric_bound(c, r.x, params_.shading), d.intensity);
-        e = {error_key(luminance(mgv * d.intensity), luminance(upper)), node, mgv, upper};
-    }
+    if (!done) e = scalar_entry(r, node, mgv);
     ++counters_.bound_evals;
     if (timing_) {
         split_.bounds += split_.since(t0);
@@ -224,7 +235,7 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
 }
 
 // entry() in SSE lanes: a pair's, with the cluster twice (fewer instructions than the scalar
-// bounds one after the other: Coherent's entry() ~190 -> ~164 a shadow ray, cornell-direct).
+// bounds one after the other).
 [[gnu::always_inline]] inline bool LightcutsTile::entry_sse(const Receiver& r, int32_t node, const Vec3& mgv,
                                                             CutEntry& e) const {
     const Node& d = forest_[node];
@@ -238,7 +249,7 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
 
 // entry() for two clusters at once (the children of a refinement): the same values, for a
 // diffuse receiver in SSE lanes. (Inlined into refine(), its one caller: as calls of their
-// own, entries() and entries_sse() cost ~37 instructions a shadow ray more.)
+// own they spilled their lanes and cost more than they saved.)
 [[gnu::always_inline]] inline void LightcutsTile::entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b,
                                                           const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
 #ifdef CLC_SSE2
@@ -588,6 +599,27 @@ void LightcutsTile::errors(double* bound, float* largest) const {
                 add(bound + 3 * i, est, c.upper);
                 largest[i] = fmax(largest[i], error_key(luminance(est), y_upper));
             }
+        }
+    }
+}
+
+void LightcutsTile::errors_point_by_point(double* bound, float* largest) const {
+    for (std::size_t i = 0; i < state_.size(); ++i) {
+        const PointState& st = state_[i];
+        double* e = bound + 3 * i;
+        e[0] = e[1] = e[2] = 0.0;
+        largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
+        const auto add = [&](Vec3 mgv, int32_t node, Vec3 upper) {
+            const Vec3 est = mgv * forest_[node].intensity;
+            e[0] += fmax(est.x, upper.x - est.x);
+            e[1] += fmax(est.y, upper.y - est.y);
+            e[2] += fmax(est.z, upper.z - est.z);
+            return error_key(luminance(est), luminance(upper));
+        };
+        for (const CutEntry& h : st.heap) add(h.mgv, h.node, h.upper);
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) {
+            const SharedCut::Cluster& c = st.shared->clusters[k];
+            largest[i] = fmax(largest[i], add(st.shared->mgv_of(c, st.member), c.node, c.upper));
         }
     }
 }

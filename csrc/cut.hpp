@@ -46,6 +46,11 @@ class ShadowRays {
 public:
     using Buffer = std::shared_ptr<float[]>;
 
+    ShadowRays() = default;
+    // A copy would share the buffers it writes into.
+    ShadowRays(const ShadowRays&) = delete;
+    ShadowRays& operator=(const ShadowRays&) = delete;
+
     std::size_t size() const { return size_; }
     void clear();
     uint32_t push(Vec3 o, Vec3 d, float far) {  // returns the ray's index in the wave
@@ -191,6 +196,9 @@ public:
     // (n, 3) sum over the cut of max(L^, U - L^) per channel, and (n,) the luminance error
     // of the worst cluster left.
     void errors(double* bound, float* largest) const;
+    // The same point by point, as errors() was before it read shared cuts cluster by cluster:
+    // its reference, for the tests.
+    void errors_point_by_point(double* bound, float* largest) const;
     void cut_size(int32_t* out) const;            // (n,)
     void threshold(float* out) const;             // (n,) T at the final estimate
     // Record every point's refined clusters (for Fig. 1 and Table II, optimal).
@@ -205,6 +213,10 @@ public:
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
+    // For the tests: two clusters' entries at point i three ways, into out[0..5]: entries()
+    // (a refinement's pair, in SSE lanes where it can be), entry() of each, and the scalar
+    // bounds of each; the three must be the same floats. Counters unchanged.
+    void entries_three_ways(std::size_t i, int32_t a, Vec3 mgv_a, int32_t b, Vec3 mgv_b, CutEntry out[6]);
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }
@@ -240,6 +252,8 @@ private:
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
+    // entry() by the scalar bounds (glossy points, non-SSE builds, boxes that need rescaling).
+    CutEntry scalar_entry(const Receiver& r, int32_t node, Vec3 mgv) const;
     // entry() for two clusters at once (refine()'s children; the same values).
     void entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea, CutEntry& eb);
     // entries() and entry() for a diffuse receiver in SSE lanes (false, with nothing written,

@@ -6,6 +6,8 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <algorithm>
+#include <array>
 #include <atomic>
 #include <cfloat>
 #include <cstdint>
@@ -370,6 +372,8 @@ CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_vi
 
 const LightcutsTile& per_point(const LightcutsTile& t) { return t; }
 const LightcutsTile& per_point(const CoherentTile& t) { return t.cuts(); }
+LightcutsTile& per_point(LightcutsTile& t) { return t; }
+LightcutsTile& per_point(CoherentTile& t) { return t.cuts(); }
 
 // The Python face of a tile engine (LightcutsTile or CoherentTile): owns references to the
 // NumPy arrays the engine reads, runs its waves with the GIL released, and returns results.
@@ -417,6 +421,44 @@ public:
         out["cut_size"] = cut;
         out["largest_error"] = largest;
         out["threshold"] = threshold;
+        return out;
+    }
+
+    // LightcutsTile::entries_three_ways (tests): keys (3, 2) float32 and uppers (3, 2, 3) of
+    // clusters a, b at `point`, by entries(), entry() and the scalar bounds.
+    py::dict entries_three_ways(py::ssize_t point, int32_t a, int32_t b, std::array<float, 3> mgv_a,
+                                std::array<float, 3> mgv_b) {
+        const Use use(*this);
+        LightcutsTile& t = per_point(*engine_);
+        if (point < 0 || point >= n_) throw std::invalid_argument("point " + std::to_string(point) + " out of range");
+        for (int32_t id : {a, b})
+            if (id < 0 || static_cast<std::size_t>(id) >= t.forest().size())
+                throw std::invalid_argument("node " + std::to_string(id) + " out of range");
+        CutEntry e[6];
+        t.entries_three_ways(static_cast<std::size_t>(point), a, {mgv_a[0], mgv_a[1], mgv_a[2]}, b,
+                             {mgv_b[0], mgv_b[1], mgv_b[2]}, e);
+        py::array_t<float> keys({py::ssize_t(3), py::ssize_t(2)}), uppers({py::ssize_t(3), py::ssize_t(2), py::ssize_t(3)});
+        for (int k = 0; k < 6; ++k) {
+            keys.mutable_data()[k] = e[k].key;
+            const float u[3] = {e[k].upper.x, e[k].upper.y, e[k].upper.z};
+            std::copy(u, u + 3, uppers.mutable_data() + 3 * k);
+        }
+        py::dict out;
+        out["keys"] = keys;
+        out["uppers"] = uppers;
+        return out;
+    }
+
+    // result()'s error_bound and largest_error from LightcutsTile::errors_point_by_point (tests).
+    py::dict error_maps_point_by_point() const {
+        const Use use(*this);
+        if (engine_->active()) throw std::invalid_argument("the tile still has active points");
+        py::array_t<double> bound({n_, py::ssize_t(3)});
+        py::array_t<float> largest(n_);
+        per_point(*engine_).errors_point_by_point(bound.mutable_data(), largest.mutable_data());
+        py::dict out;
+        out["error_bound"] = bound;
+        out["largest_error"] = largest;
         return out;
     }
 
@@ -532,11 +574,15 @@ private:
         py::dict out;
         // Read-only views that keep the wave's buffers alive: the engine writes its next wave
         // into fresh ones while these are held (ShadowRays::clear), so nothing is copied here.
-        const auto view = [](const ShadowRays::Buffer& buffer, std::vector<py::ssize_t> shape) {
-            if (!buffer) return py::array_t<float>(std::move(shape));  // no ray yet: nothing to share
-            py::capsule owner(new ShadowRays::Buffer(buffer),
-                              [](void* b) { delete static_cast<ShadowRays::Buffer*>(b); });
-            py::array_t<float> a(std::move(shape), buffer.get(), owner);
+        const auto view = [p](const ShadowRays::Buffer& buffer, std::vector<py::ssize_t> shape) {
+            py::array_t<float> a;
+            if (p == 0) {  // nothing to share (and no buffer set to pin)
+                a = py::array_t<float>(std::move(shape));
+            } else {
+                py::capsule owner(new ShadowRays::Buffer(buffer),
+                                  [](void* b) { delete static_cast<ShadowRays::Buffer*>(b); });
+                a = py::array_t<float>(std::move(shape), buffer.get(), owner);
+            }
             a.attr("flags").attr("writeable") = false;
             return a;
         };
@@ -671,6 +717,9 @@ py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const c
                          .def("advance", &T::advance, py::arg("occluded"))
                          .def_property_readonly("active", &T::active)
                          .def("result", &T::result)
+                         .def("_error_maps_point_by_point", &T::error_maps_point_by_point)
+                         .def("_entries_three_ways", &T::entries_three_ways, py::arg("point"), py::arg("a"),
+                              py::arg("b"), py::arg("mgv_a"), py::arg("mgv_b"))
                          .def("remaining", &T::remaining)
                          .def("counters", &T::counters));
 }

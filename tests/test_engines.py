@@ -165,8 +165,9 @@ def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
             pytest.fail(name)
 
 
-def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, **settings):
-    """A tile big enough that its waves take milliseconds: n points on z = 0 under k omni VPLs."""
+def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), **settings):
+    """A tile big enough that its waves take milliseconds: n points on z = 0 under k omni VPLs
+    at `heights` (VPLs near the plane make blocks incoherent)."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     px, py = (np.arange(n) % side).astype(np.int32), (np.arange(n) // side).astype(np.int32)
@@ -174,7 +175,7 @@ def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, **setting
     points = {"position": f32(np.c_[px / side, py / side, np.zeros(n)]), "normal": f32(up), "geo_normal": f32(up),
               "wo": f32(up), "material": np.zeros(n, np.int32)}
     materials = {"diffuse": f32([[0.5, 0.5, 0.5]]), "specular": f32([[0, 0, 0]]), "exponent": f32([1])}
-    vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(0.2, 1, k)],
+    vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(*heights, k)],
                        intensity=rng.uniform(0.01, 0.1, (k, 3)))
     trees = [t.as_core() for t in build_light_trees(vpls)]
     return make_tile(engine, points, materials, vpls.as_core(), trees, px, py, block=16, **settings)
@@ -204,6 +205,67 @@ def test_a_tile_driven_by_two_threads_is_a_runtime_error(engine):
         np.testing.assert_array_equal(out["result"][key], expected[key])
 
 
+def test_the_bounds_in_sse_lanes_are_the_scalar_bounds_bit_for_bit():
+    """A refinement's two children's entries (key and U) in SSE lanes (entries()), one at a
+    time (entry(), lanes too for a diffuse point) and by the scalar bounds: the same floats,
+    for every kind, points inside and around the clusters' boxes, tilted normals, zero
+    channels of albedo and intensity, glossy points (the scalar bounds all three ways) and a
+    cluster of lights 1e-20 m across beside points as close to it."""
+    rng = np.random.default_rng(3)
+    n, k = 64, 120
+    normals = rng.normal(size=(n, 3)) + [0, 0, 2.0]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    position = rng.uniform(-0.5, 1.5, (n, 3)) * [1, 1, 0.3]
+    position[:4] *= 1e-20  # near the origin, where tiny clusters' boxes need rescaling
+    points = {"position": f32(position), "normal": f32(normals), "geo_normal": f32(normals),
+              "wo": f32(normals), "material": (np.arange(n) % 3).astype(np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3]]),
+                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2]]), "exponent": f32([1, 1, 20])}
+    kind = np.repeat([0, 1, 2], k // 3).astype(np.uint8)
+    lights = rng.uniform(0, 1, (k, 3))
+    lights[:8] *= 1e-20  # a tiny cluster of omni lights at the origin
+    towards = -rng.normal(size=(k, 3)) + [0, 0, -2.0]
+    towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+    lights[kind == 2] = -towards[kind == 2]  # directional: the unit direction toward the light
+    intensity = rng.uniform(0.01, 0.1, (k, 3))
+    intensity[::7, 1] = 0.0
+    vpls = VPLSet.make(kind, lights, normal=towards, intensity=intensity)
+    trees = build_light_trees(vpls)
+    tile = make_tile("lightcuts", points, materials, vpls.as_core(), [t.as_core() for t in trees])
+    offset, pairs = 0, []
+    for tree in trees:
+        inner = np.flatnonzero(tree.left >= 0)
+        pairs += [(offset + tree.left[p], offset + tree.right[p]) for p in inner]
+        offset += len(tree.left)
+    checked = 0
+    for i in range(n):
+        for a, b in pairs:
+            mgv = rng.uniform(0, 0.05, (2, 3)) * (rng.random() < 0.9)
+            got = tile._entries_three_ways(i, int(a), int(b), mgv[0].tolist(), mgv[1].tolist())
+            for key in ("keys", "uppers"):
+                ways = got[key]
+                assert ways[0].tobytes() == ways[2].tobytes() and ways[1].tobytes() == ways[2].tobytes(), (
+                    f"point {i}, clusters {a} and {b}: {key} by entries(), entry() and the scalar bounds:\n{ways}")
+            checked += 1
+    assert checked > 1000
+
+
+@pytest.mark.parametrize("seed, n, k, heights", [(0, 4096, 500, (0.2, 1.0)), (0, 1024, 300, (0.01, 0.1)),
+                                                (1, 1024, 300, (0.01, 0.3)), (2, 1024, 300, (0.01, 3.0))])
+def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(seed, n, k, heights):
+    """result() sums a point's errors over its own clusters, then over the shared cut of its
+    block that it has not taken, cluster by cluster over the block's points. Point by point
+    (its reference) must give the same floats: a cluster counted twice, or one skipped, did
+    not fail the oracle, which checks Coherent's maps from below only."""
+    tile = busy_tile("coherent", n=n, k=k, seed=seed, heights=heights, min_points=10)
+    rng = np.random.default_rng(seed)
+    result = run_tile(tile, occluded=lambda n: rng.random(n) < 0.2)
+    assert tile.counters()["points_handed_off"] > 0  # some go on from a shared cut (the first tile: a quarter)
+    reference = tile._error_maps_point_by_point()
+    for key in ("error_bound", "largest_error"):
+        assert result[key].tobytes() == reference[key].tobytes(), key
+
+
 @pytest.mark.parametrize("engine", CUT_METHODS)
 def test_a_wave_held_by_the_caller_is_not_overwritten_by_the_next(engine):
     """The rays of a wave are NumPy views of the engine's buffers (no copy): every wave
@@ -223,6 +285,9 @@ def test_a_wave_held_by_the_caller_is_not_overwritten_by_the_next(engine):
             for key, a in wave.items():
                 np.testing.assert_array_equal(a, copy[key], err_msg=f"a kept wave's {key} changed")
     assert len(kept[-1]["tfar"]) == 0
+    for wave in (kept[0], kept[-1]):  # the last wave is empty: not a view, read-only all the same
+        for a in wave.values():
+            assert not a.flags.writeable
     with pytest.raises(ValueError, match="read-only"):
         kept[0]["origin"][0, 0] = 1.0
 
