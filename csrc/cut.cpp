@@ -54,20 +54,6 @@ std::vector<Receiver> receivers(const GatherPoints& points, const Materials& mat
     return out;
 }
 
-uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset) {
-    const Vec3 origin = r.origin;
-    const Vec3 p = node.rep_position;
-    Vec3 dir = p;
-    float tfar = INFINITY;
-    if (node.kind() != kDirectional) {  // as in brute_force.cpp
-        const Vec3 d = p - origin;
-        const float len = length(d);
-        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
-        tfar = fmax(0.f, len - ray_offset);
-    }
-    return rays.push(origin, dir, tfar);
-}
-
 void ShadowRays::clear() {
     size_ = 0;
     if (!now_.held()) return;

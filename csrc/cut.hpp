@@ -101,7 +101,20 @@ std::vector<Receiver> receivers(const GatherPoints& points, const Materials& mat
 // Appends the shadow ray from a receiver toward a node's representative: from the offset
 // origin, stopping `ray_offset` short of a positional VPL (which lies on a surface that would
 // otherwise occlude its own light), unbounded toward a directional one. Returns its index.
-uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset);
+// (Inline: a call of its own in the block loop cost more than its set-up.)
+inline uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset) {
+    const Vec3 origin = r.origin;
+    const Vec3 p = node.rep_position;
+    Vec3 dir = p;
+    float tfar = INFINITY;
+    if (node.kind() != kDirectional) {  // as in brute_force.cpp
+        const Vec3 d = p - origin;
+        const float len = length(d);
+        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
+        tfar = fmax(0.f, len - ray_offset);
+    }
+    return rays.push(origin, dir, tfar);
+}
 
 // M * G of a node's representative at a receiver (RGB, per unit intensity, unoccluded).
 inline Vec3 contribution(const Receiver& r, const Node& node, const ShadingParams& sp) {
