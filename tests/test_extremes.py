@@ -473,10 +473,20 @@ MILLION = """
 import json, resource, sys
 import numpy as np
 from coherent_lightcuts import load_scene, render
+
+def peak_bytes():
+    # Linux: VmHWM, this process's own peak; ru_maxrss also counts the parent's at the
+    # spawn (a test process of 1.8 GB made a fresh one report 1.8 GB).
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) * 1024 for line in status if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * (1 if sys.platform == "darwin" else 1024)
+
 scene = load_scene(sys.argv[1])
 lc = render(scene, "lightcuts", workers=1)
 brute = render(scene, "brute", workers=1)
-print(json.dumps({"vpls": len(scene.vpls()), "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+print(json.dumps({"vpls": len(scene.vpls()), "peak_bytes": peak_bytes(),
                   "lightcuts": lc.image.tolist(), "brute": brute.image.tolist(),
                   "bound": lc.maps["error_bound"].tolist(), "cut_size_mean": lc.stats["cut_size_mean"]}))
 """
