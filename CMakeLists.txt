@@ -15,6 +15,10 @@ set_target_properties(_core PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_I
 # -fno-math-errno lets sqrt inline; no -ffast-math, and no contraction into fused multiply-adds
 # (which a -march with FMA would allow): results stay IEEE and the same on every x86-64.
 target_compile_options(_core PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-Wall -Wextra -O3 -fno-math-errno -ffp-contract=off>)
+option(CLC_NO_SIMD "the portable scalar core only, without SSE lanes (tests/test_portable_core.py)" OFF)
+if(CLC_NO_SIMD)
+  target_compile_definitions(_core PRIVATE CLC_NO_SIMD)
+endif()
 install(TARGETS _core DESTINATION coherent_lightcuts)
 
 # The built-in scenes ship inside the package so that they are usable by name after install.

@@ -15,7 +15,9 @@
 #include <cmath>
 #include <cstddef>
 
-#if defined(__SSE2__) || defined(_M_X64)
+// CLC_NO_SIMD (the CMake option of that name) builds the portable scalar code, which other
+// architectures run, on x86-64 too: tests/test_portable_core.py checks it gives the same floats.
+#if (defined(__SSE2__) || defined(_M_X64)) && !defined(CLC_NO_SIMD)
 #define CLC_SSE2 1  // x86-64's baseline: SSE2 without -march flags
 #include <emmintrin.h>
 #endif

@@ -728,6 +728,11 @@ py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const c
 
 PYBIND11_MODULE(_core, mod) {
     mod.doc() = "coherent_lightcuts core: shading kernels and cut refinement (C++).";
+#ifdef CLC_SSE2
+    mod.attr("simd") = "sse2";  // the bounds' lanes (bounds.hpp)
+#else
+    mod.attr("simd") = "none";
+#endif
     mod.def("all_pairs", &all_pairs_py, py::arg("points"), py::arg("materials"), py::arg("vpls"),
             py::arg("vpl_begin"), py::arg("vpl_end"), py::arg("min_cos_view"),
             py::arg("min_distance2"), py::arg("ray_offset"),
