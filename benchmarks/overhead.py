@@ -65,13 +65,19 @@ t3 = time.perf_counter()
 print(t3 - t0 - (t2 - t1))
 """
 
-#: One render in a fresh process, its peak resident memory (kB) printed.
+#: One render in a fresh process, its peak resident memory (kB) printed: on Linux VmHWM, the
+#: process's own; ru_maxrss there also holds this (parent) process's peak at the spawn, and
+#: reported it for both renders (597 MB and 597 MB where they take 346 MB and 361 MB).
 MEMORY_SCRIPT = r"""
 import resource, sys
 from coherent_lightcuts import load_scene, render
 scene = load_scene(sys.argv[1])
 render(scene, method="coherent", width=int(sys.argv[2]), height=int(sys.argv[3]), workers=int(sys.argv[4]))
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+try:
+    with open("/proc/self/status") as status:
+        print(next(int(line.split()[1]) for line in status if line.startswith("VmHWM:")))
+except OSError:  # not Linux: ru_maxrss, in kB except on macOS (bytes)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // (1024 if sys.platform == "darwin" else 1))
 """
 
 
