@@ -31,8 +31,9 @@ COMPILER = os.environ.get("CXX", "c++")
 FLAGS = ["-std=c++17", "-O2", "-fPIC", "-fvisibility=hidden", "-fno-math-errno", "-ffp-contract=off", "-DCLC_NO_SIMD"]
 SOURCES = ["module", "brute_force", "cut", "block"]
 
-# Both methods at scenes that need no data file, and at the glossy ones of the data directory
-# when it is there (glossy points take the scalar bounds in either build; the rest do not).
+# Both methods on the scenes that need no data file, and on three of the data directory's
+# when it is there: two glossy (their points take entry()'s scalar path in both builds, whose
+# project() and cluster_upper() still differ between them) and a large diffuse one.
 SCENES = ["cornell-direct", "cornell", "shirley6"]
 DATA_SCENES = ["conference", "statues", "conference-diffuse"]
 SIZE = (64, 48)
