@@ -3,6 +3,7 @@
 #include "heap.hpp"
 
 #include <algorithm>
+#include <functional>
 #include <chrono>
 #include <cmath>
 #include <cstddef>
@@ -570,7 +571,7 @@ void LightcutsTile::errors(double* bound, float* largest) const {
         largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
         if (shared_left(st) > 0) views.push_back(st.shared.get());
     }
-    std::sort(views.begin(), views.end());
+    std::sort(views.begin(), views.end(), std::less<const SharedCut*>());  // (< does not order unrelated pointers)
     views.erase(std::unique(views.begin(), views.end()), views.end());
     for (const SharedCut* view : views) {
         for (uint32_t j = 0; j < view->clusters.size(); ++j) {
