@@ -849,3 +849,25 @@ def test_extends_cycle_through_two_files(tmp_path):
     write(tmp_path, 'extends = "a.toml"\n', "b.toml")
     with pytest.raises(SceneError, match="a cycle"):
         load_scene(tmp_path / "a.toml")
+
+
+def test_the_scene_box_is_computed_once_for_the_scene_and_its_resolutions(monkeypatch):
+    """Every render works on a ``with_resolution`` copy of its scene: the copies share the
+    scene's box (each computing its own took 75 ms a render on conference), read-only."""
+    from coherent_lightcuts import render
+
+    scene = load_scene("cornell")
+    built, real = [], scene_module.Scene._bounds
+
+    def counted(s):
+        built.append(s)
+        return real(s)
+
+    monkeypatch.setattr(scene_module.Scene, "_bounds", counted)
+    box = scene.bounds
+    assert scene.with_resolution(8, 6).bounds is box
+    render(scene, "lightcuts", width=8, height=6, workers=1)
+    assert len(built) == 1
+    assert not box.flags.writeable
+    points = np.concatenate([scene.geometry.vertices] + [p.position[None] for p in scene.point_lights])
+    np.testing.assert_array_equal(box, [points.min(axis=0), points.max(axis=0)])

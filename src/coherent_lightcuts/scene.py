@@ -222,12 +222,18 @@ class Scene:
     def polygons(self) -> int:
         return len(self.geometry.faces)
 
-    @functools.cached_property
+    @property
     def bounds(self) -> np.ndarray:
-        """(2, 3) box of the geometry and finite lights (computed once)."""
-        pts = [self.geometry.vertices] + [p.position[None] for p in self.point_lights]
-        pts = np.concatenate(pts)
-        return np.stack([pts.min(axis=0), pts.max(axis=0)])
+        """(2, 3) box of the geometry and finite lights, computed once for the scene and the
+        copies ``with_resolution`` makes of it (every render makes one: on conference, 331k
+        triangles, the box took 75 ms of a 1 s render when each copy computed its own)."""
+        return self._derived.get("bounds", None, self._bounds)[0]
+
+    def _bounds(self) -> np.ndarray:
+        pts = np.concatenate([self.geometry.vertices] + [p.position[None] for p in self.point_lights])
+        box = np.stack([pts.min(axis=0), pts.max(axis=0)])
+        box.flags.writeable = False  # shared by every copy
+        return box
 
     @property
     def diagonal(self) -> float:
