@@ -8,7 +8,8 @@ Four measurements, each a ratio within one run:
   for byte, before anything is reported.
 * **fixed costs**: a 64x48 render of a loaded scene against the 320x240 render before it
   (which built the tracer and the trees), and against a warm 320x240 render.
-* **cli**: the command line's second run (mesh cache warm) of a 160x120 render against its
+* **cli**: the command line's fastest warm run (mesh cache filled by a first one; of
+  ``--repeat``, at least 2) of a 160x120 render against its
   floor, a Python process that imports numpy and embreex, loads the triangles (one .npy),
   builds the BVH and traces the render's number of shadow rays from the camera's hit points
   to VPLs that can light them (``floor.Floor``), on one thread. The floor's time is its
@@ -116,14 +117,14 @@ def fixed_costs(name: str, large: tuple[int, int], small: tuple[int, int], repea
             "small_over_large_warm": t_small / warm}
 
 
-def cli(name: str, width: int, height: int, folder: Path) -> dict:
+def cli(name: str, width: int, height: int, folder: Path, repeat: int) -> dict:
     command = [sys.executable, "-m", "coherent_lightcuts.cli", "render", name, "--method", "coherent",
                "--width", str(width), "--height", str(height), "--out", str(folder / "cli.exr"),
                "--stats", str(folder / "cli.json"), "--quiet"]
     subprocess.run(command, check=True, capture_output=True)  # fills the mesh cache
-    t0 = time.perf_counter()
-    subprocess.run(command, check=True, capture_output=True)
-    wall = time.perf_counter() - t0
+    # The fastest of `repeat` runs, as the floor's is of two: one run's wall time read
+    # 2.14-2.51x the floor over three runs of this benchmark in an hour.
+    wall, _ = best_time(lambda: subprocess.run(command, check=True, capture_output=True), max(repeat, 2))
     stats = json.loads((folder / "cli.json").read_text())
 
     scene = load_scene(name).with_resolution(width, height)
@@ -161,7 +162,7 @@ def main(argv=None) -> None:
     row.update(threads(name, *large, repeat))
     row.update(fixed_costs(name, large, small, repeat))
     with tempfile.TemporaryDirectory() as folder:
-        row.update(cli(name, *cli_size, Path(folder)))
+        row.update(cli(name, *cli_size, Path(folder), repeat))
     row.update(memory(name, *large))
     write(row, large, small, cli_size, args.out)
 
@@ -183,7 +184,7 @@ def write(row: dict, large, small, cli_size, out: Path) -> None:
         f"| {small[0]}×{small[1]} / the first {large[0]}×{large[1]} render | {r['small_over_large']:.3f} "
         f"({r['small_s']:.3f} s / {r['large_first_s']:.2f} s; against a warm one {r['small_over_large_warm']:.3f}) "
         f"| ≤ {GOALS['small_over_large']} |",
-        f"| CLI {cli_size[0]}×{cli_size[1]}, second run / floor | {r['cli_over_floor']:.2f} "
+        f"| CLI {cli_size[0]}×{cli_size[1]}, warm run / floor | {r['cli_over_floor']:.2f} "
         f"({r['cli_wall_s']:.2f} s / {r['cli_floor_s']:.2f} s; {r['cli_shadow_rays']:,} shadow rays) "
         f"| ≤ {GOALS['cli_over_floor']} |",
         f"| peak memory, 2 threads / 1 | {r['memory_ratio']:.3f} ({r['peak_2_MB']:.0f} MB / {r['peak_1_MB']:.0f} MB) "
