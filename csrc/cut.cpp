@@ -3,10 +3,10 @@
 #include "heap.hpp"
 
 #include <algorithm>
-#include <functional>
 #include <chrono>
 #include <cmath>
 #include <cstddef>
+#include <functional>
 #include <iterator>
 #include <map>
 #include <stdexcept>
@@ -556,18 +556,24 @@ void LightcutsTile::radiance(double* out) const {
 // not taken, cluster by cluster over the view's points (a cluster's estimates are contiguous
 // there, a point's are a block's size apart), adding to each point's sums in the order of
 // its clusters as a pass point by point would.
+namespace {
+
+// e += max(L^, U - L^) per channel: a cluster's error bound in RGB (paper eq. 6).
+void add_error(double* e, Vec3 est, Vec3 upper) {
+    e[0] += fmax(est.x, upper.x - est.x);
+    e[1] += fmax(est.y, upper.y - est.y);
+    e[2] += fmax(est.z, upper.z - est.z);
+}
+
+}  // namespace
+
 void LightcutsTile::errors(double* bound, float* largest) const {
-    const auto add = [](double* e, Vec3 est, Vec3 upper) {
-        e[0] += fmax(est.x, upper.x - est.x);
-        e[1] += fmax(est.y, upper.y - est.y);
-        e[2] += fmax(est.z, upper.z - est.z);
-    };
     std::vector<const SharedCut*> views;
     for (std::size_t i = 0; i < state_.size(); ++i) {
         const PointState& st = state_[i];
         double* e = bound + 3 * i;
         e[0] = e[1] = e[2] = 0.0;
-        for (const CutEntry& h : st.heap) add(e, h.mgv * forest_[h.node].intensity, h.upper);
+        for (const CutEntry& h : st.heap) add_error(e, h.mgv * forest_[h.node].intensity, h.upper);
         largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
         if (shared_left(st) > 0) views.push_back(st.shared.get());
     }
@@ -583,7 +589,7 @@ void LightcutsTile::errors(double* bound, float* largest) const {
                 const PointState& st = state_[i];
                 if (st.shared.get() != view || st.next > j) continue;  // taken, or no longer shared
                 const Vec3 est = view->mgv_of(c, k) * intensity;
-                add(bound + 3 * i, est, c.upper);
+                add_error(bound + 3 * i, est, c.upper);
                 largest[i] = fmax(largest[i], error_key(luminance(est), y_upper));
             }
         }
@@ -596,17 +602,12 @@ void LightcutsTile::errors_point_by_point(double* bound, float* largest) const {
         double* e = bound + 3 * i;
         e[0] = e[1] = e[2] = 0.0;
         largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
-        const auto add = [&](Vec3 mgv, int32_t node, Vec3 upper) {
-            const Vec3 est = mgv * forest_[node].intensity;
-            e[0] += fmax(est.x, upper.x - est.x);
-            e[1] += fmax(est.y, upper.y - est.y);
-            e[2] += fmax(est.z, upper.z - est.z);
-            return error_key(luminance(est), luminance(upper));
-        };
-        for (const CutEntry& h : st.heap) add(h.mgv, h.node, h.upper);
+        for (const CutEntry& h : st.heap) add_error(e, h.mgv * forest_[h.node].intensity, h.upper);
         for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) {
             const SharedCut::Cluster& c = st.shared->clusters[k];
-            largest[i] = fmax(largest[i], add(st.shared->mgv_of(c, st.member), c.node, c.upper));
+            const Vec3 est = st.shared->mgv_of(c, st.member) * forest_[c.node].intensity;
+            add_error(e, est, c.upper);
+            largest[i] = fmax(largest[i], error_key(luminance(est), luminance(c.upper)));
         }
     }
 }
