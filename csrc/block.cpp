@@ -181,12 +181,9 @@ bool CoherentTile::coherent(Block& b, const Entry& e) {
     return true;
 }
 
-// Does sampled point k need cluster e, its own error bound above `threshold`? The bound is at
-// least the estimate: an estimate above the threshold answers without evaluating it.
+// Does sampled point k need cluster e, its own error bound above `threshold`?
 bool CoherentTile::needs(Block& b, const Entry& e, uint32_t k, float threshold) {
-    const Vec3 mgv = b.mgv[e.slot * b.pts.size() + k];
-    if (dot(mgv * cuts_.forest()[e.node].intensity, params_.luminance) > threshold) return true;
-    return cuts_.entry(b.pts[k], e.node, mgv).key > threshold;
+    return cuts_.needs(b.pts[k], e.node, b.mgv[e.slot * b.pts.size() + k], threshold);
 }
 
 void CoherentTile::record_built(const Block& b, int64_t child_side) {

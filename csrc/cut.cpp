@@ -24,6 +24,11 @@ namespace {
 // the point waits for its answers and decides on its exact L.
 constexpr float kAheadMargin = 1.f + 1e-5f;
 
+// needs() takes a representative's unoccluded estimate for a lower bound of the cluster's
+// error bound only above the threshold by this factor: the two are rounded in different
+// operations (a few float roundings each, ~1e-7 relative).
+constexpr float kBelowBoundMargin = 1.f + 1e-5f;
+
 // Clusters a point's heap has room for from the start.
 constexpr std::size_t kHeapReserve = 64;
 
@@ -117,6 +122,20 @@ void LightcutsTile::entries_three_ways(std::size_t i, int32_t a, Vec3 mgv_a, int
     out[4] = scalar_entry(receivers_[i], a, mgv_a);
     out[5] = scalar_entry(receivers_[i], b, mgv_b);
     counters_ = kept;
+}
+
+// The error bound max(L^, Y(U) - L^) is at least the estimate L^, and for an occluded
+// representative (L^ = 0, bound Y(U)) at least its unoccluded estimate, as U bounds M * G
+// over the cluster, the representative's included. That second test costs a shading, a
+// fraction of a bound, and answers 54-87% of the questions of the coherence test that
+// would otherwise evaluate a bound (docs/core-performance.md).
+bool LightcutsTile::needs(std::size_t i, int32_t node, Vec3 mgv, float threshold) {
+    const Vec3 intensity = forest_[node].intensity;
+    if (luminance(mgv * intensity) > threshold) return true;
+    if (mgv.x == 0.f && mgv.y == 0.f && mgv.z == 0.f &&
+        luminance(contribution(i, node) * intensity) > threshold * kBelowBoundMargin)
+        return true;
+    return entry(i, node, mgv).key > threshold;
 }
 
 // The per-point error bound of a cluster with estimate mgv * I at point i.

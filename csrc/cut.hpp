@@ -226,6 +226,9 @@ public:
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);
+    // entry(i, node, mgv).key > threshold, with the bound evaluated only where the estimates
+    // cannot answer (Coherent Lightcuts' coherence test).
+    bool needs(std::size_t i, int32_t node, Vec3 mgv, float threshold);
     // For the tests: two clusters' entries at point i three ways, into out[0..5]: entries()
     // (a refinement's pair, in SSE lanes where it can be), entry() of each, and the scalar
     // bounds of each; the three must be the same floats. Counters unchanged.

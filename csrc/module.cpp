@@ -449,6 +449,22 @@ public:
         return out;
     }
 
+    // LightcutsTile::needs (tests): its answer and whether it evaluated the cluster's bound
+    // (counters unchanged).
+    py::dict needs(py::ssize_t point, int32_t node, std::array<float, 3> mgv, float threshold) {
+        const Use use(*this);
+        LightcutsTile& t = per_point(*engine_);
+        if (point < 0 || point >= n_) throw std::invalid_argument("point " + std::to_string(point) + " out of range");
+        if (node < 0 || static_cast<std::size_t>(node) >= t.forest().size())
+            throw std::invalid_argument("node " + std::to_string(node) + " out of range");
+        const int64_t evals = t.counters_mut().bound_evals;
+        py::dict out;
+        out["needs"] = t.needs(static_cast<std::size_t>(point), node, {mgv[0], mgv[1], mgv[2]}, threshold);
+        out["bound_evaluated"] = t.counters_mut().bound_evals != evals;
+        t.counters_mut().bound_evals = evals;
+        return out;
+    }
+
     // result()'s error_bound and largest_error from LightcutsTile::errors_point_by_point (tests).
     py::dict error_maps_point_by_point() const {
         const Use use(*this);
@@ -720,6 +736,8 @@ py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const c
                          .def("_error_maps_point_by_point", &T::error_maps_point_by_point)
                          .def("_entries_three_ways", &T::entries_three_ways, py::arg("point"), py::arg("a"),
                               py::arg("b"), py::arg("mgv_a"), py::arg("mgv_b"))
+                         .def("_needs", &T::needs, py::arg("point"), py::arg("node"), py::arg("mgv"),
+                              py::arg("threshold"))
                          .def("remaining", &T::remaining)
                          .def("counters", &T::counters));
 }

@@ -212,6 +212,49 @@ def test_the_bounds_in_sse_lanes_are_the_scalar_bounds_bit_for_bit():
     channels of albedo and intensity, glossy points (the scalar bounds all three ways) and a
     cluster of lights 1e-20 m across beside points as close to it."""
     rng = np.random.default_rng(3)
+    tile, pairs, n = _bounds_tile(rng)
+    checked = 0
+    for i in range(n):
+        for a, b in pairs:
+            mgv = rng.uniform(0, 0.05, (2, 3)) * (rng.random() < 0.9)
+            got = tile._entries_three_ways(i, int(a), int(b), mgv[0].tolist(), mgv[1].tolist())
+            for key in ("keys", "uppers"):
+                ways = got[key]
+                assert ways[0].tobytes() == ways[2].tobytes() and ways[1].tobytes() == ways[2].tobytes(), (
+                    f"point {i}, clusters {a} and {b}: {key} by entries(), entry() and the scalar bounds:\n{ways}")
+            checked += 1
+    assert checked > 1000
+
+
+def test_the_coherence_tests_shortcuts_answer_as_the_bound_does():
+    """needs() (Coherent's coherence test at one point) answers "own error bound above the
+    threshold?" from the estimate, or for an occluded representative from its unoccluded
+    estimate, before it evaluates the bound: its answers must be the bound's at thresholds
+    around the bound, for every kind of cluster and leaf, visible or occluded, and the
+    shortcuts must answer some of the occluded questions themselves."""
+    rng = np.random.default_rng(4)
+    tile, pairs, n = _bounds_tile(rng)
+    nodes = np.unique(np.asarray(pairs).ravel())
+    factors = [0.0, 0.01, 0.3, 0.6, 0.9, 1 - 1e-6, 1.0, 1 + 1e-6, 1.1, 2.0]
+    shortcuts = checked = 0
+    for i in range(0, n, 4):
+        for node in nodes.tolist():
+            occluded = rng.random() < 0.5
+            mgv = [0.0, 0.0, 0.0] if occluded else rng.uniform(0, 0.05, 3).tolist()
+            key = float(tile._entries_three_ways(i, node, node, mgv, mgv)["keys"][1][0])  # entry()
+            for f in factors:
+                threshold = float(np.float32(key * f))
+                got = tile._needs(i, node, mgv, threshold)
+                assert got["needs"] == (key > threshold), (
+                    f"point {i}, node {node}, mgv {mgv}: own bound {key!r}, threshold {threshold!r}, "
+                    f"needs() said {got['needs']}")
+                shortcuts += occluded and not got["bound_evaluated"]
+                checked += 1
+    assert checked > 5000 and shortcuts > checked // 20, (checked, shortcuts)
+
+
+def _bounds_tile(rng):
+    """A per-point tile over every kind of light, and its trees' refinements (child pairs)."""
     n, k = 64, 120
     normals = rng.normal(size=(n, 3)) + [0, 0, 2.0]
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -237,17 +280,7 @@ def test_the_bounds_in_sse_lanes_are_the_scalar_bounds_bit_for_bit():
         inner = np.flatnonzero(tree.left >= 0)
         pairs += [(offset + tree.left[p], offset + tree.right[p]) for p in inner]
         offset += len(tree.left)
-    checked = 0
-    for i in range(n):
-        for a, b in pairs:
-            mgv = rng.uniform(0, 0.05, (2, 3)) * (rng.random() < 0.9)
-            got = tile._entries_three_ways(i, int(a), int(b), mgv[0].tolist(), mgv[1].tolist())
-            for key in ("keys", "uppers"):
-                ways = got[key]
-                assert ways[0].tobytes() == ways[2].tobytes() and ways[1].tobytes() == ways[2].tobytes(), (
-                    f"point {i}, clusters {a} and {b}: {key} by entries(), entry() and the scalar bounds:\n{ways}")
-            checked += 1
-    assert checked > 1000
+    return tile, pairs, n
 
 
 @pytest.mark.parametrize("seed, n, k, heights", [(0, 4096, 500, (0.2, 1.0)), (0, 1024, 300, (0.01, 0.1)),
