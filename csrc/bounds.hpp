@@ -147,6 +147,15 @@ inline float box_cos_bound(const Box& box, Vec3 axis) { return box_cos_bound(box
 
 
 #ifdef CLC_SSE2
+// mask ? a : b lane by lane (masks from compares: all bits or none)
+inline __m128 blend(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
+
+// Four rows (x, y, z, any) as their columns: col[c] = (r0[c], r1[c], r2[c], r3[c]).
+inline void columns3(__m128 r0, __m128 r1, __m128 r2, __m128 r3, __m128 col[3]) {
+    _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+    col[0] = r0, col[1] = r1, col[2] = r2;
+}
+
 // Four boxes in SSE lanes, lane k for box_cos_bound(box_k, frame_k): lo[c], hi[c] for c = x, y, z.
 struct BoxLanes {
     __m128 lo[3], hi[3];
@@ -201,11 +210,10 @@ inline bool box_cos_bound4(const BoxLanes& b, Rows&& rows, __m128& out) {
     const __m128 den = _mm_sqrt_ps(_mm_add_ps(_mm_add_ps(mx, my), zh2));
     const __m128 facing = _mm_min_ps(one, _mm_div_ps(zh, den));
     const __m128 pos = _mm_cmpgt_ps(den, zero);
-    const __m128 r1 = _mm_or_ps(_mm_and_ps(pos, facing), _mm_andnot_ps(pos, one));
+    const __m128 r1 = blend(pos, facing, one);
     // zh < 0: zh / sqrt(fmax(xl^2, xh^2) + fmax(yl^2, yh^2) + zh^2)
     const __m128 r2 = _mm_div_ps(zh, _mm_sqrt_ps(_mm_add_ps(_mm_add_ps(_mm_max_ps(xl2, xh2), _mm_max_ps(yl2, yh2)), zh2)));
-    const __m128 up = _mm_cmpge_ps(zh, zero);
-    out = _mm_or_ps(_mm_and_ps(up, r1), _mm_andnot_ps(up, r2));
+    out = blend(_mm_cmpge_ps(zh, zero), r1, r2);
     return true;
 }
 
@@ -225,15 +233,10 @@ inline BoxLanes box_lanes(const Box* const box[4]) {
 inline void box_cos_bound4(const Box* const box[4], const Frame* const f[4], float out[4]) {
 #ifdef CLC_SSE2
     // Row j of the frames: their col[3j .. 3j + 3] (the fourth float is the next row's, or
-    // Frame::spare) transposed.
+    // Frame::spare) as columns.
     const auto rows = [&](int j, __m128 col[3]) {
-        const __m128 r0 = _mm_loadu_ps(f[0]->col + 3 * j), r1 = _mm_loadu_ps(f[1]->col + 3 * j);
-        const __m128 r2 = _mm_loadu_ps(f[2]->col + 3 * j), r3 = _mm_loadu_ps(f[3]->col + 3 * j);
-        const __m128 t0 = _mm_unpacklo_ps(r0, r1), t1 = _mm_unpacklo_ps(r2, r3);
-        const __m128 t2 = _mm_unpackhi_ps(r0, r1), t3 = _mm_unpackhi_ps(r2, r3);
-        col[0] = _mm_movelh_ps(t0, t1);
-        col[1] = _mm_movehl_ps(t1, t0);
-        col[2] = _mm_movelh_ps(t2, t3);
+        const auto row = [&](int k) { return _mm_loadu_ps(f[k]->col + 3 * j); };
+        columns3(row(0), row(1), row(2), row(3), col);
     };
     __m128 c;
     if (box_cos_bound4(box_lanes(box), rows, c)) {
@@ -453,9 +456,6 @@ inline Vec3 cluster_upper(Vec3 m, float g, Vec3 intensity) {
 }
 
 #ifdef CLC_SSE2
-// mask ? a : b lane by lane (masks from compares: all bits or none)
-inline __m128 blend(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
-
 // geometric_bound(c, x, sp, cos_theta) of two clusters a, b of one kind in lanes 1 and 3:
 // `boxes` are their toward_away_lanes (box_distance2's lo - x and x - hi are the toward and
 // the away box's lo), `cos` has their cone bounds in lanes 1 and 3 (box_cos_bound4's).

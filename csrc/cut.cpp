@@ -173,23 +173,13 @@ Vec3 vec3(__m128 v) {
 }
 
 // error_key(Y(e), Y(u)) of (e, u) = (mgv * I, U) of a and b, keys in lanes 0 and 2: the four
-// luminances side by side (the vectors transposed), each ((x w.x + y w.y) + z w.z) as dot().
+// luminances side by side (the vectors as columns), each ((x w.x + y w.y) + z w.z) as dot().
 __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
-    const __m128 t0 = _mm_unpacklo_ps(ea, ua), t1 = _mm_unpacklo_ps(eb, ub);
-    const __m128 t2 = _mm_unpackhi_ps(ea, ua), t3 = _mm_unpackhi_ps(eb, ub);
-    const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_movelh_ps(t0, t1), _mm_set1_ps(w.x)),
-                                           _mm_mul_ps(_mm_movehl_ps(t1, t0), _mm_set1_ps(w.y))),
-                                _mm_mul_ps(_mm_movelh_ps(t2, t3), _mm_set1_ps(w.z)));
+    __m128 c[3];
+    columns3(ea, ua, eb, ub, c);
+    const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(c[0], _mm_set1_ps(w.x)), _mm_mul_ps(c[1], _mm_set1_ps(w.y))),
+                                _mm_mul_ps(c[2], _mm_set1_ps(w.z)));
     return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));  // fmax(est, upper - est)
-}
-
-// The same for one cluster, its key in lane 0.
-__m128 one_error_key(__m128 e, __m128 u, Vec3 w) {
-    const __m128 t0 = _mm_unpacklo_ps(e, u), t2 = _mm_unpackhi_ps(e, u);
-    const __m128 y = _mm_add_ps(
-        _mm_add_ps(_mm_mul_ps(t0, _mm_set1_ps(w.x)), _mm_mul_ps(_mm_movehl_ps(t0, t0), _mm_set1_ps(w.y))),
-        _mm_mul_ps(t2, _mm_set1_ps(w.z)));
-    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));
 }
 
 // The bounds of two clusters a, b of one kind at a diffuse receiver: box_cos_bound4 of the
@@ -248,7 +238,8 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
     PairBounds p;
     if (!pair_bounds(r, d.cluster, d.cluster, params_.shading, p)) return false;
     const __m128 i = lanes3(d.intensity), u = upper<0>(p, lanes3(r.mat.kd), i);
-    e = {_mm_cvtss_f32(one_error_key(_mm_mul_ps(lanes3(mgv), i), u, params_.luminance)), node, mgv, vec3(u)};
+    const __m128 none = _mm_setzero_ps();  // the pair's second cluster (its key is not read)
+    e = {_mm_cvtss_f32(error_keys(_mm_mul_ps(lanes3(mgv), i), u, none, none, params_.luminance)), node, mgv, vec3(u)};
     return true;
 }
 #endif
