@@ -16,9 +16,14 @@ freshly loaded scene, which has none of them cached). The split of each render's
 
 * ``setup``: the embree scene, camera rays, light trees and the L_a pre-pass;
 * ``trace``: the shadow rays in embreex (the same call the floor times);
-* ``shading``: the representatives' M·G and the rays' set-up in the core;
-* ``bounds``: error bounds, coherence tests, block splits and re-estimation;
-* ``bookkeeping``: everything else in the tiles (heaps, cut updates, the Python wave loop).
+* ``shading``: the representatives' M·G, the rays' set-up and the estimates' updates in the
+  core;
+* ``bounds``: error bounds, coherence tests, blocks' geometry and re-estimation;
+* ``bookkeeping``: everything else in the tiles (heaps, cut updates, blocks' splits and
+  hand-offs, the Python wave loop).
+
+The core times its phases with the steady clock and splits the finer-grained ones by a
+sample timed part by part (a point visit in 16, a block selection in 16: csrc/timing.hpp).
 
 What the goal leaves for the core: ``goal × floor − setup − trace``, the time left for
 shading, bounds and bookkeeping once the render has built its scene and traced its rays

@@ -30,6 +30,22 @@ constexpr float kAheadMargin = 1.f + 1e-5f;
 
 }  // namespace
 
+struct CoherentTile::Timed {
+    // `part` null: nothing timed.
+    Timed(CoherentTile& tile, uint64_t* part)
+        : tile_(tile), part_(tile.sampling_ ? part : nullptr), t0_(part_ ? ticks() : 0) {}
+    ~Timed() {
+        if (part_) *part_ += tile_.select_split_.since(t0_);
+    }
+    Timed(const Timed&) = delete;
+    Timed& operator=(const Timed&) = delete;
+
+private:
+    const CoherentTile& tile_;
+    uint64_t* const part_;
+    const uint64_t t0_;
+};
+
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                            VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
                            int32_t min_points, bool cubemaps)
@@ -219,9 +235,12 @@ void CoherentTile::hand_off(Block& b, bool active) {
     if (!shared->clusters.empty()) view = shared;
     for (std::size_t k = 0; k < n; ++k) {
         std::vector<CutEntry> heap;
-        if (!active)
+        if (!active) {
+            const Timed timed(*this, &select_split_.bounds);
             for (const Entry& e : b.heap)
                 if (e.tight) heap.push_back(cuts_.entry(b.pts[k], e.node, shared->mgv[e.slot * n + k]));
+        }
+        const Timed timed(*this, active ? &excluded_ : nullptr);  // an active point refines at once
         cuts_.seed(b.pts[k], std::move(heap), view, static_cast<uint32_t>(k), &b.L[3 * k], b.cut, active);
     }
     if (active) stats_.points_handed_off += static_cast<int64_t>(n);
@@ -235,7 +254,6 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
     record_built(b, h);
     const std::size_t n = b.pts.size();
     for (int q = 0; q < 4; ++q) {
-        const auto t0 = Clock::now();
         Block c;
         c.x0 = b.x0 + (q % 2) * h;
         c.y0 = b.y0 + (q / 2) * h;
@@ -246,10 +264,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             const int64_t x = px_[b.pts[k]], y = py_[b.pts[k]];
             if (x >= c.x0 && x < c.x0 + h && y >= c.y0 && y < c.y0 + h) local.push_back(k);
         }
-        if (local.empty()) {
-            cuts_.counters_mut().error_s += seconds_since(t0);
-            continue;
-        }
+        if (local.empty()) continue;
         const std::size_t m = local.size();
         c.pts.reserve(m);
         c.L.reserve(3 * m);
@@ -259,7 +274,10 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             c.L.insert(c.L.end(), {b.L[3 * k], b.L[3 * k + 1], b.L[3 * k + 2]});
         }
         c.cut = b.cut;
-        init_geometry(c);
+        {
+            const Timed timed(*this, &select_split_.bounds);
+            init_geometry(c);
+        }
         const float t_min = threshold_min(c);
         c.mgv.resize(b.heap.size() * m);
         for (std::size_t e = 0; e < b.heap.size(); ++e) {
@@ -267,6 +285,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             for (std::size_t j = 0; j < m; ++j) c.mgv[e * m + j] = b.mgv[entry.slot * n + local[j]];
             entry.slot = static_cast<uint32_t>(e);
             if (entry.error > t_min) {  // eq. 1; the old E stays a valid bound, keep the smaller
+                const Timed timed(*this, &select_split_.bounds);
                 Vec3 upper;
                 const float fresh = block_error(c, entry.node, entry.slot, &upper);
                 if (fresh < entry.error) entry = {fresh, entry.node, upper, entry.slot, false};
@@ -274,7 +293,6 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             c.heap.push_back(entry);
         }
         std::make_heap(c.heap.begin(), c.heap.end(), by_error);
-        cuts_.counters_mut().error_s += seconds_since(t0);
         select(out, std::move(c));
     }
 }
@@ -285,16 +303,16 @@ void CoherentTile::undefer(Block& b) {
     b.deferred.clear();
 }
 
-void CoherentTile::select(std::vector<Block>& out, Block&& b) {
-    const auto t0 = Clock::now();
+// Is there a cluster to refine for the whole block? Clusters above T(min L) that some sampled
+// point does not need are set aside (or first tightened, for a loose glossy E) until the top
+// one is needed by every sampled point: true, it is on top; or none is left, or the deferral
+// limit is reached: false.
+bool CoherentTile::coherent_top(Block& b) {
+    const Timed timed(*this, &select_split_.bounds);
     const float t_min = threshold_min(b);
-    bool refine_top = false;
     while (!b.heap.empty() && b.cut < params_.max_cut && b.heap.front().error > t_min &&
            b.deferred.size() <= kMaxDeferred) {
-        if (coherent(b, b.heap.front())) {
-            refine_top = true;
-            break;
-        }
+        if (coherent(b, b.heap.front())) return true;
         Entry e = heap_pop(b.heap, by_error);
         if (b.geo.glossy && !e.tight) {  // a loose glossy E: tighten, then look again
             e.error = fmin(e.error, tight_error(b, e));
@@ -304,8 +322,11 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
             b.deferred.push_back(e);
         }
     }
-    cuts_.counters_mut().error_s += seconds_since(t0);
-    if (refine_top) {
+    return false;
+}
+
+void CoherentTile::select(std::vector<Block>& out, Block&& b) {
+    if (coherent_top(b)) {
         refine(b);
         while (surely_refines(b)) refine(b);
         out.push_back(std::move(b));
@@ -320,7 +341,7 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
         // renderer has one point a pixel; a direct caller of the core may give a pixel several.)
         hand_off(b, true);
     } else {
-        split(out, std::move(b));  // times its own part: the quarters select() themselves
+        split(out, std::move(b));  // the quarters select() themselves
     }
 }
 
@@ -340,18 +361,47 @@ void CoherentTile::refine(Block& b) {
     r.share = forest[p.left].rep == p.rep ? p.left : p.right;
     r.other = r.share == p.left ? p.right : p.left;
     r.other_slot = new_slot(b);
-    const std::size_t n = b.pts.size();
+    const bool first = b.pending.empty();
+    b.ray.resize(b.ray.size() + b.pts.size());
+    b.L_hi.resize(3 * b.pts.size());
+    float other_max;
+    {
+        const Timed timed(*this, &select_split_.shading);
+        other_max = shade(b, r, first);
+    }
+    b.cut += 1;
+    const Timed timed(*this, &select_split_.bounds);  // (and the heap push, a small part)
+    if (!forest[r.share].is_leaf()) {
+        Entry e{0.f, r.share, {}, r.parent.slot};
+        e.error = block_error(b, r.share, r.parent.slot, &e.upper);
+        heap_push(b.heap, e, by_error);
+    }
+    if (!forest[r.other].is_leaf()) {
+        // E = max_p max(L^_p, Y(U_B) - L^_p) <= max(max_p L^_p(visible), Y(U_B)) for any
+        // answers; bound() takes E from this U_B once they are in.
+        r.other_upper = block_upper(b, r.other);
+        r.other_hi = fmax(other_max, dot(r.other_upper, params_.luminance));
+    }
+    b.pending.push_back(r);
+    ++stats_.blocks_refined;
+    ++cuts_.counters_mut().refinements;
+}
+
+// A refinement's pass over the block's points: the other child's M*G and shadow ray (into the
+// block's last n ray slots), and every point's estimate as in LightcutsTile::refine, in the
+// same order and in double: the parent's leaves it; the children join it left first, the
+// shared one now and the other when its ray is answered (consume()); L_hi as if every ray is
+// unoccluded (`first`: no refinement in flight, L_hi starts from L). Returns the other
+// child's largest visible estimate (luminance).
+float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
+    const Forest& forest = cuts_.forest();
+    const Node& p = forest[r.parent.node];
     const Node& share = forest[r.share];
     const Node& other = forest[r.other];
     const bool share_left = r.share == p.left;
-    const bool first = b.pending.empty();
-    b.ray.resize(b.ray.size() + n);
+    const std::size_t n = b.pts.size();
     int64_t* ray = b.ray.data() + b.ray.size() - n;
-    b.L_hi.resize(3 * n);
-    float other_max = 0.f;  // the largest visible estimate of the other child (luminance)
-    // Every point's estimate changes as in LightcutsTile::refine, in the same order and in
-    // double: the parent's leaves it; the children join it left first, the shared one now
-    // and the other when its ray is answered (consume()); L_hi as if every ray is unoccluded.
+    float other_max = 0.f;
     const auto add = [](double* L, Vec3 v) { L[0] += v.x, L[1] += v.y, L[2] += v.z; };
     for (std::size_t k = 0; k < n; ++k) {
         double* L = &b.L[3 * k];
@@ -377,21 +427,7 @@ void CoherentTile::refine(Block& b) {
         if (ray[k] >= 0) add(hi, own);
         if (!share_left) add(L, shared), add(hi, shared);
     }
-    b.cut += 1;
-    if (!share.is_leaf()) {
-        Entry e{0.f, r.share, {}, r.parent.slot};
-        e.error = block_error(b, r.share, r.parent.slot, &e.upper);
-        heap_push(b.heap, e, by_error);
-    }
-    if (!other.is_leaf()) {
-        // E = max_p max(L^_p, Y(U_B) - L^_p) <= max(max_p L^_p(visible), Y(U_B)) for any
-        // answers; bound() takes E from this U_B once they are in.
-        r.other_upper = block_upper(b, r.other);
-        r.other_hi = fmax(other_max, dot(r.other_upper, params_.luminance));
-    }
-    b.pending.push_back(r);
-    ++stats_.blocks_refined;
-    ++cuts_.counters_mut().refinements;
+    return other_max;
 }
 
 // With refinements in flight, is the block's next step to refine its top cluster whatever the
@@ -400,6 +436,7 @@ void CoherentTile::refine(Block& b) {
 // every sampled point needs it there too.
 bool CoherentTile::surely_refines(Block& b) {
     if (b.heap.empty() || b.cut >= params_.max_cut) return false;
+    const Timed timed(*this, &select_split_.bounds);
     const Entry& top = b.heap.front();
     for (const InFlight& r : b.pending)
         if (!cuts_.forest()[r.other].is_leaf() && !by_error(Entry{r.other_hi, r.other, {}, 0}, top)) return false;
@@ -574,18 +611,32 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
     rays_.clear();
     cuts_.step(occluded);  // timed by the per-point engine
 
-    // Selection: its coherence tests and splits count as error (select adds them to
-    // error_s itself); the rest, refinement set-up and hand-offs (whose points refine at
-    // once), as estimate.
+    // Selection, timed as a whole and split by a sample (see select_split_).
     t0 = Clock::now();
-    CutCounters& c = cuts_.counters_mut();
-    const double error_before = c.error_s, points_before = c.points_s;
+    const double points_before = cuts_.counters().points_s;
     std::vector<Block> next;
     next.reserve(blocks_.size());
-    for (Block& b : blocks_) select(next, std::move(b));
+    for (Block& b : blocks_) {
+        sampling_ = select_split_.sample();
+        excluded_ = 0;
+        const uint64_t t = sampling_ ? ticks() : 0;
+        select(next, std::move(b));
+        if (sampling_) {
+            const uint64_t d = select_split_.since(t);
+            select_split_.total += d > excluded_ ? d - excluded_ : 0;
+        }
+        sampling_ = false;
+    }
     blocks_ = std::move(next);
-    c.estimate_s += seconds_since(t0) - (c.error_s - error_before) - (c.points_s - points_before);
+    select_s_ += seconds_since(t0) - (cuts_.counters().points_s - points_before);
     return rays_;
+}
+
+CutCounters CoherentTile::counters() const {
+    CutCounters c = cuts_.counters();
+    c.estimate_s += select_s_ * select_split_.shading_share();
+    c.error_s += select_s_ * select_split_.bounds_share();
+    return c;
 }
 
 }  // namespace clc

@@ -110,6 +110,8 @@ public:
     const std::vector<int32_t>& built_before_split() const { return built_; }
     const std::vector<int32_t>& levels() const { return levels_; }
     const BlockStats& block_stats() const { return stats_; }
+    // cuts().counters() with the blocks' selection phase split into shading and bounds.
+    CutCounters counters() const;
 
     static constexpr std::size_t kMaxDeferred = 8;
 
@@ -158,9 +160,11 @@ private:
     Vec3 block_upper(Block& b, int32_t node);
     float threshold_min(const Block& b) const;
     bool coherent(Block& b, const Entry& e);
+    bool coherent_top(Block& b);  // defers clusters until the top one is coherent
     bool needs(Block& b, const Entry& e, uint32_t k, float threshold);
     bool surely_refines(Block& b);  // with refinements in flight: the next step is certain
     void refine(Block& b);
+    float shade(Block& b, const InFlight& r, bool first);  // refine()'s pass over the points
     void consume(Block& b, const uint8_t* occluded);
     void bound(Block& b);
     // Finishes the block, splits it (children go to `out` or to per-point cuts), or
@@ -171,6 +175,9 @@ private:
     void undefer(Block& b);  // deferred clusters back on the heap
     void record_built(const Block& b, int64_t child_side);
     std::size_t memory_bytes(const Block& b) const;
+    // Adds the ticks of its scope to one part of a sampled selection (see select_split_).
+    struct Timed;
+
 
     GatherPoints points_;
     const int32_t* px_;
@@ -186,6 +193,16 @@ private:
     std::vector<int32_t> levels_;
     std::vector<int32_t> built_;
     BlockStats stats_;
+    // The selection phase (coherence tests, block refinements, splits and hand-offs) is timed
+    // as a whole, its per-point refinements excluded (their own engine times them); one
+    // top-level selection in SampledSplit::kSampleEvery is timed part by part (shading:
+    // the refinements' loops over the points; bounds: block errors and bounds, coherence
+    // tests, block geometry and re-estimation; the rest, heaps and the cuts' copies, is
+    // bookkeeping), and the phase's time is split in the sampled proportions (timing.hpp).
+    SampledSplit select_split_;
+    double select_s_ = 0;
+    bool sampling_ = false;
+    uint64_t excluded_ = 0;  // ticks of per-point refinement inside the sampled selection
 };
 
 }  // namespace clc

@@ -493,7 +493,7 @@ public:
 
     py::dict counters() const {
         const Use use(*this);
-        const CutCounters& c = per_point(*engine_).counters();
+        const CutCounters c = engine_->counters();  // a Coherent tile adds its blocks' split
         py::dict out;
         out["shadow_rays"] = c.shadow_rays;
         out["bound_evals"] = c.bound_evals;
