@@ -171,16 +171,20 @@ float CoherentTile::block_error(const Block& b, int32_t node, uint32_t slot, Vec
     return e;
 }
 
-// T at the block's smallest estimate (T grows with Y(L)).
-// E from every point's own bound: the largest per-point error max(L^_p, Y(U_p) - L^_p).
-float CoherentTile::tight_error(Block& b, const Entry& e) {
+// E from every point's own bound: the largest per-point error max(L^_p, Y(U_p) - L^_p), or
+// +inf as soon as one exceeds `limit` (the caller keeps its E then).
+float CoherentTile::tight_error(Block& b, const Entry& e, float limit) {
     const std::size_t n = b.pts.size();
     float error = 0.f;
-    for (std::size_t k = 0; k < n; ++k)
-        error = fmax(error, cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]).key);
+    for (std::size_t k = 0; k < n; ++k) {
+        const float key = cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]).key;
+        if (key > limit) return INFINITY;
+        error = fmax(error, key);
+    }
     return error;
 }
 
+// T at the block's smallest estimate (T grows with Y(L)).
 float CoherentTile::threshold_min(const Block& b) const {
     double y = INFINITY;
     for (std::size_t k = 0; k < b.pts.size(); ++k) {
@@ -304,9 +308,10 @@ void CoherentTile::undefer(Block& b) {
 }
 
 // Is there a cluster to refine for the whole block? Clusters above T(min L) that some sampled
-// point does not need are set aside (or first tightened, for a loose glossy E) until the top
-// one is needed by every sampled point: true, it is on top; or none is left, or the deferral
-// limit is reached: false.
+// point does not need are set aside until the top one is needed by every sampled point:
+// true, it is on top; or none is left, or the deferral limit is reached: false. A loose
+// glossy E is first tightened to the largest per-point error, if that is within T(min L): the
+// cluster is then done for the block; a point above it makes the cluster incoherent as it is.
 bool CoherentTile::coherent_top(Block& b) {
     const Timed timed(*this, &select_split_.bounds);
     const float t_min = threshold_min(b);
@@ -314,8 +319,9 @@ bool CoherentTile::coherent_top(Block& b) {
            b.deferred.size() <= kMaxDeferred) {
         if (coherent(b, b.heap.front())) return true;
         Entry e = heap_pop(b.heap, by_error);
-        if (b.geo.glossy && !e.tight) {  // a loose glossy E: tighten, then look again
-            e.error = fmin(e.error, tight_error(b, e));
+        const float tight = b.geo.glossy && !e.tight ? tight_error(b, e, t_min) : INFINITY;
+        if (tight <= t_min) {
+            e.error = fmin(e.error, tight);
             e.tight = true;
             heap_push(b.heap, e, by_error);
         } else {

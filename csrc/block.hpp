@@ -21,9 +21,12 @@
 //     contiguous and in the block's point order.
 //
 // Glossy blocks: box-to-box glossy bounds are loose, so the worst cluster by E is often not
-// needed by any point. Before such a block splits, the error of that cluster is tightened
-// to the largest per-point error over the block (a valid, tighter E); the block splits
-// only if the sample still finds a point that does not need it.
+// needed by any point. When the sample finds a point that does not need it, the per-point
+// errors of that cluster are evaluated over the block, up to the first above T(min L): if
+// none is, E becomes their maximum (a valid, tighter E) and the cluster is done for the
+// block; otherwise some point needs it and a sampled one does not, and it is deferred
+// (below) with its E. (Put back on the heap with a tighter E instead, such a cluster almost
+// never passed the coherence test later: docs/core-performance.md.)
 //
 // Deferral (our addition): a cluster that some sampled point does not need is set aside
 // rather than splitting the block at once, and the block goes on with the next cluster
@@ -156,7 +159,7 @@ private:
     uint32_t new_slot(Block& b);
     float block_error(Block& b, int32_t node, uint32_t slot, Vec3* upper);
     float block_error(const Block& b, int32_t node, uint32_t slot, Vec3 upper) const;
-    float tight_error(Block& b, const Entry& e);
+    float tight_error(Block& b, const Entry& e, float limit);
     Vec3 block_upper(Block& b, int32_t node);
     float threshold_min(const Block& b) const;
     bool coherent(Block& b, const Entry& e);
