@@ -6,7 +6,7 @@
 // with box-to-box bounds over the block's points (their box, their cone of normals and,
 // for glossy points, optionally a 6x6-per-face cubemap of the glossy lobe built once per
 // block: off unless asked (`cubemaps`): on the glossy scenes it changed the mean cut by
-// 0.02% at most and cost 11-18% of the time (benchmarks/cubemaps.py)). A
+// 0.02% at most and cost 6-20% of the time (benchmarks/cubemaps.py)). A
 // block of one point takes that point's own bound instead, and every point's estimate
 // changes as in LightcutsTile (in double, in the same order: the shared child's estimate
 // at once, the other's when its ray is answered): one-pixel blocks are Lightcuts.
