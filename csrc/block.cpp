@@ -175,6 +175,10 @@ float CoherentTile::block_error(const Block& b, int32_t node, uint32_t slot, Vec
 // +inf as soon as one exceeds `limit` (the caller keeps its E then).
 float CoherentTile::tight_error(Block& b, const Entry& e, float limit) {
     const std::size_t n = b.pts.size();
+    const Vec3 intensity = cuts_.forest()[e.node].intensity;
+    // A point's error is at least its estimate: one above the limit answers without a bound.
+    for (std::size_t k = 0; k < n; ++k)
+        if (dot(b.mgv[e.slot * n + k] * intensity, params_.luminance) > limit) return INFINITY;
     float error = 0.f;
     for (std::size_t k = 0; k < n; ++k) {
         const float key = cuts_.entry(b.pts[k], e.node, b.mgv[e.slot * n + k]).key;
