@@ -77,7 +77,7 @@ render(scene, method="coherent", width=int(sys.argv[2]), height=int(sys.argv[3])
 try:
     with open("/proc/self/status") as status:
         print(next(int(line.split()[1]) for line in status if line.startswith("VmHWM:")))
-except OSError:  # not Linux: ru_maxrss, in kB except on macOS (bytes)
+except (OSError, StopIteration):  # not Linux: ru_maxrss, in kB except on macOS (bytes)
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // (1024 if sys.platform == "darwin" else 1))
 """
 

@@ -32,16 +32,16 @@ constexpr float kAheadMargin = 1.f + 1e-5f;
 
 struct CoherentTile::Timed {
     // `part` null: nothing timed.
-    Timed(CoherentTile& tile, uint64_t* part)
-        : tile_(tile), part_(tile.sampling_ ? part : nullptr), t0_(part_ ? ticks() : 0) {}
+    Timed(const CoherentTile& tile, uint64_t* part)
+        : split_(tile.select_split_), part_(tile.sampling_ ? part : nullptr), t0_(part_ ? ticks() : 0) {}
     ~Timed() {
-        if (part_) *part_ += tile_.select_split_.since(t0_);
+        if (part_) *part_ += split_.since(t0_);
     }
     Timed(const Timed&) = delete;
     Timed& operator=(const Timed&) = delete;
 
 private:
-    const CoherentTile& tile_;
+    const SampledSplit& split_;
     uint64_t* const part_;
     const uint64_t t0_;
 };
