@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .scene import triangle_normals
 from .visibility import Tracer
 
 
@@ -62,7 +63,7 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
     u, v = hits.u[hit].astype(np.float64), hits.v[hit].astype(np.float64)
     bary = np.stack([1 - u - v, u, v], axis=1)
     position = np.einsum("ij,ijk->ik", bary, tri)  # on the triangle, in float64
-    geo_n = geo.face_normals[f]
+    geo_n = triangle_normals(tri)  # as Geometry.face_normals, for the faces seen only
     shading = geo_n.copy()
     smooth = geo.face_smooth[f]
     if smooth.any():
