@@ -413,7 +413,14 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     int64_t* ray = b.ray.data() + b.ray.size() - n;
     float other_max = 0.f;
     const auto add = [](double* L, Vec3 v) { L[0] += v.x, L[1] += v.y, L[2] += v.z; };
+    Shading4 lanes;
+    const Receiver* four[4];
     for (std::size_t k = 0; k < n; ++k) {
+        const std::size_t j = k % 4;
+        if (j == 0) {  // the other child's M*G and rays at the next four points (the last repeated)
+            for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[std::min(k + q, n - 1)]);
+            shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+        }
         double* L = &b.L[3 * k];
         double* hi = &b.L_hi[3 * k];
         if (first) hi[0] = L[0], hi[1] = L[1], hi[2] = L[2];
@@ -421,11 +428,11 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
         const Vec3 est = mgv * p.intensity;
         L[0] -= est.x, L[1] -= est.y, L[2] -= est.z;
         hi[0] -= est.x, hi[1] -= est.y, hi[2] -= est.z;
-        Vec3 mg = cuts_.contribution(b.pts[k], r.other);
+        Vec3 mg = lanes.mg_of(static_cast<int>(j));
         const Vec3 own = mg * other.intensity;
         ray[k] = -1;
         if (max_component(own) > 0.f) {
-            ray[k] = append_shadow_ray(rays_, cuts_.receiver(b.pts[k]), other, params_.ray_offset);
+            ray[k] = rays_.push(four[j]->origin, lanes.dir_of(static_cast<int>(j)), lanes.tfar[j]);
             ++cuts_.counters_mut().shadow_rays;
             other_max = fmax(other_max, dot(own, params_.luminance));
         } else {

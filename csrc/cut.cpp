@@ -60,6 +60,78 @@ std::vector<Receiver> receivers(const GatherPoints& points, const Materials& mat
     return out;
 }
 
+#ifdef CLC_SSE2
+namespace {
+
+// shade4() for diffuse receivers and a positional representative: contribution() and
+// shadow_ray() with the same operations in the same order, receiver j in lane j, and their
+// branches as masks (_mm_max_ps(a, b) is clc::fmax(a, b): a > b ? a : b).
+void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset,
+                Shading4& out) {
+    const auto lanes = [&](auto field) { return _mm_setr_ps(field(*r[0]), field(*r[1]), field(*r[2]), field(*r[3])); };
+    const auto add = [](__m128 a, __m128 b) { return _mm_add_ps(a, b); };
+    const auto mul = [](__m128 a, __m128 b) { return _mm_mul_ps(a, b); };
+    const auto dot = [&](const __m128 a[3], const __m128 b[3]) {
+        return add(add(mul(a[0], b[0]), mul(a[1], b[1])), mul(a[2], b[2]));
+    };
+    const auto select = [](__m128 mask, __m128 a, __m128 b) {
+        return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b));
+    };
+    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
+    const __m128 p[3] = {_mm_set1_ps(node.rep_position.x), _mm_set1_ps(node.rep_position.y),
+                         _mm_set1_ps(node.rep_position.z)};
+    // sample_light(): toward the representative, and G.
+    const __m128 d[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.x.x; })),
+                         _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.x.y; })),
+                         _mm_sub_ps(p[2], lanes([](const Receiver& q) { return q.x.z; }))};
+    const __m128 dist2 = dot(d, d), dist = _mm_sqrt_ps(dist2), inv = _mm_div_ps(one, dist);
+    const __m128 wi[3] = {mul(d[0], inv), mul(d[1], inv), mul(d[2], inv)};
+    __m128 cosine = one;
+    if (node.kind() == kOriented) {
+        const __m128 nl[3] = {_mm_set1_ps(node.rep_normal.x), _mm_set1_ps(node.rep_normal.y),
+                              _mm_set1_ps(node.rep_normal.z)};
+        cosine = _mm_max_ps(zero, _mm_xor_ps(dot(nl, wi), _mm_set1_ps(-0.f)));
+    }
+    const __m128 geometric = _mm_div_ps(cosine, _mm_max_ps(dist2, _mm_set1_ps(sp.min_distance2)));
+    const __m128 lit = _mm_and_ps(_mm_cmpgt_ps(dist, zero), _mm_cmpgt_ps(geometric, zero));
+    // material_term() of a diffuse receiver, times G.
+    const __m128 n[3] = {lanes([](const Receiver& q) { return q.n.col[2]; }),
+                         lanes([](const Receiver& q) { return q.n.col[5]; }),
+                         lanes([](const Receiver& q) { return q.n.col[8]; })};
+    const __m128 cos_i = dot(n, wi), facing = _mm_cmpgt_ps(cos_i, zero);
+    const __m128 s = _mm_div_ps(cos_i, _mm_set1_ps(kPi));
+    const __m128 kd[3] = {lanes([](const Receiver& q) { return q.mat.kd.x; }),
+                          lanes([](const Receiver& q) { return q.mat.kd.y; }),
+                          lanes([](const Receiver& q) { return q.mat.kd.z; })};
+    for (int c = 0; c < 3; ++c)
+        _mm_storeu_ps(out.mg[c], select(lit, mul(select(facing, mul(kd[c], s), zero), geometric), zero));
+    // shadow_ray()
+    const __m128 e[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.origin.x; })),
+                         _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.origin.y; })),
+                         _mm_sub_ps(p[2], lanes([](const Receiver& q) { return q.origin.z; }))};
+    const __m128 len = _mm_sqrt_ps(dot(e, e)), rinv = _mm_div_ps(one, len), away = _mm_cmpgt_ps(len, zero);
+    const __m128 fallback[3] = {zero, zero, one};
+    for (int c = 0; c < 3; ++c) _mm_storeu_ps(out.dir[c], select(away, mul(e[c], rinv), fallback[c]));
+    _mm_storeu_ps(out.tfar, _mm_max_ps(zero, _mm_sub_ps(len, _mm_set1_ps(ray_offset))));
+}
+
+}  // namespace
+#endif
+
+void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
+            Shading4& out) {
+#ifdef CLC_SSE2
+    if (diffuse && node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, out);
+#endif
+    for (int j = 0; j < 4; ++j) {
+        const Vec3 mg = contribution(*r[j], node, sp);
+        const RayTo ray = shadow_ray(*r[j], node, ray_offset);
+        out.mg[0][j] = mg.x, out.mg[1][j] = mg.y, out.mg[2][j] = mg.z;
+        out.dir[0][j] = ray.dir.x, out.dir[1][j] = ray.dir.y, out.dir[2][j] = ray.dir.z;
+        out.tfar[j] = ray.tfar;
+    }
+}
+
 void ShadowRays::clear() {
     size_ = 0;
     if (!now_.held()) return;
@@ -122,6 +194,20 @@ void LightcutsTile::entries_three_ways(std::size_t i, int32_t a, Vec3 mgv_a, int
     out[4] = scalar_entry(receivers_[i], a, mgv_a);
     out[5] = scalar_entry(receivers_[i], b, mgv_b);
     counters_ = kept;
+}
+
+void LightcutsTile::shade4_two_ways(const std::size_t i[4], int32_t node, Shading4 out[2]) const {
+    const Receiver* r[4];
+    bool diffuse = true;
+    for (int j = 0; j < 4; ++j) r[j] = &receivers_[i[j]], diffuse = diffuse && !r[j]->mat.glossy;
+    shade4(r, forest_[node], params_.shading, params_.ray_offset, diffuse, out[0]);
+    for (int j = 0; j < 4; ++j) {
+        const Vec3 mg = contribution(i[j], node);
+        const RayTo ray = shadow_ray(*r[j], forest_[node], params_.ray_offset);
+        out[1].mg[0][j] = mg.x, out[1].mg[1][j] = mg.y, out[1].mg[2][j] = mg.z;
+        out[1].dir[0][j] = ray.dir.x, out[1].dir[1][j] = ray.dir.y, out[1].dir[2][j] = ray.dir.z;
+        out[1].tfar[j] = ray.tfar;
+    }
 }
 
 // The error bound max(L^, Y(U) - L^) is at least the estimate L^, and for an occluded

@@ -98,22 +98,26 @@ struct alignas(64) Receiver {
 
 std::vector<Receiver> receivers(const GatherPoints& points, const Materials& materials, const CutParams& params);
 
-// Appends the shadow ray from a receiver toward a node's representative: from the offset
-// origin, stopping `ray_offset` short of a positional VPL (which lies on a surface that would
-// otherwise occlude its own light), unbounded toward a directional one. Returns its index.
-// (Inline: a call of its own in the block loop cost more than its set-up.)
-inline uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset) {
-    const Vec3 origin = r.origin;
+// The shadow ray from a receiver toward a node's representative: from the offset origin,
+// stopping `ray_offset` short of a positional VPL (which lies on a surface that would
+// otherwise occlude its own light), unbounded toward a directional one.
+struct RayTo {
+    Vec3 dir;
+    float tfar;
+};
+inline RayTo shadow_ray(const Receiver& r, const Node& node, float ray_offset) {
     const Vec3 p = node.rep_position;
-    Vec3 dir = p;
-    float tfar = INFINITY;
-    if (node.kind() != kDirectional) {  // as in brute_force.cpp
-        const Vec3 d = p - origin;
-        const float len = length(d);
-        dir = len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f};
-        tfar = fmax(0.f, len - ray_offset);
-    }
-    return rays.push(origin, dir, tfar);
+    if (node.kind() == kDirectional) return {p, INFINITY};  // as in brute_force.cpp
+    const Vec3 d = p - r.origin;
+    const float len = length(d);
+    return {len > 0.f ? d * (1.f / len) : Vec3{0.f, 0.f, 1.f}, fmax(0.f, len - ray_offset)};
+}
+
+// Appends it to the wave; returns its index. (Inline: a call of its own in the block loop
+// cost more than its set-up.)
+inline uint32_t append_shadow_ray(ShadowRays& rays, const Receiver& r, const Node& node, float ray_offset) {
+    const RayTo ray = shadow_ray(r, node, ray_offset);
+    return rays.push(r.origin, ray.dir, ray.tfar);
 }
 
 // M * G of a node's representative at a receiver (RGB, per unit intensity, unoccluded).
@@ -122,6 +126,19 @@ inline Vec3 contribution(const Receiver& r, const Node& node, const ShadingParam
     if (!(s.geometric > 0.f)) return {0.f, 0.f, 0.f};
     return material_term(r.mat, r.n.axis(), s.wi, r.wo, r.nv) * s.geometric;
 }
+
+// One node's representative at four receivers: M * G (per unit intensity, unoccluded) and
+// the shadow ray toward it (direction and tfar; its origin is the receiver's), channel by
+// channel across the receivers: a coherent block refines one cluster for all its points.
+struct Shading4 {
+    float mg[3][4], dir[3][4], tfar[4];
+    Vec3 mg_of(int j) const { return {mg[0][j], mg[1][j], mg[2][j]}; }
+    Vec3 dir_of(int j) const { return {dir[0][j], dir[1][j], dir[2][j]}; }
+};
+// The same floats as contribution() and append_shadow_ray(): in SSE lanes where `diffuse`
+// (no receiver is glossy) and the representative has a position, else one receiver at a time.
+void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
+            Shading4& out);
 
 struct CutCounters {
     int64_t shadow_rays = 0, bound_evals = 0, refinements = 0;
@@ -229,6 +246,10 @@ public:
     // entry(i, node, mgv).key > threshold, with the bound evaluated only where the estimates
     // cannot answer (Coherent Lightcuts' coherence test).
     bool needs(std::size_t i, int32_t node, Vec3 mgv, float threshold);
+    // For the tests: shade4() at points i[0..3] toward a node's representative (lanes where
+    // none of them is glossy) into out[0], and contribution() and shadow_ray() point by point
+    // into out[1]; the two must be the same floats.
+    void shade4_two_ways(const std::size_t i[4], int32_t node, Shading4 out[2]) const;
     // For the tests: two clusters' entries at point i three ways, into out[0..5]: entries()
     // (a refinement's pair, in SSE lanes where it can be), entry() of each, and the scalar
     // bounds of each; the three must be the same floats. Counters unchanged.

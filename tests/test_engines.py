@@ -253,6 +253,49 @@ def test_the_coherence_tests_shortcuts_answer_as_the_bound_does():
     assert checked > 5000 and shortcuts > checked // 20, (checked, shortcuts)
 
 
+@pytest.mark.parametrize("min_distance2, ray_offset", [(0.0, 1e-4), (0.04, 0.0)])
+def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offset):
+    """A coherent block shades the refined cluster's representative at four points at a time
+    (shade4: SSE lanes for diffuse points and a positional VPL). M*G, the ray direction and
+    tfar must be the floats that contribution() and shadow_ray() give point by point, for
+    every kind of VPL, lit and unlit, behind an oriented VPL, inside the singularity clamp,
+    and for a point at the representative itself (no direction: unlit; with no ray offset,
+    the ray's fallback direction)."""
+    rng = np.random.default_rng(7)
+    n, k = 64, 120
+    normals = rng.normal(size=(n, 3)) + [0, 0, 1.0]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    position = rng.uniform(-0.5, 1.5, (n, 3)) * [1, 1, 0.3]
+    kind = np.repeat([0, 1, 2], k // 3).astype(np.uint8)
+    lights = rng.uniform(0, 1, (k, 3))
+    towards = rng.normal(size=(k, 3))  # oriented VPLs facing every way
+    towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+    lights[kind == 2] = towards[kind == 2]
+    vpls = VPLSet.make(kind, lights, normal=towards, intensity=rng.uniform(0.01, 0.1, (k, 3)))
+    trees = build_light_trees(vpls)
+    position[:8] = lights[[t.rep[-1] for t in trees] * 4][:8]  # at a root's representative
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3]]),
+                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2]]), "exponent": f32([1, 1, 20])}
+    material = np.where(np.arange(n) < 48, np.arange(n) % 2, 2).astype(np.int32)  # the last 16 glossy
+    points = {"position": f32(position), "normal": f32(normals), "geo_normal": f32(normals),
+              "wo": f32(normals), "material": material}
+    tile = make_tile("lightcuts", points, materials, vpls.as_core(), [t.as_core() for t in trees],
+                     min_distance2=min_distance2, ray_offset=ray_offset)
+    nodes = sum(len(t.left) for t in trees)
+    lit = unlit = 0
+    for first in range(0, n, 4):
+        four = [first, first + 1, first + 2, first + 3]
+        for node in range(nodes):
+            got = tile._shade4_two_ways(four, node)
+            for name in ("mg", "dir", "tfar"):
+                lanes, scalar = got[name]
+                assert lanes.tobytes() == scalar.tobytes(), (
+                    f"points {four}, node {node}: {name} in lanes\n{lanes}\npoint by point\n{scalar}")
+            lit += int((got["mg"][1].max(axis=1) > 0).sum())
+            unlit += int((got["mg"][1].max(axis=1) == 0).sum())
+    assert lit > 1000 and unlit > 1000, (lit, unlit)
+
+
 def _bounds_tile(rng):
     """A per-point tile over every kind of light, and its trees' refinements (child pairs)."""
     n, k = 64, 120
