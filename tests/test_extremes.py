@@ -185,13 +185,20 @@ def test_vpls_on_and_within_1e_6_of_the_receiving_surface(tmp_path, method):
     assert brute.image.max() > 0
     again = render(scene, method, workers=1)
     assert again.image.tobytes() == result.image.tobytes()  # deterministic
-    # 1e-6 m straight above the gather point of the centre pixel (a 15×15 view from above):
-    # L = ρ/π · I/h² = 0.7/π · 1e12 there, the rest lit by the area light.
+    # 1e-6 m above the floor over the gather point of the centre pixel (a 15×15 view from
+    # above): L = ρ/π · I·h/d³ there (≈ 0.7/π · 1e12; the rest, lit by the area light, is
+    # 1e-12 of it). The point is where embree's float u, v put the hit: ~1e-7 m off the axis
+    # on some machines, which at h = 1e-6 m is 4% of L, so d is taken from it.
     scene = scene_of(tmp_path, camera((0, 0, 3), (0, 0, 0), up=(0, 1, 0), width=15, height=15) + FLOOR_ASIDE
                      + point((0, 0, 1e-6), 1.0) + area([[2.5, -0.5, 2], [2.5, 0.5, 2], [3.5, 0.5, 2], [3.5, -0.5, 2]]),
                      "above")
     result, brute = oracle(scene, method)
-    np.testing.assert_allclose(result.image[7, 7], 0.7 / np.pi * 1e12, rtol=1e-4)
+    points, _ = camera_hits(scene, scene.tracer())
+    x = points.position[points.pixel == 7 * 15 + 7][0].astype(np.float64)
+    to_light = np.array([0.0, 0.0, 1e-6]) - x
+    distance = np.linalg.norm(to_light)
+    assert np.hypot(x[0], x[1]) < 1e-6 and x[2] == 0.0  # under the light, on the floor
+    np.testing.assert_allclose(result.image[7, 7], 0.7 / np.pi * to_light[2] / distance**3, rtol=1e-4)
 
 
 @pytest.mark.parametrize("method", CUT_METHODS)
