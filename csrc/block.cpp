@@ -262,7 +262,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
     record_built(b, h);
     const std::size_t n = b.pts.size();
     for (int q = 0; q < 4; ++q) {
-        Block c = new_block();
+        Block c;
         c.x0 = b.x0 + (q % 2) * h;
         c.y0 = b.y0 + (q / 2) * h;
         c.side = h;
@@ -303,28 +303,6 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
         std::make_heap(c.heap.begin(), c.heap.end(), by_error);
         select(out, std::move(c));
     }
-    recycle(std::move(b));
-}
-
-CoherentTile::Block CoherentTile::new_block() {
-    if (spare_.empty()) return Block{};
-    Block b = std::move(spare_.back());
-    spare_.pop_back();
-    return b;
-}
-
-void CoherentTile::recycle(Block&& b) {
-    if (spare_.size() >= kSpareBlocks) return;
-    for (auto* v : {&b.samples, &b.pts, &b.free_slots}) v->clear();
-    for (auto* v : {&b.L, &b.L_hi}) v->clear();
-    b.heap.clear();
-    b.deferred.clear();
-    b.mgv.clear();
-    b.pending.clear();
-    b.ray.clear();
-    b.cube.reset();
-    b.cut = 0;
-    spare_.push_back(std::move(b));
 }
 
 // Next step of a block: finish, split, or refine its worst cluster for all its points.
@@ -368,12 +346,10 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     undefer(b);
     if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
-        recycle(std::move(b));
     } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1) {
         // (a block of one pixel cannot split: its quarter would be itself again, forever. The
         // renderer has one point a pixel; a direct caller of the core may give a pixel several.)
         hand_off(b, true);
-        recycle(std::move(b));
     } else {
         split(out, std::move(b));  // the quarters select() themselves
     }
@@ -669,7 +645,6 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
         sampling_ = false;
     }
     blocks_ = std::move(next);
-    if (blocks_.empty()) spare_.clear();  // the blocks are over: their storage goes
     select_s_ += seconds_since(t0) - (cuts_.counters().points_s - points_before);
     return rays_;
 }

@@ -177,8 +177,6 @@ private:
     void hand_off(Block& b, bool active);
     void undefer(Block& b);  // deferred clusters back on the heap
     void record_built(const Block& b, int64_t child_side);
-    Block new_block();         // one of spare_ if there is one
-    void recycle(Block&& b);   // an ended block's storage into spare_
     std::size_t memory_bytes(const Block& b) const;
     // Adds the ticks of its scope to one part of a sampled selection (see select_split_).
     struct Timed;
@@ -193,10 +191,6 @@ private:
     bool cubemaps_;
     LightcutsTile cuts_;
     std::vector<Block> blocks_;
-    // Blocks that ended (split or handed off), emptied with their vectors' capacity kept: the
-    // next split's quarters take them, and grow their estimates without new allocations.
-    std::vector<Block> spare_;
-    static constexpr std::size_t kSpareBlocks = 4;
     ShadowRays rays_;          // the wave: blocks' rays and the per-point cuts' rays
     bool started_ = false;
     std::vector<int32_t> levels_;
