@@ -158,14 +158,42 @@ float CoherentTile::block_error(Block& b, int32_t node, uint32_t slot, Vec3* upp
     return block_error(b, node, slot, *upper);
 }
 
-// The same for a known U_B.
+// The same for a known U_B: four points at a time in SSE lanes, each lane the scalar's
+// operations (the maximum does not depend on the order; of equal values only a zero's sign
+// could, which no comparison sees).
 float CoherentTile::block_error(const Block& b, int32_t node, uint32_t slot, Vec3 upper) const {
     const Vec3 intensity = cuts_.forest()[node].intensity;
-    const float yu = dot(upper, params_.luminance);
+    const Vec3 w = params_.luminance;
+    const float yu = dot(upper, w);
     const std::size_t n = b.pts.size();
+    const Vec3* mgv = &b.mgv[slot * n];
     float e = 0.f;
-    for (std::size_t k = 0; k < n; ++k) {
-        const float est = dot(b.mgv[slot * n + k] * intensity, params_.luminance);
+    std::size_t k = 0;
+#ifdef CLC_SSE2
+    if (n >= 4) {
+        const __m128 ix = _mm_set1_ps(intensity.x), iy = _mm_set1_ps(intensity.y), iz = _mm_set1_ps(intensity.z);
+        const __m128 wx = _mm_set1_ps(w.x), wy = _mm_set1_ps(w.y), wz = _mm_set1_ps(w.z), u = _mm_set1_ps(yu);
+        static_assert(sizeof(Vec3) == 3 * sizeof(float), "four estimates are 12 contiguous floats");
+        __m128 lanes = _mm_setzero_ps();
+        for (; k + 4 <= n; k += 4) {
+            const float* f = &mgv[k].x;  // x0 y0 z0 x1 | y1 z1 x2 y2 | z2 x3 y3 z3
+            const __m128 a0 = _mm_loadu_ps(f), a1 = _mm_loadu_ps(f + 4), a2 = _mm_loadu_ps(f + 8);
+            const __m128 xy = _mm_shuffle_ps(a1, a2, _MM_SHUFFLE(2, 1, 3, 2));  // x2 y2 x3 y3
+            const __m128 yz = _mm_shuffle_ps(a0, a1, _MM_SHUFFLE(1, 0, 2, 1));  // y0 z0 y1 z1
+            const __m128 x = _mm_shuffle_ps(a0, xy, _MM_SHUFFLE(2, 0, 3, 0));
+            const __m128 y = _mm_shuffle_ps(yz, xy, _MM_SHUFFLE(3, 1, 2, 0));
+            const __m128 z = _mm_shuffle_ps(yz, a2, _MM_SHUFFLE(3, 0, 3, 1));
+            const __m128 est = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_mul_ps(x, ix), wx), _mm_mul_ps(_mm_mul_ps(y, iy), wy)),
+                                          _mm_mul_ps(_mm_mul_ps(z, iz), wz));
+            lanes = _mm_max_ps(lanes, _mm_max_ps(est, _mm_sub_ps(u, est)));  // fmax(a, b) = a > b ? a : b
+        }
+        alignas(16) float l[4];
+        _mm_store_ps(l, lanes);
+        e = fmax(fmax(l[0], l[1]), fmax(l[2], l[3]));
+    }
+#endif
+    for (; k < n; ++k) {
+        const float est = dot(mgv[k] * intensity, w);
         e = fmax(e, fmax(est, yu - est));
     }
     return e;
