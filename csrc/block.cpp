@@ -152,6 +152,26 @@ Vec3 CoherentTile::block_upper(Block& b, int32_t node) {
     return cluster_upper(m, g, d.intensity);
 }
 
+// block_upper() of clusters a and c, the same floats: their box-cosine bounds four at a time
+// for a diffuse block (a glossy one's material bound has more boxes, and its own path).
+void CoherentTile::block_uppers(Block& b, int32_t a, int32_t c, Vec3 out[2]) {
+    if (b.pts.size() == 1 || b.geo.glossy) {
+        out[0] = block_upper(b, a), out[1] = block_upper(b, c);
+        return;
+    }
+    const Forest& forest = cuts_.forest();
+    const Node* const node[2] = {&forest[a], &forest[c]};
+    float cos[4];
+    block_box_cos_bounds2(node[0]->bounds(), node[1]->bounds(), b.geo, cos);
+    for (int k = 0; k < 2; ++k) {
+        const ClusterBounds& cb = node[k]->bounds();
+        const Vec3 m = block_material_bound(cb, b.geo, nullptr, &cos[2 * k]);
+        const float g = block_geometric_bound(cb, b.geo, params_.shading, &cos[2 * k + 1]);
+        out[k] = cluster_upper(m, g, node[k]->intensity);
+    }
+    cuts_.counters_mut().bound_evals += 2;
+}
+
 // E = max_p max(L^_p, Y(U_B) - L^_p) over the block's points.
 float CoherentTile::block_error(Block& b, int32_t node, uint32_t slot, Vec3* upper) {
     *upper = block_upper(b, node);
@@ -316,17 +336,28 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
         }
         const float t_min = threshold_min(c);
         c.mgv.resize(b.heap.size() * m);
+        std::vector<uint32_t> stale;  // eq. 1: the clusters whose E exceeds the quarter's T(min L)
         for (std::size_t e = 0; e < b.heap.size(); ++e) {
             Entry entry = b.heap[e];
             for (std::size_t j = 0; j < m; ++j) c.mgv[e * m + j] = b.mgv[entry.slot * n + local[j]];
             entry.slot = static_cast<uint32_t>(e);
-            if (entry.error > t_min) {  // eq. 1; the old E stays a valid bound, keep the smaller
-                const Timed timed(*this, &select_split_.bounds);
-                Vec3 upper;
-                const float fresh = block_error(c, entry.node, entry.slot, &upper);
-                if (fresh < entry.error) entry = {fresh, entry.node, upper, entry.slot, false};
-            }
+            if (entry.error > t_min) stale.push_back(static_cast<uint32_t>(e));
             c.heap.push_back(entry);
+        }
+        {
+            // Their E re-estimated for the quarter, two U_B at a time; the old E stays a valid
+            // bound, the smaller is kept.
+            const Timed timed(*this, &select_split_.bounds);
+            for (std::size_t s = 0; s < stale.size(); s += 2) {
+                Entry* const e[2] = {&c.heap[stale[s]], s + 1 < stale.size() ? &c.heap[stale[s + 1]] : nullptr};
+                Vec3 upper[2];
+                if (e[1]) block_uppers(c, e[0]->node, e[1]->node, upper);
+                else upper[0] = block_upper(c, e[0]->node);
+                for (int k = 0; k < 2 && e[k]; ++k) {
+                    const float fresh = block_error(c, e[k]->node, e[k]->slot, upper[k]);
+                    if (fresh < e[k]->error) *e[k] = {fresh, e[k]->node, upper[k], e[k]->slot, false};
+                }
+            }
         }
         std::make_heap(c.heap.begin(), c.heap.end(), by_error);
         select(out, std::move(c));
@@ -409,15 +440,20 @@ void CoherentTile::refine(Block& b) {
     }
     b.cut += 1;
     const Timed timed(*this, &select_split_.bounds);  // (and the heap push, a small part)
-    if (!forest[r.share].is_leaf()) {
-        Entry e{0.f, r.share, {}, r.parent.slot};
-        e.error = block_error(b, r.share, r.parent.slot, &e.upper);
+    const bool share_inner = !forest[r.share].is_leaf(), other_inner = !forest[r.other].is_leaf();
+    Vec3 upper[2];  // U_B of the shared child and of the other
+    if (share_inner && other_inner) block_uppers(b, r.share, r.other, upper);
+    else if (share_inner) upper[0] = block_upper(b, r.share);
+    else if (other_inner) upper[1] = block_upper(b, r.other);
+    if (share_inner) {
+        Entry e{0.f, r.share, upper[0], r.parent.slot};
+        e.error = block_error(b, r.share, r.parent.slot, e.upper);
         heap_push(b.heap, e, by_error);
     }
-    if (!forest[r.other].is_leaf()) {
+    if (other_inner) {
         // E = max_p max(L^_p, Y(U_B) - L^_p) <= max(max_p L^_p(visible), Y(U_B)) for any
         // answers; bound() takes E from this U_B once they are in.
-        r.other_upper = block_upper(b, r.other);
+        r.other_upper = upper[1];
         r.other_hi = fmax(other_max, dot(r.other_upper, params_.luminance));
     }
     b.pending.push_back(r);

@@ -16,13 +16,17 @@ inline bool contains_origin(const Box& b) {
 
 // Upper bound of cos(angle(n, v)) for every n in the cone (axis, cos gamma) and v in box w:
 // with theta_min the smallest angle between the axis and w, cos(max(0, theta_min - gamma)).
-inline float cone_box_cos_bound(const Box& w, const Frame& axis, float cos_gamma) {
-    if (!(cos_gamma > 0.f)) return 1.f;  // a cone of 90 degrees or more: no useful bound
-    const float cos_theta = box_cos_bound(w, axis);
+// Its last step, from cos_theta = box_cos_bound(w, axis), for cos_gamma > 0.
+inline float widened_by_cone(float cos_theta, float cos_gamma) {
     if (cos_theta >= cos_gamma) return 1.f;
     const float sin_theta = sin_from_cos(cos_theta);
     const float sin_gamma = sin_from_cos(cos_gamma);
     return fmin(1.f, cos_theta * cos_gamma + sin_theta * sin_gamma);
+}
+
+inline float cone_box_cos_bound(const Box& w, const Frame& axis, float cos_gamma) {
+    if (!(cos_gamma > 0.f)) return 1.f;  // a cone of 90 degrees or more: no useful bound
+    return widened_by_cone(box_cos_bound(w, axis), cos_gamma);
 }
 
 inline float box_box_distance2(const Box& a, const Box& b) {
@@ -39,16 +43,21 @@ inline float box_box_max_distance(const Box& a, const Box& b) {
     return std::sqrt(dx * dx + dy * dy + dz * dz);
 }
 
-// G over every (point of the block, VPL of the cluster) pair; see geometric_bound.
-inline float block_geometric_bound(const ClusterBounds& c, const BlockGeometry& g, const ShadingParams& sp) {
+// Directions (unnormalised) from the cluster's VPLs toward the block's points.
+inline Box away_from_cluster(const ClusterBounds& c, const BlockGeometry& g) {
+    return {g.points.lo - c.box.hi, g.points.hi - c.box.lo};
+}
+
+// G over every (point of the block, VPL of the cluster) pair; see geometric_bound. `cos_away`:
+// box_cos_bound(away_from_cluster(c, g), c.cone) if known, else computed here when needed.
+inline float block_geometric_bound(const ClusterBounds& c, const BlockGeometry& g, const ShadingParams& sp,
+                                   const float* cos_away = nullptr) {
     if (c.kind == kDirectional) return 1.f;
     const float d2 = fmax(box_box_distance2(c.box, g.points), sp.min_distance2);
     if (!(d2 > 0.f)) return INFINITY;
     float cosine = 1.f;
-    if (c.kind == kOriented && c.cone_cos > 0.f) {
-        const Box away{g.points.lo - c.box.hi, g.points.hi - c.box.lo};  // light -> point
-        cosine = cone_box_cos_bound(away, c.cone, c.cone_cos);
-    }
+    if (c.kind == kOriented && c.cone_cos > 0.f)
+        cosine = widened_by_cone(cos_away ? *cos_away : box_cos_bound(away_from_cluster(c, g), c.cone), c.cone_cos);
     return cosine / d2;
 }
 
@@ -112,11 +121,14 @@ inline void build_cubemap(Cubemap& cube, const BlockGeometry& g) {
     }
 }
 
-// M over every (point of the block, direction toward the cluster) pair (RGB).
-inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g, const Cubemap* cube) {
+// M over every (point of the block, direction toward the cluster) pair (RGB). `cos_toward`:
+// box_cos_bound(toward_cluster(c, g), g.normal) if known, else computed here when needed.
+inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g, const Cubemap* cube,
+                                 const float* cos_toward = nullptr) {
     const Box w = toward_cluster(c, g);
     const bool everywhere = contains_origin(w);
-    const float cos_ub = everywhere ? 1.f : cone_box_cos_bound(w, g.normal, g.normal_cos);
+    const float cos_ub = everywhere || !(g.normal_cos > 0.f) ? 1.f
+                         : widened_by_cone(cos_toward ? *cos_toward : box_cos_bound(w, g.normal), g.normal_cos);
     if (!(cos_ub > 0.f)) return {0.f, 0.f, 0.f};
     Vec3 result = g.diffuse_max * (cos_ub / kPi);
     if (g.glossy) {
@@ -145,6 +157,18 @@ inline Vec3 block_material_bound(const ClusterBounds& c, const BlockGeometry& g,
         result = result + direct;
     }
     return result;
+}
+
+// The box-cosine bounds of two clusters' M and G over a block, in the order (toward a,
+// away from a, toward b, away from b), four at a time (box_cos_bound4: the same floats as
+// box_cos_bound), for block_material_bound and block_geometric_bound to finish. A lane that
+// one of them will not read (a box containing the origin, an omni cluster) costs nothing.
+inline void block_box_cos_bounds2(const ClusterBounds& a, const ClusterBounds& b, const BlockGeometry& g,
+                                  float out[4]) {
+    const Box boxes[4] = {toward_cluster(a, g), away_from_cluster(a, g), toward_cluster(b, g), away_from_cluster(b, g)};
+    const Box* const box[4] = {&boxes[0], &boxes[1], &boxes[2], &boxes[3]};
+    const Frame* const frame[4] = {&g.normal, &a.cone, &g.normal, &b.cone};
+    box_cos_bound4(box, frame, out);
 }
 
 }  // namespace clc
