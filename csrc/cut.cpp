@@ -118,11 +118,8 @@ void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParam
 }  // namespace
 #endif
 
-void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
-            Shading4& out) {
-#ifdef CLC_SSE2
-    if (diffuse && node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, out);
-#endif
+void shade4_one_by_one(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset,
+                       Shading4& out) {
     for (int j = 0; j < 4; ++j) {
         const Vec3 mg = contribution(*r[j], node, sp);
         const RayTo ray = shadow_ray(*r[j], node, ray_offset);
@@ -130,6 +127,14 @@ void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& s
         out.dir[0][j] = ray.dir.x, out.dir[1][j] = ray.dir.y, out.dir[2][j] = ray.dir.z;
         out.tfar[j] = ray.tfar;
     }
+}
+
+void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
+            Shading4& out) {
+#ifdef CLC_SSE2
+    if (diffuse && node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, out);
+#endif
+    shade4_one_by_one(r, node, sp, ray_offset, out);
 }
 
 void ShadowRays::clear() {
@@ -201,13 +206,7 @@ void LightcutsTile::shade4_two_ways(const std::size_t i[4], int32_t node, Shadin
     bool diffuse = true;
     for (int j = 0; j < 4; ++j) r[j] = &receivers_[i[j]], diffuse = diffuse && !r[j]->mat.glossy;
     shade4(r, forest_[node], params_.shading, params_.ray_offset, diffuse, out[0]);
-    for (int j = 0; j < 4; ++j) {
-        const Vec3 mg = contribution(i[j], node);
-        const RayTo ray = shadow_ray(*r[j], forest_[node], params_.ray_offset);
-        out[1].mg[0][j] = mg.x, out[1].mg[1][j] = mg.y, out[1].mg[2][j] = mg.z;
-        out[1].dir[0][j] = ray.dir.x, out[1].dir[1][j] = ray.dir.y, out[1].dir[2][j] = ray.dir.z;
-        out[1].tfar[j] = ray.tfar;
-    }
+    shade4_one_by_one(r, forest_[node], params_.shading, params_.ray_offset, out[1]);
 }
 
 // The error bound max(L^, Y(U) - L^) is at least the estimate L^, and for an occluded
