@@ -127,7 +127,7 @@ class Pipeline:
                            min_distance=self.min_distance)
 
     def lightcuts(self, floor: float | None = None, regions: bool = False) -> Cuts:
-        """Every gather point in one tile (``render()`` splits the image into 64×64 tiles)."""
+        """Every gather point in one tile (``render()`` splits the image into 32×32 tiles)."""
         s = self.settings(floor)
         out = lightcuts(self.points, self.materials, self.vpls, self.trees, self.tracer, s, return_cuts=True,
                         width=self.width if regions else None)

@@ -330,7 +330,7 @@ def test_a_plain_script_renders_with_default_workers(tmp_path, how):
     assert proc.returncode == 0, proc.stderr
     shape, workers = proc.stdout.strip().rsplit(" ", 1)
     assert shape == "(72, 96, 3)"
-    assert int(workers) == min(len(os.sched_getaffinity(0)), 2)  # 96 x 72: two 64-pixel tiles
+    assert int(workers) == min(len(os.sched_getaffinity(0)), 2)  # 96 x 72: nine 32-pixel tiles
 
 
 @pytest.mark.filterwarnings("ignore:Jupyter is migrating its paths:DeprecationWarning")

@@ -32,9 +32,11 @@ from .gather import GatherPoints
 from .visibility import Tracer
 from .vpl import VPLSet
 
-#: Side of the square pixel tiles: brute force sends more, smaller tasks; the cut methods
-#: need fewer waves per pixel with larger tiles (memory: ``tile_memory_bytes_max``).
-TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
+#: Side of the square pixel tiles (memory: ``tile_memory_bytes_max``). A wave visits every
+#: point of its tile, so a point's heap has left the caches by its next visit in a large
+#: tile; 32x32 against 64x64, one thread, 640x480: Lightcuts 3.5-8% faster, Coherent
+#: Lightcuts 0.7-2.5% (docs/core-performance.md), for 4x as many embreex calls.
+TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
 
 #: Seconds between two looks at the futures while waiting (how soon Ctrl-C is seen).
 _POLL_S = 0.1
