@@ -3,7 +3,8 @@
 For each scene variant, at 640x480, error 2%, max cut 1000, 16x16 initial blocks: a
 Lightcuts render (cut sizes, time, time split, Table II optimal shares, rays per second of
 its per-point waves) and a Coherent Lightcuts render (cut sizes, time, detected shares,
-rays per second of its block batches, memory per block). Both run on one thread
+rays per second of its block batches, memory per block; the Table II detected shares from a
+render of blocks split down to 2x2, as the paper's: ``min_block`` 2). Both run on one thread
 by default, as the paper's single-core times; the ratio Coherent / Lightcuts is measured in
 the same run. Each render gets a freshly loaded scene, so each pays for its own embree
 scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its next render). Before reporting, both images are checked against each other
@@ -44,8 +45,11 @@ def measure(name: str, width: int, height: int, block: int, workers: int) -> dic
     if coh.stats["adaptation_luminance"] != lc.stats["adaptation_luminance"]:  # seeded: the same pre-pass
         raise AssertionError(f"{name}: the two renders' L_a differ, so do their thresholds")
     # Table II's optimal shares need every pixel's refinements: tracked in a third render,
-    # so that tracking them does not count in the Lightcuts time.
+    # so that tracking them does not count in the Lightcuts time. Its detected shares come
+    # from blocks split down to 2x2 as in the paper (min_block 2): the default, 4, makes no
+    # block narrower than 4, so that its 2x2 column would repeat the 4x4 one.
     optimal = render(scene, method="lightcuts", workers=workers, optimal=True).stats["table2_optimal"]
+    detected = render(scene, method="coherent", block=block, min_block=2, workers=workers).stats["table2_detected"]
     y_lc, y_coh = color.luminance(lc.image), color.luminance(coh.image)
     threshold = lc.stats["error"] * y_lc + lc.stats["floor_fraction"] * lc.stats["adaptation_luminance"]
     agree = float(np.mean(np.abs(y_coh - y_lc) <= threshold + 1e-12))
@@ -64,7 +68,7 @@ def measure(name: str, width: int, height: int, block: int, workers: int) -> dic
         "block_memory_MB": b["block_memory_bytes"] / 2**20,
         "agree_within_threshold": agree,
         **{f"optimal_{s}": optimal[s] for s in SIDES},
-        **{f"detected_{s}": b["table2_detected"][s] for s in SIDES},
+        **{f"detected_{s}": detected[s] for s in SIDES},
     }
 
 
@@ -88,7 +92,8 @@ def write(rows: list[dict], args) -> None:
                   f"{r['lc_estimate']:.0%} | {r['lc_error']:.0%} | {r['lc_rest']:.0%} | {r['lc_rays_per_s'] / 1e6:.1f} M | "
                   f"{r['coh_rays_per_s'] / 1e6:.1f} M | {r['block_memory_MB']:.1f} |")
     t2 = [f"Table II. Share of the total cut common to s×s blocks of the Lightcuts image (optimal) and built "
-          f"before the blocks of that size split (Coherent Lightcuts, detected), in %. {setting}", "",
+          f"before the blocks of that size split (Coherent Lightcuts, detected; blocks split down to 2x2 as in the "
+          f"paper: min_block 2), in %. {setting}", "",
           "| scene | " + " | ".join(f"opt. {s}" for s in SIDES) + " | " + " | ".join(f"det. {s}" for s in SIDES) + " |",
           "|---" * (1 + 2 * len(SIDES)) + "|"]
     for r in rows:

@@ -48,15 +48,15 @@ private:
 
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                            VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
-                           int32_t min_points, bool cubemaps)
+                           int32_t min_points, bool cubemaps, int32_t min_block)
     : CoherentTile(points, px, py, materials, std::make_shared<const Forest>(trees, vpls), params, block, min_points,
-                   cubemaps) {}
+                   cubemaps, min_block) {}
 
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                            std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
-                           bool cubemaps)
+                           bool cubemaps, int32_t min_block)
     : points_(points), px_(px), py_(py), materials_(materials), params_(params),
-      block_side_(block), min_points_(min_points), cubemaps_(cubemaps),
+      block_side_(block), min_points_(min_points), min_block_(min_block), cubemaps_(cubemaps),
       cuts_(points, materials, std::move(forest), params, /*roots=*/false) {
     cuts_.use_rays(&rays_);
     for (int32_t s : {16, 8, 4, 2}) levels_.push_back(s);
@@ -405,9 +405,10 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     undefer(b);
     if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
-    } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1) {
+    } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1 || (b.side + 1) / 2 < min_block_) {
         // (a block of one pixel cannot split: its quarter would be itself again, forever. The
-        // renderer has one point a pixel; a direct caller of the core may give a pixel several.)
+        // renderer has one point a pixel; a direct caller of the core may give a pixel several.
+        // Quarters narrower than min_block are not made: small blocks cost more than they share.)
         hand_off(b, true);
     } else {
         split(out, std::move(b));  // the quarters select() themselves

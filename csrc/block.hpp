@@ -14,9 +14,10 @@
 //   * finishes, when E of its worst cluster is at most T(min_p L_p): every point then meets
 //     its own Lightcuts criterion, since its error is at most E;
 //   * splits, when the refinement is not needed by some point (the coherence test): into
-//     4 blocks, or into its points when it has fewer than `min_points`, which continue as
-//     per-point Lightcuts; cluster errors are re-estimated for the smaller block only when
-//     the old value exceeds the smaller block's T(min L) (paper eq. 1);
+//     4 blocks, or into its points when it has fewer than `min_points` or its quarters would
+//     be narrower than `min_block` pixels, which continue as per-point Lightcuts; cluster
+//     errors are re-estimated for the smaller block only when the old value exceeds the
+//     smaller block's T(min L) (paper eq. 1);
 //   * or refines its worst cluster for all its points: one coherent batch of shadow rays,
 //     contiguous and in the block's point order.
 //
@@ -90,14 +91,15 @@ struct BlockStats {
 class CoherentTile {
 public:
     // `px`, `py`: pixel coordinates of each point; blocks are aligned squares of side
-    // `block` in pixel space (the tile is a union of such squares).
+    // `block` in pixel space (the tile is a union of such squares). `min_block` 1: blocks
+    // split down to single pixels (but for `min_points`).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                  VPLs vpls, const std::vector<Tree>& trees, CutParams params, int32_t block,
-                 int32_t min_points, bool cubemaps = false);
+                 int32_t min_points, bool cubemaps = false, int32_t min_block = 1);
     // The same with trees packed once for every tile of a render (see LightcutsTile).
     CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                  std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
-                 bool cubemaps = false);
+                 bool cubemaps = false, int32_t min_block = 1);
     // The per-point engine writes into this tile's ray buffer: not copyable or movable.
     CoherentTile(const CoherentTile&) = delete;
     CoherentTile& operator=(const CoherentTile&) = delete;
@@ -188,7 +190,7 @@ private:
     const int32_t* py_;
     Materials materials_;
     CutParams params_;
-    int32_t block_side_, min_points_;
+    int32_t block_side_, min_points_, min_block_;
     bool cubemaps_;
     LightcutsTile cuts_;
     std::vector<Block> blocks_;

@@ -735,7 +735,8 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
                                                          py::dict mats, py::dict lights, py::object trees, float error,
                                                          float floor, int32_t max_cut, int32_t block,
                                                          int32_t min_points, float min_cos_view, float min_distance2,
-                                                         float ray_offset, py::array luminance, bool cubemaps) {
+                                                         float ray_offset, py::array luminance, bool cubemaps,
+                                                         int32_t min_block) {
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.v);
     py::dict px;
@@ -748,10 +749,11 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
         if (x[i] < 0 || y[i] < 0) throw std::invalid_argument("pixel_x and pixel_y must be >= 0");
     if (block < 1) throw std::invalid_argument("block must be >= 1");
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
+    if (min_block < 1) throw std::invalid_argument("min_block must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
         in.g, x, y, in.m, std::move(forest),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
-        cubemaps);
+        cubemaps, min_block);
     return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights},
                                                   std::move(engine), n);
 }
@@ -835,5 +837,7 @@ read-only, on any thread. It holds its own copy of what it needs from the trees 
             py::arg("materials"), py::arg("vpls"), py::arg("trees"), py::arg("error"), py::arg("floor"),
             py::arg("max_cut"), py::arg("block"), py::arg("min_points"), py::arg("min_cos_view"),
             py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"), py::arg("cubemaps") = false,
-            "Coherent Lightcuts over a tile of gather points: blocks of block x block pixels (see CoherentTile).");
+            py::arg("min_block") = 1,
+            "Coherent Lightcuts over a tile of gather points: blocks of block x block pixels, split no narrower "
+            "than min_block (see CoherentTile).");
 }

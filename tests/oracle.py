@@ -37,6 +37,7 @@ from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, floor_fract
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
+from coherent_lightcuts.scene import RenderSettings
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import VPLSet
 
@@ -134,10 +135,11 @@ class Pipeline:
         return Cuts(*out, s, coherent=False)
 
     def coherent(self, block: int, min_points: int = 10, floor: float | None = None,
-                 cubemaps: bool = False) -> Cuts:
+                 cubemaps: bool = False, min_block: int = RenderSettings.min_block) -> Cuts:
         s = self.settings(floor)
         out = coherent_lightcuts(self.points, self.materials, self.vpls, self.trees, self.tracer, s, self.width,
-                                 block, min_points=min_points, return_cuts=True, cubemaps=cubemaps)
+                                 block, min_points=min_points, return_cuts=True, cubemaps=cubemaps,
+                                 min_block=min_block)
         return Cuts(*out, s, coherent=True)
 
     def image(self, radiance: np.ndarray) -> np.ndarray:

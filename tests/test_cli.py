@@ -155,7 +155,7 @@ def _srgb_8bit(linear: np.ndarray, stops: float) -> np.ndarray:
 
 
 #: Settings of the cut methods, each other than the default; at max_cut 20 some cuts are capped, some not.
-CUT_OPTIONS = dict(method="coherent", error=0.05, max_cut=20, block=4, seed=2)
+CUT_OPTIONS = dict(method="coherent", error=0.05, max_cut=20, block=4, min_block=2, seed=2)
 
 
 def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path):
@@ -167,18 +167,19 @@ def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path):
     out, stats = tmp_path / "out.exr", tmp_path / "stats.json"
     args = ["render", str(scene_file), "--out", str(out), "--stats", str(stats), "--width", "16", "--height", "12",
             "--workers", "1", "--quiet", "--method", "coherent", "--error", "0.05", "--max-cut", "20", "--block", "4",
-            "--seed", "2"]
+            "--min-block", "2", "--seed", "2"]
     assert cli.main(args) == 0
     scene = load_scene(scene_file)
     api = dict(width=16, height=12, workers=1)
     expected = render(scene, **CUT_OPTIONS, **api)
     assert film.read_exr(out).tobytes() == expected.image.tobytes()
     s = json.loads(stats.read_text())
-    assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
+    assert (s["method"], s["error"], s["max_cut"], s["block"], s["min_block"], s["seed"]) == \
+        ("coherent", 0.05, 20, 4, 2, 2)
     # Each option matters here: the image with any one of them otherwise (the scene's
     # method; --max-cut and --block swapped) is another image.
-    # (Lightcuts, and blocks of 4 and 16 pixels, give the same cuts in this scene: --method
-    # and --block are seen in the statistics above, the arguments render() was given.)
+    # (Lightcuts, and blocks of 4 and 16 pixels, give the same cuts in this scene: --method,
+    # --block and --min-block are seen in the statistics above, the arguments render() was given.)
     for change in [dict(method="brute"), dict(error=0.02), dict(max_cut=4, block=20), dict(max_cut=1000),
                    dict(seed=0)]:
         other = render(scene, **{**CUT_OPTIONS, **change}, **api)
@@ -188,10 +189,12 @@ def test_render_options_of_the_cut_methods_reach_the_renderer(tmp_path):
 def test_maps_options_reach_the_renderer(tmp_path, scene_file):
     out = tmp_path / "maps"
     assert cli.main(["maps", str(scene_file), "--width", "16", "--height", "12", "--workers", "1", "--quiet",
-                     "--out", str(out), "--error", "0.05", "--max-cut", "20", "--block", "4", "--seed", "2"]) == 0
+                     "--out", str(out), "--error", "0.05", "--max-cut", "20", "--block", "4", "--min-block", "2",
+                     "--seed", "2"]) == 0
     s = json.loads((out / "stats.json").read_text())
     expected = render(load_scene(scene_file), width=16, height=12, workers=1, optimal=True, **CUT_OPTIONS)
-    assert (s["method"], s["error"], s["max_cut"], s["block"], s["seed"]) == ("coherent", 0.05, 20, 4, 2)
+    assert (s["method"], s["error"], s["max_cut"], s["block"], s["min_block"], s["seed"]) == \
+        ("coherent", 0.05, 20, 4, 2, 2)
     assert s["cut_size_mean"] == expected.stats["cut_size_mean"]
     assert {int(k): v for k, v in s["table2_detected"].items()} == expected.stats["table2_detected"]
 

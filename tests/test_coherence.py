@@ -148,12 +148,43 @@ def test_table2_detected_holds_only_refinements_common_to_each_square(scene, pip
         assert detected[side] == pytest.approx(built[:, k].sum() / cut.sum(), rel=1e-12)
 
 
+@pytest.mark.parametrize("min_block", [1, 2, 4, 8])
+def test_no_block_narrower_than_min_block_is_made(scene, pipe, min_block):
+    """A block whose quarters would be narrower than ``min_block`` pixels hands its points to
+    per-pixel Lightcuts instead of splitting: a point's cut when it left its last block of
+    side >= s is the same for every s down from min_block (no narrower block was between),
+    and every pixel still meets its own criterion, against brute force."""
+    cuts = pipe.coherent(16, min_block=min_block)
+    check_cuts(pipe, cuts)
+    built, levels = cuts.per_point["built_before_split"], [int(s) for s in cuts.counters["levels"]]
+    assert levels == [16, 8, 4, 2]
+    narrowest = levels.index(max(min_block, 2))
+    for k in range(narrowest + 1, len(levels)):
+        np.testing.assert_array_equal(built[:, k], built[:, narrowest], err_msg=f"a block of side {levels[k]}")
+    # Not vacuous: blocks of the narrowest side were made, and refined beyond their parents.
+    assert np.any(built[:, narrowest] > built[:, narrowest - 1])
+
+
+def test_render_passes_min_block_to_the_engine(scene, pipe):
+    """render(min_block=m) is the engine's cuts with m bit for bit, for the default and the
+    paper's 2 (whose 2x2 blocks give other cuts here), and reports it."""
+    images = {}
+    for m in (None, 2):
+        result = render(scene, "coherent", workers=1, **({} if m is None else {"min_block": m}))
+        m = m or scene.render.min_block
+        assert result.stats["min_block"] == m
+        images[m] = result.image.tobytes()
+        assert images[m] == pipe.image(pipe.coherent(scene.render.block, min_block=m).radiance).tobytes()
+    assert scene.render.min_block == 4 and images[4] != images[2]
+
+
 @pytest.mark.parametrize("block, min_points", [(2, 2), (3, 4), (4, 10), (5, 10), (6, 10), (7, 10), (8, 10), (12, 10),
                                                (16, 10)])
 def test_blocks_of_2_to_16_pixels_run_the_block_engine(pipe, block, min_points):
     """Blocks under ``min_points`` points go to per-pixel Lightcuts (render() uses 10): blocks of
-    2 and 3 pixels reach the block engine only with a lower one."""
-    cuts = pipe.coherent(block, min_points=min_points)
+    2 and 3 pixels reach the block engine only with a lower one. (``min_block`` 1: blocks
+    split as far as ``min_points`` lets them.)"""
+    cuts = pipe.coherent(block, min_points=min_points, min_block=1)
     c = cuts.counters
     assert c["blocks_refined"] > 0 and c["blocks_split"] > 0, {k: c[k] for k in ("blocks_refined", "blocks_split")}
     check_cuts(pipe, cuts)
@@ -213,7 +244,7 @@ def test_block_1_renders_lightcuts(scene, pipe, lightcuts_cuts):
 def test_block_1_through_the_block_engine_is_lightcuts(pipe, lightcuts_cuts):
     """DESIGN.md §6: block size 1 reproduces per-pixel Lightcuts exactly, also when its
     one-pixel blocks go through the block engine (min_points = 1)."""
-    cuts = pipe.coherent(1, min_points=1)
+    cuts = pipe.coherent(1, min_points=1, min_block=1)
     assert cuts.counters["blocks_refined"] > 0  # the block engine ran
     np.testing.assert_array_equal(cuts.per_point["cut_size"], lightcuts_cuts.per_point["cut_size"])
     assert cuts.radiance.tobytes() == lightcuts_cuts.radiance.tobytes()

@@ -154,7 +154,8 @@ def assert_oracle(scene, method: str, result, brute, max_cut: int, **kwargs) -> 
     settings_ = {k: kwargs[k] for k in ("width", "height", "seed", "error") if k in kwargs}
     pipe = Pipeline.of(scene, max_cut=max_cut, **settings_)
     assert result.stats["adaptation_luminance"] == pipe.adaptation_luminance
-    cuts = pipe.lightcuts() if method == "lightcuts" else pipe.coherent(kwargs.get("block", scene.render.block))
+    cuts = pipe.lightcuts() if method == "lightcuts" else pipe.coherent(
+        kwargs.get("block", scene.render.block), min_block=kwargs.get("min_block", scene.render.min_block))
     assert pipe.image(cuts.radiance).tobytes() == result.image.tobytes(), "render() is not the engine's cuts"
     np.testing.assert_array_equal(result.maps["cut_size"].reshape(-1)[pipe.points.pixel], cuts.per_point["cut_size"])
     check_cuts(pipe, cuts)
@@ -466,7 +467,8 @@ def test_render_settings_outside_the_cores_range_are_value_errors(cornell):
     """The core takes max_cut and block as int32 and every integer setting as an integer."""
     for name, value in [("max_cut", 2**31), ("block", 2**31), ("block", 2**40), ("max_cut", 100.0),
                         ("block", 16.0), ("width", 16.0), ("seed", 1.0), ("workers", 1.0), ("error", 2**2000),
-                        ("min_distance", -1.0), ("min_distance", float("inf"))]:
+                        ("min_distance", -1.0), ("min_distance", float("inf")), ("min_block", 0),
+                        ("min_block", 2**31), ("min_block", 4.0)]:
         with pytest.raises(ValueError, match=rf"^{name} must be "):
             render(cornell, "coherent", **{"workers": 1, "width": 4, "height": 3, name: value})
     render(cornell, "lightcuts", max_cut=2**31 - 1, width=4, height=3, workers=1, seed=2**70)  # the largest: fine
@@ -732,6 +734,13 @@ def test_begin_twice_starts_afresh(engine):
     np.testing.assert_array_equal(again["cut_size"], expected["cut_size"])
     np.testing.assert_array_equal(again["radiance"], expected["radiance"])
     np.testing.assert_array_equal(run_tile(tile)["radiance"], expected["radiance"])
+
+
+@pytest.mark.parametrize("name", ["block", "min_points", "min_block"])
+def test_the_cores_block_sizes_below_1_are_value_errors(name):
+    points, materials, vpls, trees, px, py = core_setup()
+    with pytest.raises(ValueError, match=rf"^{name} must be >= 1$"):
+        make_tile("coherent", points, materials, vpls, trees, px, py, **{"block": 2, "min_points": 2, name: 0})
 
 
 @pytest.mark.parametrize("block", [1, 2, 16, 2**31 - 1])

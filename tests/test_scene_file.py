@@ -571,8 +571,8 @@ def test_unknown_render_method(tmp_path):
 
 
 @pytest.mark.parametrize("key, value", [("error", "-0.1"), ("error", "nan"), ("max_cut", "0"), ("block", "0"),
-                                        ("seed", "-1"), ("indirect_vpls", "-1"),
-                                        ("min_distance", "-0.1"), ("min_distance", "\"far\"")])
+                                        ("min_block", "0"), ("min_block", "2.5"), ("seed", "-1"),
+                                        ("indirect_vpls", "-1"), ("min_distance", "-0.1"), ("min_distance", "\"far\"")])
 def test_bad_render_value(tmp_path, key, value):
     scene_error(tmp_path, scene_text(render=f"[render]\n{key} = {value}\n"), f"render.{key}")
 
@@ -580,8 +580,9 @@ def test_bad_render_value(tmp_path, key, value):
 def test_render_settings_are_read(tmp_path):
     scene = load(tmp_path, scene_text(render="[render]\nerror = 0.05\nmax_cut = 50\nblock = 8\nseed = 3\n"))
     s = scene.render
-    assert (s.method, s.error, s.max_cut, s.block, s.seed, s.indirect_vpls, s.min_distance) == \
-        ("coherent", 0.05, 50, 8, 3, 0, 0.0)  # coherent: the default method
+    assert (s.method, s.error, s.max_cut, s.block, s.min_block, s.seed, s.indirect_vpls, s.min_distance) == \
+        ("coherent", 0.05, 50, 8, 4, 3, 0, 0.0)  # coherent: the default method
+    assert load(tmp_path, scene_text(render="[render]\nmin_block = 2\n")).render.min_block == 2
     clamped = load(tmp_path, scene_text(render='[render]\nmethod = "brute"\nmin_distance = 0.25\n')).render
     assert (clamped.method, clamped.min_distance) == ("brute", 0.25)
 

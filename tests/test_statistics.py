@@ -99,10 +99,10 @@ def test_lightcuts_statistics_are_the_counts_of_its_cuts(scene, pipe):
     assert refinements > 10 * len(pipe.points)  # the cuts did refine
 
 
-@pytest.mark.parametrize("block", [4, 8, 16])
-def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, block):
-    result = render(scene, "coherent", block=block, workers=1)
-    cuts = pipe.coherent(block)
+@pytest.mark.parametrize("block, min_block", [(4, 2), (8, 4), (16, 4)])  # (4, 4): blocks that never split
+def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, block, min_block):
+    result = render(scene, "coherent", block=block, min_block=min_block, workers=1)
+    cuts = pipe.coherent(block, min_block=min_block)
     check_cuts(pipe, cuts)
     _common(result, cuts, pipe)
     s, c = result.stats, cuts.counters
@@ -114,7 +114,7 @@ def test_coherent_statistics_are_bounded_by_the_counts_of_its_cuts(scene, pipe, 
     assert s["block_memory_bytes"] >= largest * (4 + 24 + 12 * len(pipe.trees))
     assert s["block_memory_bytes"] < 1e8
     # With the paper's cubemaps: one per glossy block at least, each counting its 216 cells.
-    on = pipe.coherent(block, cubemaps=True)
+    on = pipe.coherent(block, cubemaps=True, min_block=min_block)
     check_cuts(pipe, on)
     least, glossy_blocks, _ = _block_counts(pipe, on, block)
     built = on.counters["cubemaps_built"]

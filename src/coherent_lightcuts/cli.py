@@ -108,6 +108,9 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--error", type=float, help="relative error threshold a (0.02 = 2%%)")
     p.add_argument("--max-cut", type=int, help="maximum cut size (default 1000)")
     p.add_argument("--block", type=int, help="initial block side in pixels (coherent; default 16)")
+    p.add_argument("--min-block", type=int,
+                   help="narrowest block side a split makes, in pixels; narrower blocks hand off to per-pixel "
+                        "Lightcuts (coherent; default 4, the paper's 2)")
     p.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
@@ -128,8 +131,8 @@ def _maps(args) -> None:
     scene = _load(args)
     with _executor(args) as executor:
         result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
-                        seed=args.seed, width=args.width, height=args.height, workers=args.workers,
-                        executor=executor, optimal=True, progress=not args.quiet)
+                        min_block=args.min_block, seed=args.seed, width=args.width, height=args.height,
+                        workers=args.workers, executor=executor, optimal=True, progress=not args.quiet)
     film.write_png(out / "image.png", result.image)
     film.write_png(out / "fig1_regions.png", region_colours(result.maps["fig1_regions"]), exposure=0.0)
     film.write_png(out / "fig3_share.png", result.maps["fig3_share"][..., None].repeat(3, axis=2), exposure=0.0)
@@ -153,8 +156,8 @@ def _render(args) -> None:
     scene = _load(args)
     with _executor(args) as executor:
         result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
-                        seed=args.seed, width=args.width, height=args.height, workers=args.workers,
-                        executor=executor, progress=not args.quiet, verify=args.verify)
+                        min_block=args.min_block, seed=args.seed, width=args.width, height=args.height,
+                        workers=args.workers, executor=executor, progress=not args.quiet, verify=args.verify)
     film.write_exr(args.out, result.image)
     if args.png:
         film.write_png(args.png, result.image, args.exposure)

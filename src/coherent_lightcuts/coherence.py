@@ -7,7 +7,8 @@
   cut formed by the refinements common to every pixel of the block (the intersection of
   their refined-node sets is itself a valid cut).
 * Fig. 1 map: pixels labelled by their Lightcuts cut, equal cuts equal label.
-* Fig. 3 map: per pixel, the share of its cut built before its 2×2 block split.
+* Fig. 3 map: per pixel, the share of its cut built before its 2×2 block split (with
+  ``min_block`` > 2, which makes no 2×2 block, before its narrowest block split).
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ def coherence_statistics(per_point: dict, counters: dict) -> dict:
     """Table II (detected) and the Fig. 3 map from the cut sizes at block splits.
 
     ``table2_detected[s]``: the share of the total cut (summed over pixels) built while the
-    pixel still belonged to a block of side ≥ s. ``fig3_share`` (per point): the share of
-    its cut built before its 2×2 block split. Moves ``built_before_split`` out of the maps.
+    pixel still belonged to a block of side ≥ s (below ``min_block``, that of the narrowest
+    side made). ``fig3_share`` (per point): the share of its cut built before its 2×2 block
+    split (or its narrowest). Moves ``built_before_split`` out of the maps.
     """
     built = per_point.pop("built_before_split")
     levels = [int(v) for v in counters["levels"]]

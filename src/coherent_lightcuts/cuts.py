@@ -21,6 +21,7 @@ import numpy as np
 from . import _core, color, tolerances
 from .errors import Stopped
 from .gather import GatherPoints
+from .scene import RenderSettings
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -93,8 +94,12 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
                        min_points: int = 10, return_cuts: bool = False, cubemaps: bool = False,
-                       stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
-    """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares.
+                       stop: threading.Event | None = None,
+                       min_block: int = RenderSettings.min_block) -> tuple[np.ndarray, dict, dict]:
+    """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares. A
+    block of fewer than ``min_points`` points, or whose quarters would be narrower than
+    ``min_block`` pixels, hands its points to per-point Lightcuts instead of splitting
+    (``RenderSettings``).
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
     int32: each point's cut size when it left its last block of side ≥ the level
@@ -106,7 +111,7 @@ def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, tree
     row, col = np.divmod(points.pixel, width)
     tile = _core.coherent_tile(points.as_core(), col.astype(np.int32), row.astype(np.int32), materials,
                                vpls.as_core(), _core_trees(trees), block=block, min_points=min_points,
-                               cubemaps=cubemaps, **_core_settings(settings))
+                               min_block=min_block, cubemaps=cubemaps, **_core_settings(settings))
     radiance, per_point, counters = _run(tile, tracer, return_cuts, stop)
     built = tile.built_before_split()
     per_point["built_before_split"] = built["built"]

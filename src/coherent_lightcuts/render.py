@@ -45,8 +45,8 @@ def default_workers() -> int:
 
 # ----------------------------------------------------------------------------- entry point
 def render(scene: Scene, method: str | None = None, *, error: float | None = None,
-           max_cut: int | None = None, block: int | None = None, seed: int | None = None,
-           width: int | None = None, height: int | None = None, workers: int | None = None,
+           max_cut: int | None = None, block: int | None = None, min_block: int | None = None,
+           seed: int | None = None, width: int | None = None, height: int | None = None, workers: int | None = None,
            executor: Executor | None = None, floor_fraction: float | None = None,
            adaptation_luminance: float | None = None, optimal: bool = False,
            progress: bool = False, verify: int = 0, min_distance: float | None = None) -> RenderResult:
@@ -63,13 +63,16 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     settings. ``verify`` = N > 0 adds ``stats["verify"]``, the measured error at N pixels
     recomputed by brute force (``verify.py``; not in the times). ``min_distance`` (metres,
     default the scene's): the VPL singularity clamp, the same in every method and bound (a
-    VPL nearer a point than this lights it as from this far).
+    VPL nearer a point than this lights it as from this far). ``block`` and ``min_block``
+    (pixels): Coherent Lightcuts' initial block side and the narrowest block a split makes;
+    a narrower one's points go to per-pixel Lightcuts (``RenderSettings``).
     """
     method = method or scene.render.method
-    _check_arguments(method, executor, error=error, max_cut=max_cut, block=block, seed=seed, width=width,
-                     height=height, workers=workers, floor_fraction=floor_fraction,
+    _check_arguments(method, executor, error=error, max_cut=max_cut, block=block, min_block=min_block, seed=seed,
+                     width=width, height=height, workers=workers, floor_fraction=floor_fraction,
                      adaptation_luminance=adaptation_luminance, verify=verify, min_distance=min_distance)
-    settings = _resolve(scene.render, method=method, error=error, max_cut=max_cut, block=block, seed=seed,
+    settings = _resolve(scene.render, method=method, error=error, max_cut=max_cut, block=block,
+                        min_block=min_block, seed=seed,
                         min_distance=None if min_distance is None else float(min_distance))
     scene = scene.with_resolution(width, height)
     vpls = scene.vpls(seed=settings.seed)
@@ -123,10 +126,11 @@ def _prepare(scene: Scene, settings: RenderSettings, vpls: VPLSet, floor_fractio
                                    adaptation_luminance, extra, reused)
     if settings.method == "coherent":
         extra["block"] = settings.block
+        extra["min_block"] = settings.min_block
     shared = tiles.SharedRender(settings.method, materials, vpls, trees, cut, scene.ray_offset, scene.camera.width,
                                 settings.block, regions=regions, vertices=tracer.vertices, faces=tracer.faces,
                                 token=scene._derived.get("geometry_token", None, _token)[0], tracer=tracer,
-                                min_distance=settings.min_distance)
+                                min_distance=settings.min_distance, min_block=settings.min_block)
     return shared, points, direct, reused, extra
 
 
@@ -256,6 +260,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
 
 def _check_settings(**values) -> None:
     rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
+             "min_block": (1, CORE_INT_MAX, True),
              "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
              "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
              "verify": (0, None, True), "min_distance": (0, None, False)}

@@ -163,12 +163,21 @@ class RenderSettings:
     ``min_distance`` (metres) clamps the VPL singularity: a VPL nearer a point than this
     lights it as from this distance (G ≤ 1/min_distance²), in every method and bound alike,
     so that indirect VPLs near a surface light it smoothly instead of in splotches; 0: exact.
+
+    Coherent Lightcuts: ``block`` is the side of the initial blocks in pixels, and
+    ``min_block`` the narrowest a split makes: a block whose quarters would be narrower hands
+    its points to per-pixel Lightcuts instead of splitting (as does one of fewer than 10
+    points, the paper's rule). The paper splits down to 2×2 blocks (``min_block`` 2); a
+    2×2 block's refinement costs a point about what Lightcuts' does, and 4 makes the seven
+    scenes of Table I 1–6% faster (the core 4–13%; docs/core-performance.md). Either way
+    every pixel meets its own criterion.
     """
 
     method: str = "coherent"
     error: float = 0.02
     max_cut: int = 1000
     block: int = 16
+    min_block: int = 4
     seed: int = 0
     indirect_vpls: int = 0
     min_distance: float = 0.0

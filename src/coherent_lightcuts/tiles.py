@@ -29,6 +29,7 @@ import numpy as np
 from .cuts import CutSettings, coherent_lightcuts, core_forest, lightcuts
 from .errors import RenderError, Stopped
 from .gather import GatherPoints
+from .scene import RenderSettings
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -97,6 +98,7 @@ class SharedRender:
     tracer: Tracer | None = None
     stop: threading.Event = field(default_factory=threading.Event)
     min_distance: float = 0.0  # the VPL singularity clamp of brute force (the cut methods: in ``cut``)
+    min_block: int = RenderSettings.min_block  # Coherent Lightcuts' narrowest block (RenderSettings)
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -187,7 +189,7 @@ def render_tile(shared: SharedRender, task: TileTask):
     else:
         radiance, per_point, counters = coherent_lightcuts(points, shared.materials, shared.vpls, shared.get_forest(),
                                                            tracer, shared.cut, shared.width, shared.block,
-                                                           stop=stop)
+                                                           min_block=shared.min_block, stop=stop)
     counters["time_tile_s"] = time.perf_counter() - t0
     return task.index, radiance, per_point, counters
 

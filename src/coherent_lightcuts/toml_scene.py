@@ -249,6 +249,7 @@ class _SceneBuilder:
             error=float(t.number("error", d.error, lo=0.0)),
             max_cut=t.number("max_cut", d.max_cut, integer=True, lo=1, hi=CORE_INT_MAX),
             block=t.number("block", d.block, integer=True, lo=1, hi=CORE_INT_MAX),
+            min_block=t.number("min_block", d.min_block, integer=True, lo=1, hi=CORE_INT_MAX),
             seed=t.number("seed", d.seed, integer=True, lo=0),
             indirect_vpls=t.number("indirect_vpls", d.indirect_vpls, integer=True, lo=0, hi=MAX_VPLS),
             min_distance=float(t.number("min_distance", d.min_distance, lo=0.0, hi=tolerances.MAX_COORDINATE)),
