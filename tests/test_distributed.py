@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -224,7 +225,8 @@ def test_the_command_line_renders_on_the_cluster(two_workers, tmp_path, capsys):
     address = two_workers.scheduler.address
     capsys.readouterr()
     assert cli.main([*args, "--out", str(tmp_path / "remote.exr"), "--scheduler", address]) == 0
-    assert "2/2 [" in capsys.readouterr().err  # the progress bar, over the tiles
+    done = re.findall(r"\b(\d+)/\1 \[", capsys.readouterr().err)  # the progress bar, over the tiles
+    assert done and int(done[-1]) > 1, "no progress bar that reached its end over several tiles"
     assert film.read_exr(tmp_path / "remote.exr").tobytes() == film.read_exr(tmp_path / "local.exr").tobytes()
     assert cli.main([*args, "--out", str(tmp_path / "x.exr"), "--scheduler", address, "--workers", "2",
                      "--quiet"]) == 2

@@ -93,9 +93,9 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
 
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10, return_cuts: bool = False, cubemaps: bool = False,
-                       stop: threading.Event | None = None,
-                       min_block: int = RenderSettings.min_block) -> tuple[np.ndarray, dict, dict]:
+                       min_points: int = 10, min_block: int = RenderSettings.min_block,
+                       return_cuts: bool = False, cubemaps: bool = False,
+                       stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares. A
     block of fewer than ``min_points`` points, or whose quarters would be narrower than
     ``min_block`` pixels, hands its points to per-point Lightcuts instead of splitting
