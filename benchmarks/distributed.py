@@ -174,7 +174,6 @@ def main(argv: list[str] | None = None) -> None:
 
 def summary(runs: dict, load_s: float, name: str, width: int, height: int, method: str) -> dict:
     """The figures: T = wall seconds, C = CPU seconds of every process taking part."""
-    from coherent_lightcuts import tiles
 
     info = runs["cluster"]["result"].stats["cluster"]
     tasks = info["tiles"]
@@ -184,7 +183,7 @@ def summary(runs: dict, load_s: float, name: str, width: int, height: int, metho
     cluster_runs = ("cluster, first", "cluster")
     return {
         "scene": name, "width": width, "height": height, "method": method, "tiles": tasks,
-        "tile_side": tiles.tile_side(method, runs["cluster"]["result"].stats.get("block", 1)),
+        "tile_side": runs["cluster"]["result"].stats["tile_side"],
         "time_s": {k: v["wall_s"] for k, v in runs.items()},
         "cpu_s": {k: v["cpu_s"] + v["workers_cpu_s"] for k, v in runs.items()},
         "load_average": {k: [round(v["load_before"], 2), round(v["load_after"], 2)] for k, v in runs.items()},

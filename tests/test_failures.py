@@ -293,6 +293,7 @@ def test_a_process_pool_executor_renders_the_same_image_as_threads():
     with ProcessPoolExecutor(2) as pool:
         processes = render(scene, method="lightcuts", width=80, height=40, executor=pool)
     assert processes.stats["executor"] == "ProcessPoolExecutor" and threads.stats["executor"] == "threads"
+    assert (threads.stats["tile_side"], processes.stats["tile_side"]) == (32, 64)  # other tiles, the same image
     assert processes.image.tobytes() == threads.image.tobytes()
     for name in threads.maps:
         assert np.array_equal(processes.maps[name], threads.maps[name]), name

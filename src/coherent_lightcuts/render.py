@@ -252,6 +252,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "bound_evals": counters["bound_evals"],
         "max_cut_pixels": int(np.sum(cut_size >= max_cut)) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
+        "tile_side": counters["tile_side"],
         "workers": counters["workers"],
         "executor": counters["executor"],
         **({"cluster": counters["cluster"]} if "cluster" in counters else {}),
@@ -330,7 +331,8 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     """Every tile's results, gathered into per-point arrays and summed counters."""
     from tqdm.auto import tqdm
 
-    planned = tiles.plan(points, scene.camera.width, scene.camera.height, tiles.tile_side(shared.method, shared.block))
+    side = tiles.tile_side(shared.method, shared.block, executor)
+    planned = tiles.plan(points, scene.camera.width, scene.camera.height, side)
     radiance = np.zeros((len(points), 3))
     per_point: dict = {}
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
@@ -361,5 +363,6 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = workers
     counters["executor"] = "threads" if executor is None else type(executor).__name__
+    counters["tile_side"] = side
     counters.update(report)
     return radiance, per_point, counters

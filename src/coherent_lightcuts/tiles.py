@@ -33,11 +33,15 @@ from .scene import RenderSettings
 from .visibility import Tracer
 from .vpl import VPLSet
 
-#: Side of the square pixel tiles (memory: ``tile_memory_bytes_max``). A wave visits every
-#: point of its tile, so a point's heap has left the caches by its next visit in a large
-#: tile; 32x32 against 64x64, one thread, 640x480: Lightcuts 3.5-8% faster, Coherent
-#: Lightcuts 0.7-2.5% (docs/core-performance.md), for 4x as many embreex calls.
+#: Side of the square pixel tiles (memory: ``tile_memory_bytes_max``) that this process's
+#: threads render. A wave visits every point of its tile, so a point's heap has left the
+#: caches by its next visit in a large tile; 32x32 against 64x64, one thread, 640x480:
+#: Lightcuts 3.5-8% faster, Coherent Lightcuts 0.7-2.5% (docs/core-performance.md).
 TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
+#: The same for the tasks of an executor (other processes or machines), each of which costs
+#: its own overhead: ~30 ms of CPU a task on Dask (benchmarks/results/distributed.md), half
+#: of a 32x32 tile's work.
+TASK_TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
 #: Seconds between two looks at the futures while waiting (how soon Ctrl-C is seen).
 _POLL_S = 0.1
@@ -142,9 +146,10 @@ def _process_tracer(token: str, vertices: np.ndarray, faces: np.ndarray) -> Trac
         return _TRACERS[token]
 
 
-def tile_side(method: str, block: int) -> int:
-    """Tiles are unions of whole blocks (Coherent Lightcuts): a multiple of ``block``."""
-    side = TILE[method]
+def tile_side(method: str, block: int, executor: Executor | None = None) -> int:
+    """The tiles' side in pixels: ``TILE``, or ``TASK_TILE`` for an ``executor``'s tasks; a
+    multiple of ``block`` for Coherent Lightcuts (its tiles are unions of whole blocks)."""
+    side = (TILE if executor is None else TASK_TILE)[method]
     return block * -(-side // block) if method == "coherent" else side
 
 
