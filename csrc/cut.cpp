@@ -492,7 +492,10 @@ void LightcutsTile::refine(std::size_t i) {
         }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
-        const CutEntry parent = heap_pop(st.heap);
+        // The parent leaves the heap with its first child that joins it at once (one sift
+        // instead of a pop's and a push's), or alone below.
+        const CutEntry parent = top;
+        bool popped = false;
         const Node& p = forest_[parent.node];
         const Vec3 est = parent.mgv * p.intensity;
         subtract(st.L, est);
@@ -541,7 +544,10 @@ void LightcutsTile::refine(std::size_t i) {
                 add(L_hi, c.est);
             }
             if (!c.sent) {
-                if (!c.leaf) push(st, c.bound);
+                if (c.leaf) continue;
+                if (popped) push(st, c.bound);
+                else heap_replace_top(st.heap, c.bound);
+                popped = true;
                 continue;
             }
             // Built in place (a copy from the stack, stored field by field and loaded back in
@@ -563,6 +569,7 @@ void LightcutsTile::refine(std::size_t i) {
             add(L_hi, f.est);
             waiting = true;
         }
+        if (!popped) heap_pop(st.heap);
     }
     st.count = static_cast<uint32_t>(records_.size()) - st.first;
     if (st.count > 0) {

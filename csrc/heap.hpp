@@ -54,6 +54,24 @@ T heap_pop(std::vector<T>& h, Less less) {
     return top;
 }
 
+// Replaces the largest element by `value` (h must not be empty): one sift down from the
+// root, where a pop and a push would sift twice. The same set of elements as heap_pop then
+// heap_push, in another layout.
+template <typename T, typename Less>
+void heap_replace_top(std::vector<T>& h, const T& value, Less less) {
+    const std::size_t len = h.size();
+    std::size_t hole = 0;
+    for (;;) {
+        std::size_t child = 2 * hole + 1;
+        if (child >= len) break;
+        if (child + 1 < len && less(h[child], h[child + 1])) ++child;
+        if (!less(value, h[child])) break;
+        h[hole] = h[child];
+        hole = child;
+    }
+    h[hole] = value;
+}
+
 template <typename T>
 struct DefaultLess {
     bool operator()(const T& a, const T& b) const { return a < b; }
@@ -64,5 +82,8 @@ void heap_push(std::vector<T>& h, const T& value) { heap_push(h, value, DefaultL
 
 template <typename T>
 T heap_pop(std::vector<T>& h) { return heap_pop(h, DefaultLess<T>{}); }
+
+template <typename T>
+void heap_replace_top(std::vector<T>& h, const T& value) { heap_replace_top(h, value, DefaultLess<T>{}); }
 
 }  // namespace clc

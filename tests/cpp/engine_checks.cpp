@@ -1,8 +1,10 @@
 // The tile engines (csrc/cut.cpp, csrc/block.cpp) driven without Python, for the checks that
 // the binding's own checks hide: each engine must reject answers that do not match the rays
-// it issued, and the block engine a tree whose representatives it cannot reuse. Built with
+// it issued, and the block engine a tree whose representatives it cannot reuse; and the heap
+// (csrc/heap.hpp) must give the largest element first whatever its operations. Built with
 // the sanitizers by tests/test_engines_cpp.py, which runs it: one line "ok NAME" or
 // "FAIL NAME: why" per check, exit status 1 if any failed.
+#include <algorithm>
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
@@ -13,6 +15,7 @@
 
 #include "block.hpp"
 #include "cut.hpp"
+#include "heap.hpp"
 
 using namespace clc;
 
@@ -148,6 +151,38 @@ int main() {
         CoherentTile tile = far.coherent(2147483647), reference = s.coherent();
         const std::vector<double> got = run(tile, own_cuts), expected = run(reference, own_cuts);
         expect(got == expected, "the image changed with the pixel coordinates");
+    });
+    check("heap_gives_the_largest_first_through_pushes_pops_and_replacements", [&] {
+        // Random pushes, pops and replacements of the top (Lightcuts' refinement: its parent
+        // leaves with a child joining) against a sorted reference, many keys equal.
+        std::vector<int> heap, reference;
+        uint32_t state = 12345;
+        const auto next = [&] { return state = state * 1664525u + 1013904223u; };
+        for (int step = 0; step < 200000; ++step) {
+            const int value = static_cast<int>(next() >> 24) % 50;
+            const uint32_t op = (next() >> 16) % 3;
+            if (op == 0 || heap.empty()) {
+                heap_push(heap, value);
+                reference.push_back(value);
+            } else {
+                const int top = heap.front(), largest = *std::max_element(reference.begin(), reference.end());
+                if (top != largest) return expect(false, "the top is not the largest element");
+                reference.erase(std::find(reference.begin(), reference.end(), largest));
+                if (op == 1) {
+                    if (heap_pop(heap) != largest) return expect(false, "heap_pop gave another element");
+                } else {
+                    heap_replace_top(heap, value);
+                    reference.push_back(value);
+                }
+            }
+            if (heap.size() != reference.size()) return expect(false, "the heap lost or gained an element");
+        }
+        std::sort(reference.begin(), reference.end());
+        while (!heap.empty()) {
+            const int largest = reference.back();
+            reference.pop_back();
+            if (heap_pop(heap) != largest) return expect(false, "the heap's last pops are out of order");
+        }
     });
     return failures ? 1 : 0;
 }
