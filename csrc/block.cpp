@@ -270,8 +270,8 @@ void CoherentTile::record_built(const Block& b, int64_t child_side) {
 // point's error under the block bound U_B is within its T (E <= T(min L)) except for glossy
 // clusters whose E came from per-point bounds (tight): those get the point's own bound. The
 // other clusters stay in one SharedCut of the block (by E, with the block's estimates), which
-// a continuing point reads from, evaluating its own bound only for the clusters that come
-// first (LightcutsTile::refine): no per-point copy of the block's cut.
+// a continuing point reads from, evaluating its own bounds only as the clusters come first
+// (LightcutsTile::refine): no per-point copy of the block's cut.
 void CoherentTile::hand_off(Block& b, bool active) {
     record_built(b, 1);
     const std::size_t n = b.pts.size();

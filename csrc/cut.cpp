@@ -485,8 +485,23 @@ void LightcutsTile::refine(std::size_t i) {
                 // A shared cluster first: the point's own bound decides, unless the point is
                 // done even at E (which bounds it).
                 if (!waiting && done(st, c.error)) break;
-                push(st, entry(i, c.node, st.shared->mgv_of(c, st.member)));
-                if (++st.next == st.shared->clusters.size()) st.shared.reset();
+                if (st.next + 1 < st.shared->clusters.size()) {
+                    // With the next shared cluster, in the same lanes (a pair costs what one
+                    // does): the next to come first, mostly. Its own bound joins the heap
+                    // early, which leaves the order of refinements as it was (E bounds it) and
+                    // tightens the error maps where the point never reaches it.
+                    const SharedCut::Cluster& d = st.shared->clusters[st.next + 1];
+                    CutEntry ec, ed;
+                    entries(i, c.node, st.shared->mgv_of(c, st.member), d.node, st.shared->mgv_of(d, st.member), ec,
+                            ed);
+                    push(st, ec);
+                    push(st, ed);
+                    st.next += 2;
+                } else {
+                    push(st, entry(i, c.node, st.shared->mgv_of(c, st.member)));
+                    ++st.next;
+                }
+                if (st.next == st.shared->clusters.size()) st.shared.reset();
                 continue;
             }
         }

@@ -169,7 +169,8 @@ inline float error_key(float est, float upper) { return fmax(est, upper - est); 
 // A block's cut as its points take it over (Coherent Lightcuts' hand-off), shared by them
 // and read-only: the block's clusters by decreasing (E, node), E bounding every point's own
 // error bound of the cluster, and every point's estimates. A point evaluates its own bound of
-// a cluster only when the cluster comes first (LightcutsTile::refine).
+// a cluster only when the cluster comes first, and of the next one with it, in the same lanes
+// (LightcutsTile::refine): the order of refinements is that of their own bounds either way.
 struct SharedCut {
     struct Cluster {
         float error;      // E, luminance
@@ -206,7 +207,7 @@ public:
     void start(std::size_t i);
     // Gives point i a cut to continue from (or to keep, if !active): `heap` with the point's
     // own error bounds, in any order, and the clusters of `shared` (the point is its
-    // `member`-th point), whose own bounds are evaluated only if they come first. An active
+    // `member`-th point), whose own bounds are evaluated only as they come first. An active
     // point refines at once: its rays join the current wave.
     void seed(std::size_t i, std::vector<CutEntry> heap, std::shared_ptr<const SharedCut> shared, uint32_t member,
               const double L[3], int32_t cut, bool active);
