@@ -483,13 +483,13 @@ void LightcutsTile::refine(std::size_t i) {
             const SharedCut::Cluster& c = st.shared->clusters[st.next];
             if (st.heap.empty() || st.heap.front() < CutEntry{c.error, c.node, {}, {}}) {
                 // A shared cluster first: the point's own bound decides, unless the point is
-                // done even at E (which bounds it).
+                // done even at E (which bounds its error too).
                 if (!waiting && done(st, c.error)) break;
                 if (st.next + 1 < st.shared->clusters.size()) {
                     // With the next shared cluster, in the same lanes (a pair costs what one
                     // does): the next to come first, mostly. Its own bound joins the heap
-                    // early, which leaves the order of refinements as it was (E bounds it) and
-                    // tightens the error maps where the point never reaches it.
+                    // early, which moves it in the order where that bound exceeds its E
+                    // (see SharedCut), and tightens the error maps where it is below.
                     const SharedCut::Cluster& d = st.shared->clusters[st.next + 1];
                     CutEntry ec, ed;
                     entries(i, c.node, st.shared->mgv_of(c, st.member), d.node, st.shared->mgv_of(d, st.member), ec,

@@ -167,10 +167,12 @@ inline bool operator<(const CutEntry& a, const CutEntry& b) {
 inline float error_key(float est, float upper) { return fmax(est, upper - est); }
 
 // A block's cut as its points take it over (Coherent Lightcuts' hand-off), shared by them
-// and read-only: the block's clusters by decreasing (E, node), E bounding every point's own
-// error bound of the cluster, and every point's estimates. A point evaluates its own bound of
-// a cluster only when the cluster comes first, and of the next one with it, in the same lanes
-// (LightcutsTile::refine): the order of refinements is that of their own bounds either way.
+// and read-only: the block's clusters by decreasing (E, node), E bounding the cluster's error
+// at every point of the block, and every point's estimates. A point evaluates its own bound
+// of a cluster only when the cluster comes first, and of the next one with it, in the same
+// lanes (LightcutsTile::refine). (E and a point's own bound are two bounds of one error, and
+// neither is always the tighter: the own bound exceeds E at ~1% of the conversions, so when
+// a cluster's own bound joins the heap shapes the order of refinements at a few pixels.)
 struct SharedCut {
     struct Cluster {
         float error;      // E, luminance
