@@ -28,6 +28,9 @@ constexpr ByError by_error{};
 // estimates, raised by this factor, so that the rounding of the running sums never decides.
 constexpr float kAheadMargin = 1.f + 1e-5f;
 
+// The side of a block's quarters (the last row and column may be narrower: side 3 gives 2).
+int64_t quarter_side(int64_t side) { return (side + 1) / 2; }
+
 }  // namespace
 
 struct CoherentTile::Timed {
@@ -306,7 +309,7 @@ void CoherentTile::hand_off(Block& b, bool active) {
 // block only if its old value exceeds the smaller block's T(min L) (paper eq. 1).
 void CoherentTile::split(std::vector<Block>& out, Block&& b) {
     ++stats_.blocks_split;
-    const int64_t h = (b.side + 1) / 2;
+    const int64_t h = quarter_side(b.side);
     record_built(b, h);
     const std::size_t n = b.pts.size();
     for (int q = 0; q < 4; ++q) {
@@ -405,7 +408,7 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     undefer(b);
     if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
-    } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1 || (b.side + 1) / 2 < min_block_) {
+    } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1 || quarter_side(b.side) < min_block_) {
         // (a block of one pixel cannot split: its quarter would be itself again, forever. The
         // renderer has one point a pixel; a direct caller of the core may give a pixel several.
         // Quarters narrower than min_block are not made: small blocks cost more than they share.)
