@@ -230,7 +230,7 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
     CutEntry e;
     bool done = false;
 #ifdef CLC_SSE2
-    done = !r.mat.glossy && entry_sse(r, node, mgv, e);
+    done = entry_sse(r, node, mgv, e);
 #endif
     if (!done) e = scalar_entry(r, node, mgv);
     ++counters_.bound_evals;
@@ -272,26 +272,95 @@ __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
 // bounds in lanes 1 and 3 of `g`. False where a box needs rescaling.
 struct PairBounds {
     __m128 cos, g;
+    BoxLanes boxes;  // toward_away_lanes (a glossy receiver's lobe bound reads the toward boxes)
 };
 
 [[gnu::always_inline]] inline bool pair_bounds(const Receiver& r, const ClusterBounds& a, const ClusterBounds& b,
                                                const ShadingParams& sp, PairBounds& out) {
     // r.x and the float after it (r.origin.x, ignored)
     static_assert(offsetof(Receiver, origin) == offsetof(Receiver, x) + sizeof(Vec3), "x is read as four floats");
-    const BoxLanes boxes = toward_away_lanes(a, b, _mm_loadu_ps(&r.x.x));
+    out.boxes = toward_away_lanes(a, b, _mm_loadu_ps(&r.x.x));
     const auto rows = [&](int j, __m128 col[3]) { frame_rows(r.n, a.cone, b.cone, j, col); };
-    if (!box_cos_bound4(boxes, rows, out.cos)) [[unlikely]] return false;
-    out.g = geometric_bounds(a, b, boxes, out.cos, sp);
+    if (!box_cos_bound4(out.boxes, rows, out.cos)) [[unlikely]] return false;
+    out.g = geometric_bounds(a, b, out.boxes, out.cos, sp);
     return true;
 }
 
-// U of the cluster of lanes k, k + 1: the diffuse material bound kd * (cos_ub / pi) where
-// cos_ub > 0, through cluster_upper.
+// The glossy lobe's part of material_bound() for the pair's clusters a and b (of one kind)
+// at a glossy receiver, d_ub / (4 nv), into lobe[0] and lobe[1], with the scalar's
+// operations lane by lane: the toward boxes (lanes 0 and 2 of the pair's) normalised by
+// the distances to the box, H = unit + wo widened by kUnitSlack, box_cos_bound(H, n) in
+// box_cos_bound4's lanes (a, b, a, b), then the power, one cluster at a time. `inside[k]`:
+// a positional cluster's box holds the receiver (material_bound() is infinite there; the
+// lanes use a harmless stand-in). False where H needs rescaling (the scalar path then).
+bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, float lobe[2], bool inside[2]) {
+    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f), sign = _mm_set1_ps(-0.f);
+    const auto ab = [](__m128 v) { return _mm_shuffle_ps(v, v, _MM_SHUFFLE(2, 0, 2, 0)); };  // (a, b, a, b)
+    __m128 lo[3], hi[3];
+    for (int c = 0; c < 3; ++c) lo[c] = ab(boxes.lo[c]), hi[c] = ab(boxes.hi[c]);
+    int outside = 0xf;
+    if (positional) {
+        // box_distance2 (lo - x and x - hi, the latter the toward box's hi negated: exact) and
+        // box_max_distance, summed as the scalar sums them
+        __m128 d2 = zero, m2 = zero;
+        for (int c = 0; c < 3; ++c) {
+            const __m128 d = _mm_max_ps(zero, _mm_max_ps(lo[c], _mm_xor_ps(hi[c], sign)));
+            const __m128 m = _mm_max_ps(_mm_andnot_ps(sign, lo[c]), _mm_andnot_ps(sign, hi[c]));
+            d2 = c ? _mm_add_ps(d2, _mm_mul_ps(d, d)) : _mm_mul_ps(d, d);
+            m2 = c ? _mm_add_ps(m2, _mm_mul_ps(m, m)) : _mm_mul_ps(m, m);
+        }
+        const __m128 dmin = _mm_sqrt_ps(d2);
+        const __m128 out = _mm_cmpgt_ps(dmin, zero);
+        outside = _mm_movemask_ps(out);
+        const __m128 near = blend(out, dmin, one), far = blend(out, _mm_sqrt_ps(m2), one);
+        // normalized_box: lo >= 0 ? lo / dmax : lo / dmin, hi <= 0 ? hi / dmax : hi / dmin,
+        // clamped to [-1, 1]
+        for (int c = 0; c < 3; ++c) {
+            const __m128 l = blend(_mm_cmpge_ps(lo[c], zero), _mm_div_ps(lo[c], far), _mm_div_ps(lo[c], near));
+            const __m128 h = blend(_mm_cmple_ps(hi[c], zero), _mm_div_ps(hi[c], far), _mm_div_ps(hi[c], near));
+            lo[c] = _mm_max_ps(l, _mm_set1_ps(-1.f));
+            hi[c] = _mm_min_ps(h, one);
+        }
+    }
+    inside[0] = !(outside & 1), inside[1] = !(outside & 2);
+    const float w[3] = {r.wo.x, r.wo.y, r.wo.z};
+    BoxLanes h;
+    for (int c = 0; c < 3; ++c) {
+        const __m128 wc = _mm_set1_ps(w[c]);
+        h.lo[c] = _mm_sub_ps(_mm_add_ps(lo[c], wc), _mm_set1_ps(kUnitSlack));
+        h.hi[c] = _mm_add_ps(_mm_add_ps(hi[c], wc), _mm_set1_ps(kUnitSlack));
+    }
+    const auto rows = [&](int j, __m128 col[3]) {
+        for (int u = 0; u < 3; ++u) col[u] = _mm_set1_ps(r.n.col[3 * j + u]);
+    };
+    __m128 cos_h;
+    if (!box_cos_bound4(h, rows, cos_h)) [[unlikely]] return false;
+    alignas(16) float ch[4];
+    _mm_store_ps(ch, cos_h);
+    const float e = r.mat.exponent;
+    for (int k = 0; k < 2; ++k) {
+        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(fmax(0.f, ch[k]), e);
+        lobe[k] = d_ub / (4.f * r.nv);
+    }
+    return true;
+}
+
+// The material bound of the cluster of lanes k, k + 1: kd * (cos_ub / pi), plus a glossy
+// receiver's ks * lobe (infinite for a receiver inside a positional cluster's box), as in
+// material_bound(); where cos_ub <= 0 cluster_upper drops it.
 template <int k>
-__m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
-    const __m128 c = lane<k>(p.cos);
-    return cluster_upper(_mm_mul_ps(kd, _mm_div_ps(c, _mm_set1_ps(kPi))), _mm_cmpgt_ps(c, _mm_setzero_ps()),
-                         lane<k + 1>(p.g), intensity);
+__m128 material_upper(const PairBounds& p, __m128 kd) {
+    return _mm_mul_ps(kd, _mm_div_ps(lane<k>(p.cos), _mm_set1_ps(kPi)));
+}
+inline __m128 glossy_upper(__m128 diffuse, __m128 ks, float lobe, bool inside) {
+    return inside ? _mm_set1_ps(INFINITY) : _mm_add_ps(diffuse, _mm_mul_ps(ks, _mm_set1_ps(lobe)));
+}
+
+// U of the cluster of lanes k, k + 1 from its material bound m, where cos_ub > 0, through
+// cluster_upper.
+template <int k>
+__m128 upper(const PairBounds& p, __m128 m, __m128 intensity) {
+    return cluster_upper(m, _mm_cmpgt_ps(lane<k>(p.cos), _mm_setzero_ps()), lane<k + 1>(p.g), intensity);
 }
 
 }  // namespace
@@ -307,7 +376,16 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
     PairBounds p;
     if (na.kind() != nb.kind() || !pair_bounds(r, na.cluster, nb.cluster, params_.shading, p)) return false;
     const __m128 kd = lanes3(r.mat.kd), ia = lanes3(na.intensity), ib = lanes3(nb.intensity);
-    const __m128 ua = upper<0>(p, kd, ia), ub = upper<2>(p, kd, ib);
+    __m128 ma = material_upper<0>(p, kd), mb = material_upper<2>(p, kd);
+    if (r.mat.glossy) {
+        float lobe[2];
+        bool inside[2];
+        if (!lobe_bounds(r, p.boxes, na.kind() != kDirectional, lobe, inside)) return false;
+        const __m128 ks = lanes3(r.mat.ks);
+        ma = glossy_upper(ma, ks, lobe[0], inside[0]);
+        mb = glossy_upper(mb, ks, lobe[1], inside[1]);
+    }
+    const __m128 ua = upper<0>(p, ma, ia), ub = upper<2>(p, mb, ib);
     const __m128 keys =
         error_keys(_mm_mul_ps(lanes3(mgv_a), ia), ua, _mm_mul_ps(lanes3(mgv_b), ib), ub, params_.luminance);
     ea = {_mm_cvtss_f32(keys), a, mgv_a, vec3(ua)};
@@ -322,7 +400,14 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
     const Node& d = forest_[node];
     PairBounds p;
     if (!pair_bounds(r, d.cluster, d.cluster, params_.shading, p)) return false;
-    const __m128 i = lanes3(d.intensity), u = upper<0>(p, lanes3(r.mat.kd), i);
+    __m128 m = material_upper<0>(p, lanes3(r.mat.kd));
+    if (r.mat.glossy) {
+        float lobe[2];
+        bool inside[2];
+        if (!lobe_bounds(r, p.boxes, d.kind() != kDirectional, lobe, inside)) return false;
+        m = glossy_upper(m, lanes3(r.mat.ks), lobe[0], inside[0]);
+    }
+    const __m128 i = lanes3(d.intensity), u = upper<0>(p, m, i);
     const __m128 none = _mm_setzero_ps();  // the pair's second cluster (its key is not read)
     e = {_mm_cvtss_f32(error_keys(_mm_mul_ps(lanes3(mgv), i), u, none, none, params_.luminance)), node, mgv, vec3(u)};
     return true;
@@ -335,7 +420,7 @@ __m128 upper(const PairBounds& p, __m128 kd, __m128 intensity) {
 [[gnu::always_inline]] inline void LightcutsTile::entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b,
                                                           const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
 #ifdef CLC_SSE2
-    if (!receivers_[i].mat.glossy) {
+    {
         const uint64_t t0 = timing_ ? ticks() : 0;
         if (entries_sse(receivers_[i], a, mgv_a, b, mgv_b, ea, eb)) [[likely]] {
             counters_.bound_evals += 2;

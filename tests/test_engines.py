@@ -205,14 +205,16 @@ def test_a_tile_driven_by_two_threads_is_a_runtime_error(engine):
         np.testing.assert_array_equal(out["result"][key], expected[key])
 
 
-def test_the_bounds_in_sse_lanes_are_the_scalar_bounds_bit_for_bit():
+@pytest.mark.parametrize("min_distance2", [0.0, 0.04])
+def test_the_bounds_in_sse_lanes_are_the_scalar_bounds_bit_for_bit(min_distance2):
     """A refinement's two children's entries (key and U) in SSE lanes (entries()), one at a
-    time (entry(), lanes too for a diffuse point) and by the scalar bounds: the same floats,
-    for every kind, points inside and around the clusters' boxes, tilted normals, zero
-    channels of albedo and intensity, glossy points (the scalar bounds all three ways) and a
+    time (entry(), the same lanes) and by the scalar bounds: the same floats, for every kind,
+    points inside and around the clusters' boxes (where a glossy point's lobe bound is
+    infinite, and U too unless the distance is clamped), tilted normals and views, zero
+    channels of albedo, specular colour and intensity, glossy exponents from 1 to 1000 and a
     cluster of lights 1e-20 m across beside points as close to it."""
     rng = np.random.default_rng(3)
-    tile, pairs, n = _bounds_tile(rng)
+    tile, pairs, n = _bounds_tile(rng, min_distance2=min_distance2)
     checked = 0
     for i in range(n):
         for a, b in pairs:
@@ -296,17 +298,22 @@ def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offs
     assert lit > 1000 and unlit > 1000, (lit, unlit)
 
 
-def _bounds_tile(rng):
+def _bounds_tile(rng, **settings):
     """A per-point tile over every kind of light, and its trees' refinements (child pairs)."""
-    n, k = 64, 120
+    n, k = 96, 120
     normals = rng.normal(size=(n, 3)) + [0, 0, 2.0]
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    views = normals + rng.normal(scale=0.5, size=(n, 3))
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
     position = rng.uniform(-0.5, 1.5, (n, 3)) * [1, 1, 0.3]
-    position[:4] *= 1e-20  # near the origin, where tiny clusters' boxes need rescaling
+    position[:6] *= 1e-20  # near the origin, where tiny clusters' boxes need rescaling
     points = {"position": f32(position), "normal": f32(normals), "geo_normal": f32(normals),
-              "wo": f32(normals), "material": (np.arange(n) % 3).astype(np.int32)}
-    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3]]),
-                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2]]), "exponent": f32([1, 1, 20])}
+              "wo": f32(views), "material": (np.arange(n) % 6).astype(np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3], [0.1, 0.2, 0.0],
+                                 [0.0, 0.0, 0.0], [0.4, 0.4, 0.4]]),
+                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2], [0.0, 0.5, 0.0], [0.3, 0.2, 0.1],
+                                  [0.05, 0.05, 0.05]]),
+                 "exponent": f32([1, 1, 20, 1000, 1, 150])}
     kind = np.repeat([0, 1, 2], k // 3).astype(np.uint8)
     lights = rng.uniform(0, 1, (k, 3))
     lights[:8] *= 1e-20  # a tiny cluster of omni lights at the origin
@@ -317,7 +324,7 @@ def _bounds_tile(rng):
     intensity[::7, 1] = 0.0
     vpls = VPLSet.make(kind, lights, normal=towards, intensity=intensity)
     trees = build_light_trees(vpls)
-    tile = make_tile("lightcuts", points, materials, vpls.as_core(), [t.as_core() for t in trees])
+    tile = make_tile("lightcuts", points, materials, vpls.as_core(), [t.as_core() for t in trees], **settings)
     offset, pairs = 0, []
     for tree in trees:
         inner = np.flatnonzero(tree.left >= 0)
