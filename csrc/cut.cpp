@@ -290,10 +290,12 @@ struct PairBounds {
 // at a glossy receiver, d_ub / (4 nv), into lobe[0] and lobe[1], with the scalar's
 // operations lane by lane: the toward boxes (lanes 0 and 2 of the pair's) normalised by
 // the distances to the box, H = unit + wo widened by kUnitSlack, box_cos_bound(H, n) in
-// box_cos_bound4's lanes (a, b, a, b), then the power, one cluster at a time. `inside[k]`:
-// a positional cluster's box holds the receiver (material_bound() is infinite there; the
-// lanes use a harmless stand-in). False where H needs rescaling (the scalar path then).
-bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, float lobe[2], bool inside[2]) {
+// box_cos_bound4's lanes (a, b, a, b), then the power, one cluster at a time, where `lit`
+// (its cos_ub > 0). `inside[k]`: a positional cluster's box holds the receiver
+// (material_bound() is infinite there; the lanes use a harmless stand-in). False where H
+// needs rescaling (the scalar path then).
+bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, const bool lit[2], float lobe[2],
+                 bool inside[2]) {
     const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f), sign = _mm_set1_ps(-0.f);
     const auto ab = [](__m128 v) { return _mm_shuffle_ps(v, v, _MM_SHUFFLE(2, 0, 2, 0)); };  // (a, b, a, b)
     __m128 lo[3], hi[3];
@@ -339,7 +341,15 @@ bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, floa
     _mm_store_ps(ch, cos_h);
     const float e = r.mat.exponent;
     for (int k = 0; k < 2; ++k) {
-        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(fmax(0.f, ch[k]), e);
+        // The power (the lanes' costliest part) only where the bound reads it: not where no
+        // direction toward the cluster is above the surface (cluster_upper drops the material
+        // bound) or the receiver is inside the box; pow(1, e) is 1 exactly.
+        if (!lit[k] || inside[k]) {
+            lobe[k] = 0.f;
+            continue;
+        }
+        const float c = fmax(0.f, ch[k]);
+        const float d_ub = (e + 2.f) / (2.f * kPi) * (c == 1.f ? 1.f : std::pow(c, e));
         lobe[k] = d_ub / (4.f * r.nv);
     }
     return true;
@@ -377,10 +387,12 @@ __m128 upper(const PairBounds& p, __m128 m, __m128 intensity) {
     if (na.kind() != nb.kind() || !pair_bounds(r, na.cluster, nb.cluster, params_.shading, p)) return false;
     const __m128 kd = lanes3(r.mat.kd), ia = lanes3(na.intensity), ib = lanes3(nb.intensity);
     __m128 ma = material_upper<0>(p, kd), mb = material_upper<2>(p, kd);
-    if (r.mat.glossy) {
+    const int lit = _mm_movemask_ps(_mm_cmpgt_ps(p.cos, _mm_setzero_ps()));
+    if (r.mat.glossy && (lit & 5)) {
         float lobe[2];
         bool inside[2];
-        if (!lobe_bounds(r, p.boxes, na.kind() != kDirectional, lobe, inside)) return false;
+        const bool lit2[2] = {(lit & 1) != 0, (lit & 4) != 0};
+        if (!lobe_bounds(r, p.boxes, na.kind() != kDirectional, lit2, lobe, inside)) return false;
         const __m128 ks = lanes3(r.mat.ks);
         ma = glossy_upper(ma, ks, lobe[0], inside[0]);
         mb = glossy_upper(mb, ks, lobe[1], inside[1]);
@@ -401,10 +413,11 @@ __m128 upper(const PairBounds& p, __m128 m, __m128 intensity) {
     PairBounds p;
     if (!pair_bounds(r, d.cluster, d.cluster, params_.shading, p)) return false;
     __m128 m = material_upper<0>(p, lanes3(r.mat.kd));
-    if (r.mat.glossy) {
+    if (r.mat.glossy && _mm_cvtss_f32(p.cos) > 0.f) {
         float lobe[2];
         bool inside[2];
-        if (!lobe_bounds(r, p.boxes, d.kind() != kDirectional, lobe, inside)) return false;
+        const bool lit[2] = {true, false};
+        if (!lobe_bounds(r, p.boxes, d.kind() != kDirectional, lit, lobe, inside)) return false;
         m = glossy_upper(m, lanes3(r.mat.ks), lobe[0], inside[0]);
     }
     const __m128 i = lanes3(d.intensity), u = upper<0>(p, m, i);
