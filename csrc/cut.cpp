@@ -63,10 +63,11 @@ std::vector<Receiver> receivers(const GatherPoints& points, const Materials& mat
 #ifdef CLC_SSE2
 namespace {
 
-// shade4() for diffuse receivers and a positional representative: contribution() and
-// shadow_ray() with the same operations in the same order, receiver j in lane j, and their
-// branches as masks (_mm_max_ps(a, b) is clc::fmax(a, b): a > b ? a : b).
-void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset,
+// shade4() for a positional representative: contribution() and shadow_ray() with the same
+// operations in the same order, receiver j in lane j, and their branches as masks
+// (_mm_max_ps(a, b) is clc::fmax(a, b): a > b ? a : b); where `glossy` (some receiver is),
+// material_term()'s lobe too, its power one lit glossy receiver at a time.
+void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool glossy,
                 Shading4& out) {
     const auto lanes = [&](auto field) { return _mm_setr_ps(field(*r[0]), field(*r[1]), field(*r[2]), field(*r[3])); };
     const auto add = [](__m128 a, __m128 b) { return _mm_add_ps(a, b); };
@@ -103,8 +104,42 @@ void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParam
     const __m128 kd[3] = {lanes([](const Receiver& q) { return q.mat.kd.x; }),
                           lanes([](const Receiver& q) { return q.mat.kd.y; }),
                           lanes([](const Receiver& q) { return q.mat.kd.z; })};
+    __m128 term[3] = {mul(kd[0], s), mul(kd[1], s), mul(kd[2], s)};
+    if (glossy) {
+        // hv = wi + wo, h = hv / |hv| where |hv| > 0; nh = fmin(1, fmax(0, n.h)), vh =
+        // fmax(1e-20, wo.h); term += ks * (D * masking / (4 nv)) at the glossy receivers.
+        const __m128 wo[3] = {lanes([](const Receiver& q) { return q.wo.x; }),
+                              lanes([](const Receiver& q) { return q.wo.y; }),
+                              lanes([](const Receiver& q) { return q.wo.z; })};
+        const __m128 hv[3] = {add(wi[0], wo[0]), add(wi[1], wo[1]), add(wi[2], wo[2])};
+        const __m128 hlen = _mm_sqrt_ps(dot(hv, hv)), hinv = _mm_div_ps(one, hlen);
+        const __m128 h[3] = {mul(hv[0], hinv), mul(hv[1], hinv), mul(hv[2], hinv)};
+        const __m128 nh = _mm_min_ps(one, _mm_max_ps(zero, dot(n, h)));
+        const __m128 vh = _mm_max_ps(_mm_set1_ps(1e-20f), dot(wo, h));
+        const __m128 nv = lanes([](const Receiver& q) { return q.nv; });
+        const __m128 glossy_lanes = _mm_castsi128_ps(_mm_setr_epi32(-r[0]->mat.glossy, -r[1]->mat.glossy,
+                                                                    -r[2]->mat.glossy, -r[3]->mat.glossy));
+        const __m128 lobe_lanes = _mm_and_ps(_mm_and_ps(glossy_lanes, _mm_cmpgt_ps(hlen, zero)),
+                                             _mm_and_ps(lit, facing));
+        const int lobes = _mm_movemask_ps(lobe_lanes);
+        alignas(16) float nh4[4], d4[4] = {0.f, 0.f, 0.f, 0.f};
+        _mm_store_ps(nh4, nh);
+        for (int j = 0; j < 4; ++j) {
+            if (!(lobes >> j & 1)) continue;
+            const float e = r[j]->mat.exponent;
+            d4[j] = (e + 2.f) / (2.f * kPi) * std::pow(nh4[j], e);
+        }
+        const __m128 two_nh = mul(_mm_set1_ps(2.f), nh);
+        const __m128 masking =
+            _mm_min_ps(one, _mm_min_ps(_mm_div_ps(mul(two_nh, nv), vh), _mm_div_ps(mul(two_nh, cos_i), vh)));
+        const __m128 spec = _mm_div_ps(mul(_mm_load_ps(d4), masking), mul(_mm_set1_ps(4.f), nv));
+        const __m128 ks[3] = {lanes([](const Receiver& q) { return q.mat.ks.x; }),
+                              lanes([](const Receiver& q) { return q.mat.ks.y; }),
+                              lanes([](const Receiver& q) { return q.mat.ks.z; })};
+        for (int c = 0; c < 3; ++c) term[c] = select(lobe_lanes, add(term[c], mul(ks[c], spec)), term[c]);
+    }
     for (int c = 0; c < 3; ++c)
-        _mm_storeu_ps(out.mg[c], select(lit, mul(select(facing, mul(kd[c], s), zero), geometric), zero));
+        _mm_storeu_ps(out.mg[c], select(lit, mul(select(facing, term[c], zero), geometric), zero));
     // shadow_ray()
     const __m128 e[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.origin.x; })),
                          _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.origin.y; })),
@@ -132,7 +167,7 @@ void shade4_one_by_one(const Receiver* const r[4], const Node& node, const Shadi
 void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
             Shading4& out) {
 #ifdef CLC_SSE2
-    if (diffuse && node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, out);
+    if (node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, !diffuse, out);
 #endif
     shade4_one_by_one(r, node, sp, ray_offset, out);
 }

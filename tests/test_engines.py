@@ -258,11 +258,12 @@ def test_the_coherence_tests_shortcuts_answer_as_the_bound_does():
 @pytest.mark.parametrize("min_distance2, ray_offset", [(0.0, 1e-4), (0.04, 0.0)])
 def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offset):
     """A coherent block shades the refined cluster's representative at four points at a time
-    (shade4: SSE lanes for diffuse points and a positional VPL). M*G, the ray direction and
-    tfar must be the floats that contribution() and shadow_ray() give point by point, for
-    every kind of VPL, lit and unlit, behind an oriented VPL, inside the singularity clamp,
-    and for a point at the representative itself (no direction: unlit; with no ray offset,
-    the ray's fallback direction)."""
+    (shade4: SSE lanes for a positional VPL). M*G, the ray direction and tfar must be the
+    floats that contribution() and shadow_ray() give point by point, for every kind of VPL,
+    lit and unlit, behind an oriented VPL, inside the singularity clamp, for a point at the
+    representative itself (no direction: unlit; with no ray offset, the ray's fallback
+    direction), and for diffuse, glossy and mixed fours (exponents 1 to 1000, coloured and
+    one-channel specular, views away from the normal)."""
     rng = np.random.default_rng(7)
     n, k = 64, 120
     normals = rng.normal(size=(n, 3)) + [0, 0, 1.0]
@@ -276,11 +277,23 @@ def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offs
     vpls = VPLSet.make(kind, lights, normal=towards, intensity=rng.uniform(0.01, 0.1, (k, 3)))
     trees = build_light_trees(vpls)
     position[:8] = lights[[t.rep[-1] for t in trees] * 4][:8]  # at a root's representative
-    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3]]),
-                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2]]), "exponent": f32([1, 1, 20])}
-    material = np.where(np.arange(n) < 48, np.arange(n) % 2, 2).astype(np.int32)  # the last 16 glossy
+    materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.7, 0.0, 0.2], [0.3, 0.3, 0.3], [0.1, 0.2, 0.0],
+                                 [0.0, 0.0, 0.0]]),
+                 "specular": f32([[0, 0, 0], [0, 0, 0], [0.2, 0.2, 0.2], [0.0, 0.5, 0.0], [0.3, 0.2, 0.1]]),
+                 "exponent": f32([1, 1, 20, 1000, 1])}
+    # diffuse fours, then mixed ones (glossy every third point), then the last 16 glossy
+    index = np.arange(n)
+    material = np.where(index < 24, index % 2, 2 + index % 3)
+    material[24:48] = np.where(index[24:48] % 3 == 0, 2 + index[24:48] % 2, 0)
+    views = normals.copy()
+    views[24:56] += rng.normal(scale=0.5, size=(32, 3))
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    # the last 8 (glossy) straight below a root's representative along their normal, viewed
+    # along it: the half vector is the normal, n.h rounds to either side of 1
+    reps = lights[[t.rep[-1] for t in trees if kind[t.rep[-1]] != 2]][:1]
+    position[56:] = reps - f32(normals[56:]) * rng.uniform(0.1, 0.5, (8, 1))
     points = {"position": f32(position), "normal": f32(normals), "geo_normal": f32(normals),
-              "wo": f32(normals), "material": material}
+              "wo": f32(views), "material": material.astype(np.int32)}
     tile = make_tile("lightcuts", points, materials, vpls.as_core(), [t.as_core() for t in trees],
                      min_distance2=min_distance2, ray_offset=ray_offset)
     nodes = sum(len(t.left) for t in trees)
