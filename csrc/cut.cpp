@@ -332,40 +332,46 @@ struct PairBounds {
 bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, const bool lit[2], float lobe[2],
                  bool inside[2]) {
     const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f), sign = _mm_set1_ps(-0.f);
-    const auto ab = [](__m128 v) { return _mm_shuffle_ps(v, v, _MM_SHUFFLE(2, 0, 2, 0)); };  // (a, b, a, b)
-    __m128 lo[3], hi[3];
-    for (int c = 0; c < 3; ++c) lo[c] = ab(boxes.lo[c]), hi[c] = ab(boxes.hi[c]);
+    // Coordinate c of both toward boxes as (a.lo, b.lo, a.hi, b.hi): one division a
+    // coordinate normalises both boxes.
+    __m128 v[3];
+    for (int c = 0; c < 3; ++c) v[c] = _mm_shuffle_ps(boxes.lo[c], boxes.hi[c], _MM_SHUFFLE(2, 0, 2, 0));
+    const auto los = [](__m128 x) { return _mm_movelh_ps(x, x); };  // (a.lo, b.lo) in both halves
+    const auto his = [](__m128 x) { return _mm_movehl_ps(x, x); };
+    const __m128 high = _mm_castsi128_ps(_mm_setr_epi32(0, 0, -1, -1));  // the hi lanes
     int outside = 0xf;
     if (positional) {
         // box_distance2 (lo - x and x - hi, the latter the toward box's hi negated: exact) and
-        // box_max_distance, summed as the scalar sums them
+        // box_max_distance, summed as the scalar sums them, in lanes (a, b, a, b)
         __m128 d2 = zero, m2 = zero;
         for (int c = 0; c < 3; ++c) {
-            const __m128 d = _mm_max_ps(zero, _mm_max_ps(lo[c], _mm_xor_ps(hi[c], sign)));
-            const __m128 m = _mm_max_ps(_mm_andnot_ps(sign, lo[c]), _mm_andnot_ps(sign, hi[c]));
+            const __m128 lo = los(v[c]), hi = his(v[c]);
+            const __m128 d = _mm_max_ps(zero, _mm_max_ps(lo, _mm_xor_ps(hi, sign)));
+            const __m128 m = _mm_max_ps(_mm_andnot_ps(sign, lo), _mm_andnot_ps(sign, hi));
             d2 = c ? _mm_add_ps(d2, _mm_mul_ps(d, d)) : _mm_mul_ps(d, d);
             m2 = c ? _mm_add_ps(m2, _mm_mul_ps(m, m)) : _mm_mul_ps(m, m);
         }
-        const __m128 dmin = _mm_sqrt_ps(d2);
-        const __m128 out = _mm_cmpgt_ps(dmin, zero);
+        // (dmin_a, dmin_b, dmax_a, dmax_b) in one square root
+        const __m128 dist = _mm_sqrt_ps(_mm_movelh_ps(d2, m2));
+        const __m128 out = _mm_cmpgt_ps(los(dist), zero);
         outside = _mm_movemask_ps(out);
-        const __m128 near = blend(out, dmin, one), far = blend(out, _mm_sqrt_ps(m2), one);
+        const __m128 near = blend(out, los(dist), one), far = blend(out, his(dist), one);
         // normalized_box: lo >= 0 ? lo / dmax : lo / dmin, hi <= 0 ? hi / dmax : hi / dmin,
         // clamped to [-1, 1]
         for (int c = 0; c < 3; ++c) {
-            const __m128 l = blend(_mm_cmpge_ps(lo[c], zero), _mm_div_ps(lo[c], far), _mm_div_ps(lo[c], near));
-            const __m128 h = blend(_mm_cmple_ps(hi[c], zero), _mm_div_ps(hi[c], far), _mm_div_ps(hi[c], near));
-            lo[c] = _mm_max_ps(l, _mm_set1_ps(-1.f));
-            hi[c] = _mm_min_ps(h, one);
+            const __m128 to_far = blend(high, _mm_cmple_ps(v[c], zero), _mm_cmpge_ps(v[c], zero));
+            const __m128 u = _mm_div_ps(v[c], blend(to_far, far, near));
+            v[c] = blend(high, _mm_min_ps(u, one), _mm_max_ps(u, _mm_set1_ps(-1.f)));
         }
     }
     inside[0] = !(outside & 1), inside[1] = !(outside & 2);
+    // H = unit + wo, lo - kUnitSlack and hi + kUnitSlack, as boxes (a, b, a, b)
     const float w[3] = {r.wo.x, r.wo.y, r.wo.z};
+    const __m128 slack = _mm_setr_ps(-kUnitSlack, -kUnitSlack, kUnitSlack, kUnitSlack);
     BoxLanes h;
     for (int c = 0; c < 3; ++c) {
-        const __m128 wc = _mm_set1_ps(w[c]);
-        h.lo[c] = _mm_sub_ps(_mm_add_ps(lo[c], wc), _mm_set1_ps(kUnitSlack));
-        h.hi[c] = _mm_add_ps(_mm_add_ps(hi[c], wc), _mm_set1_ps(kUnitSlack));
+        const __m128 t = _mm_add_ps(_mm_add_ps(v[c], _mm_set1_ps(w[c])), slack);
+        h.lo[c] = los(t), h.hi[c] = his(t);
     }
     const auto rows = [&](int j, __m128 col[3]) {
         for (int u = 0; u < 3; ++u) col[u] = _mm_set1_ps(r.n.col[3 * j + u]);
