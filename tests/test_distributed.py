@@ -27,11 +27,10 @@ import pytest
 
 from coherent_lightcuts import RenderError, cli, cluster, load_scene, render, tiles
 
-#: Statistics that may differ between a cluster render and a local one: times, and what
-#: ran the tiles.
-#: What depends on how the tiles were cut and run (an executor's tasks are larger tiles).
-DISPATCH = {"workers", "executor", "cluster", "reused", "shadow_rays_per_s_per_core", "tile_side",
-            "tile_memory_bytes_max"}
+#: Statistics that may differ between a cluster render and a local one besides times: what
+#: dispatched the tiles (an executor's tasks are larger squares, each rendered as the
+#: threads' tiles).
+DISPATCH = {"workers", "executor", "cluster", "reused", "shadow_rays_per_s_per_core", "task_side"}
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +69,7 @@ def test_a_cluster_render_is_the_local_render_and_ships_the_scene_once(two_worke
     assert_same_render(first, local)
     info = first.stats["cluster"]
     assert first.stats["executor"] == "dask"
-    assert (local.stats["tile_side"], first.stats["tile_side"]) == (tiles.TILE["coherent"], tiles.TASK_TILE["coherent"])
+    assert (local.stats["task_side"], first.stats["task_side"]) == (tiles.TILE["coherent"], tiles.TASK_TILE["coherent"])
     assert set(info["workers_used"]) <= set(two_workers.scheduler_info()["workers"]) and first.stats["workers"] >= 1
     geometry = scene.geometry.vertices.nbytes + scene.geometry.faces.nbytes
     assert info["bytes_shipped"]["scene"] >= 2 * geometry  # broadcast: a copy on each worker

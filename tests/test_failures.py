@@ -282,8 +282,9 @@ def test_a_worker_process_that_dies_fails_the_render_naming_a_tile(slow_scene):
 
 
 def test_a_process_pool_executor_renders_the_same_image_as_threads():
-    """The executor seam: tiles pickled to worker processes (which build their own tracer)
-    give the bytes the thread pool gives."""
+    """The executor seam: tasks pickled to worker processes (which build their own tracer)
+    give the bytes the thread pool gives. A task's square of 64x64 pixels is rendered as the
+    threads' tiles of 32x32 (the largest tile held in memory is the threads' largest)."""
     from concurrent.futures import ProcessPoolExecutor
 
     from coherent_lightcuts import load_scene, render
@@ -293,7 +294,9 @@ def test_a_process_pool_executor_renders_the_same_image_as_threads():
     with ProcessPoolExecutor(2) as pool:
         processes = render(scene, method="lightcuts", width=80, height=40, executor=pool)
     assert processes.stats["executor"] == "ProcessPoolExecutor" and threads.stats["executor"] == "threads"
-    assert (threads.stats["tile_side"], processes.stats["tile_side"]) == (32, 64)  # other tiles, the same image
+    assert (threads.stats["task_side"], processes.stats["task_side"]) == (32, 64)
+    assert threads.stats["tile_side"] == processes.stats["tile_side"] == 32
+    assert processes.stats["tile_memory_bytes_max"] == threads.stats["tile_memory_bytes_max"]
     assert processes.image.tobytes() == threads.image.tobytes()
     for name in threads.maps:
         assert np.array_equal(processes.maps[name], threads.maps[name]), name

@@ -253,6 +253,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "max_cut_pixels": int(np.sum(cut_size >= max_cut)) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
         "tile_side": counters["tile_side"],
+        "task_side": counters["task_side"],
         "workers": counters["workers"],
         "executor": counters["executor"],
         **({"cluster": counters["cluster"]} if "cluster" in counters else {}),
@@ -338,8 +339,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
                 "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0, "cubemaps_built": 0,
                 "blocks_split": 0, "block_memory_bytes": 0}
-    maxima = ("memory_bytes", "block_memory_bytes")
-    summed = [k for k in counters if k not in maxima]
+    summed = [k for k in counters if k not in tiles.MAXIMA]
     if executor is not None:  # how many tasks to keep in flight
         workers = getattr(executor, "_max_workers", None) or workers
     workers = min(workers, len(planned))
@@ -355,7 +355,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
                 per_point[name][index] = a
             for key in summed:
                 counters[key] += stats.get(key, 0)
-            for key in maxima:
+            for key in tiles.MAXIMA:
                 counters[key] = max(counters[key], int(stats.get(key, 0)))
             if "levels" in stats:
                 counters["levels"] = stats["levels"]
@@ -363,6 +363,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = workers
     counters["executor"] = "threads" if executor is None else type(executor).__name__
-    counters["tile_side"] = side
+    counters["tile_side"] = tiles.tile_side(shared.method, shared.block)
+    counters["task_side"] = side
     counters.update(report)
     return radiance, per_point, counters

@@ -38,10 +38,14 @@ from .vpl import VPLSet
 #: caches by its next visit in a large tile; 32x32 against 64x64, one thread, 640x480:
 #: Lightcuts 3.5-8% faster, Coherent Lightcuts 0.7-2.5% (docs/core-performance.md).
 TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
-#: The same for the tasks of an executor (other processes or machines), each of which costs
-#: its own overhead: ~30 ms of CPU a task on Dask (benchmarks/results/distributed.md), half
-#: of a 32x32 tile's work.
+#: The squares of an executor's tasks (other processes or machines), each of which costs its
+#: own overhead: ~30 ms of CPU a task on Dask (benchmarks/results/distributed.md), half of a
+#: 32x32 tile's work. A task renders its square as tiles of ``TILE``.
 TASK_TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
+
+#: A tile's counters that combine over tiles as their maximum (memory held at once); the
+#: other numbers add up.
+MAXIMA = ("memory_bytes", "block_memory_bytes")
 
 #: Seconds between two looks at the futures while waiting (how soon Ctrl-C is seen).
 _POLL_S = 0.1
@@ -173,13 +177,46 @@ def plan(points: GatherPoints, width: int, height: int, side: int) -> list[Tile]
 
 
 def render_tile(shared: SharedRender, task: TileTask):
-    """(tile number, radiance (n, 3), per-point arrays, counters) of one tile."""
+    """(task number, radiance (n, 3), per-point arrays, counters) of one task: its square as
+    tiles of ``TILE`` side (an executor's tasks are larger squares; a thread's, one tile).
+    A point's result does not depend on its tile, nor a block's on its tile (tiles are
+    unions of blocks), so a task gives the floats its tiles give when run one by one."""
+    t0 = time.perf_counter()
+    tiles = plan(task.points, shared.width, task.y[1] + 1, tile_side(shared.method, shared.block))
+    if len(tiles) == 1:
+        radiance, per_point, counters = _render_points(shared, task.points)
+    else:
+        radiance, per_point, counters = np.zeros((len(task.points), 3)), {}, {}
+        for tile in tiles:
+            value, arrays, stats = _render_points(shared, task.points.subset(tile.gather))
+            radiance[tile.gather] = value
+            for name, a in arrays.items():
+                if name not in per_point:
+                    per_point[name] = np.zeros((len(task.points), *a.shape[1:]), a.dtype)
+                per_point[name][tile.gather] = a
+            add_counters(counters, stats)
+    counters["time_tile_s"] = time.perf_counter() - t0
+    return task.index, radiance, per_point, counters
+
+
+def add_counters(total: dict, stats: dict) -> None:
+    """Adds one tile's counters into ``total``: sums, and maxima for ``MAXIMA``; the block
+    sides of Table II's levels (the same for every tile) are kept."""
+    for key, value in stats.items():
+        if key in MAXIMA:
+            total[key] = max(total.get(key, 0), int(value))
+        elif key == "levels":
+            total[key] = value
+        else:
+            total[key] = total.get(key, 0) + value
+
+
+def _render_points(shared: SharedRender, points: GatherPoints):
+    """(radiance (n, 3), per-point arrays, counters) of one tile's gather points."""
     from .reference import brute_force
 
     stop = shared.stop
     tracer = shared.get_tracer()
-    points = task.points
-    t0 = time.perf_counter()
     if stop.is_set():
         raise Stopped
     if shared.method == "brute":
@@ -195,8 +232,7 @@ def render_tile(shared: SharedRender, task: TileTask):
         radiance, per_point, counters = coherent_lightcuts(points, shared.materials, shared.vpls, shared.get_forest(),
                                                            tracer, shared.cut, shared.width, shared.block,
                                                            min_block=shared.min_block, stop=stop)
-    counters["time_tile_s"] = time.perf_counter() - t0
-    return task.index, radiance, per_point, counters
+    return radiance, per_point, counters
 
 
 def run(shared: SharedRender, tiles: list[Tile], points: GatherPoints, workers: int,
