@@ -184,6 +184,7 @@ def summary(runs: dict, load_s: float, name: str, width: int, height: int, metho
     return {
         "scene": name, "width": width, "height": height, "method": method, "tiles": tasks,
         "tile_side": runs["cluster"]["result"].stats["tile_side"],
+        "task_side": runs["cluster"]["result"].stats["task_side"],
         "time_s": {k: v["wall_s"] for k, v in runs.items()},
         "cpu_s": {k: v["cpu_s"] + v["workers_cpu_s"] for k, v in runs.items()},
         "load_average": {k: [round(v["load_before"], 2), round(v["load_after"], 2)] for k, v in runs.items()},
@@ -218,7 +219,8 @@ def markdown(r: dict) -> str:
                      f"{r['load_average'][k][0]:.2f} → {r['load_average'][k][1]:.2f} |" for k in r["time_s"])
     return f"""{r['scene']} {r['width']}x{r['height']}, {r['method']}: 1 local thread against a LocalCluster of 2 \
 single-threaded worker processes on this machine (and 2 local threads, the same parallelism without Dask); \
-{r['tiles']} tiles of {r['tile_side']}x{r['tile_side']} pixels. Every image and map equals the 1-thread render's, \
+{r['tiles']} tasks of {r['task_side']}x{r['task_side']} pixels (the tiles below; each rendered as the threads' tiles \
+of {r['tile_side']}x{r['tile_side']}). Every image and map equals the 1-thread render's, \
 bit for bit. CPU: seconds of every process taking part (this one, with the scheduler; the workers).
 
 | render | wall (s) | CPU (s) | load average (before → after) |

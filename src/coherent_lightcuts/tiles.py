@@ -182,8 +182,10 @@ def render_tile(shared: SharedRender, task: TileTask):
     A point's result does not depend on its tile, nor a block's on its tile (tiles are
     unions of blocks), so a task gives the floats its tiles give when run one by one."""
     t0 = time.perf_counter()
-    tiles = plan(task.points, shared.width, task.y[1] + 1, tile_side(shared.method, shared.block))
-    if len(tiles) == 1:
+    side = tile_side(shared.method, shared.block)
+    within = task.x[1] - task.x[0] < side and task.y[1] - task.y[0] < side  # a thread's tile
+    tiles = [] if within else plan(task.points, shared.width, task.y[1] + 1, side)
+    if len(tiles) <= 1:
         radiance, per_point, counters = _render_points(shared, task.points)
     else:
         radiance, per_point, counters = np.zeros((len(task.points), 3)), {}, {}
