@@ -39,8 +39,8 @@ from .vpl import VPLSet
 #: Lightcuts 3.5-8% faster, Coherent Lightcuts 0.7-2.5% (docs/core-performance.md).
 TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
 #: The squares of an executor's tasks (other processes or machines), each of which costs its
-#: own overhead: ~30 ms of CPU a task on Dask (benchmarks/results/distributed.md), half of a
-#: 32x32 tile's work. A task renders its square as tiles of ``TILE``.
+#: own overhead: ~15 ms of CPU a task on Dask (benchmarks/results/distributed.md), a tenth of
+#: a 64x64 square's work. A task renders its square as tiles of ``TILE``.
 TASK_TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
 #: A tile's counters that combine over tiles as their maximum (memory held at once); the
