@@ -63,10 +63,10 @@ std::vector<Receiver> receivers(const GatherPoints& points, const Materials& mat
 #ifdef CLC_SSE2
 namespace {
 
-// shade4() for a positional representative: contribution() and shadow_ray() with the same
-// operations in the same order, receiver j in lane j, and their branches as masks
-// (_mm_max_ps(a, b) is clc::fmax(a, b): a > b ? a : b); where `glossy` (some receiver is),
-// material_term()'s lobe too, its power one lit glossy receiver at a time.
+// shade4(): contribution() and shadow_ray() with the same operations in the same order,
+// receiver j in lane j, and their branches as masks (_mm_max_ps(a, b) is clc::fmax(a, b):
+// a > b ? a : b); where `glossy` (some receiver is), material_term()'s lobe too, its power
+// one lit glossy receiver at a time.
 void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool glossy,
                 Shading4& out) {
     const auto lanes = [&](auto field) { return _mm_setr_ps(field(*r[0]), field(*r[1]), field(*r[2]), field(*r[3])); };
@@ -81,20 +81,24 @@ void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParam
     const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
     const __m128 p[3] = {_mm_set1_ps(node.rep_position.x), _mm_set1_ps(node.rep_position.y),
                          _mm_set1_ps(node.rep_position.z)};
-    // sample_light(): toward the representative, and G.
-    const __m128 d[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.x.x; })),
-                         _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.x.y; })),
-                         _mm_sub_ps(p[2], lanes([](const Receiver& q) { return q.x.z; }))};
-    const __m128 dist2 = dot(d, d), dist = _mm_sqrt_ps(dist2), inv = _mm_div_ps(one, dist);
-    const __m128 wi[3] = {mul(d[0], inv), mul(d[1], inv), mul(d[2], inv)};
-    __m128 cosine = one;
-    if (node.kind() == kOriented) {
-        const __m128 nl[3] = {_mm_set1_ps(node.rep_normal.x), _mm_set1_ps(node.rep_normal.y),
-                              _mm_set1_ps(node.rep_normal.z)};
-        cosine = _mm_max_ps(zero, _mm_xor_ps(dot(nl, wi), _mm_set1_ps(-0.f)));
+    const bool directional = node.kind() == kDirectional;  // p is the unit direction toward it
+    // sample_light(): toward the representative, and G (1 for a directional one).
+    __m128 wi[3] = {p[0], p[1], p[2]}, geometric = one, lit = _mm_cmpeq_ps(zero, zero);
+    if (!directional) {
+        const __m128 d[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.x.x; })),
+                             _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.x.y; })),
+                             _mm_sub_ps(p[2], lanes([](const Receiver& q) { return q.x.z; }))};
+        const __m128 dist2 = dot(d, d), dist = _mm_sqrt_ps(dist2), inv = _mm_div_ps(one, dist);
+        for (int c = 0; c < 3; ++c) wi[c] = mul(d[c], inv);
+        __m128 cosine = one;
+        if (node.kind() == kOriented) {
+            const __m128 nl[3] = {_mm_set1_ps(node.rep_normal.x), _mm_set1_ps(node.rep_normal.y),
+                                  _mm_set1_ps(node.rep_normal.z)};
+            cosine = _mm_max_ps(zero, _mm_xor_ps(dot(nl, wi), _mm_set1_ps(-0.f)));
+        }
+        geometric = _mm_div_ps(cosine, _mm_max_ps(dist2, _mm_set1_ps(sp.min_distance2)));
+        lit = _mm_and_ps(_mm_cmpgt_ps(dist, zero), _mm_cmpgt_ps(geometric, zero));
     }
-    const __m128 geometric = _mm_div_ps(cosine, _mm_max_ps(dist2, _mm_set1_ps(sp.min_distance2)));
-    const __m128 lit = _mm_and_ps(_mm_cmpgt_ps(dist, zero), _mm_cmpgt_ps(geometric, zero));
     // material_term() of a diffuse receiver, times G.
     const __m128 n[3] = {lanes([](const Receiver& q) { return q.n.col[2]; }),
                          lanes([](const Receiver& q) { return q.n.col[5]; }),
@@ -140,7 +144,12 @@ void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParam
     }
     for (int c = 0; c < 3; ++c)
         _mm_storeu_ps(out.mg[c], select(lit, mul(select(facing, term[c], zero), geometric), zero));
-    // shadow_ray()
+    // shadow_ray(): toward a directional representative p itself, unbounded
+    if (directional) {
+        for (int c = 0; c < 3; ++c) _mm_storeu_ps(out.dir[c], p[c]);
+        _mm_storeu_ps(out.tfar, _mm_set1_ps(INFINITY));
+        return;
+    }
     const __m128 e[3] = {_mm_sub_ps(p[0], lanes([](const Receiver& q) { return q.origin.x; })),
                          _mm_sub_ps(p[1], lanes([](const Receiver& q) { return q.origin.y; })),
                          _mm_sub_ps(p[2], lanes([](const Receiver& q) { return q.origin.z; }))};
@@ -167,9 +176,10 @@ void shade4_one_by_one(const Receiver* const r[4], const Node& node, const Shadi
 void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
             Shading4& out) {
 #ifdef CLC_SSE2
-    if (node.kind() != kDirectional) return shade4_sse(r, node, sp, ray_offset, !diffuse, out);
-#endif
+    shade4_sse(r, node, sp, ray_offset, !diffuse, out);
+#else
     shade4_one_by_one(r, node, sp, ray_offset, out);
+#endif
 }
 
 void ShadowRays::clear() {

@@ -136,8 +136,8 @@ struct Shading4 {
     Vec3 dir_of(int j) const { return {dir[0][j], dir[1][j], dir[2][j]}; }
 };
 // The same floats as contribution() and shadow_ray() of each receiver (shade4_one_by_one):
-// in SSE lanes where the representative has a position (a glossy receiver's lobe too, its
-// power one receiver at a time; `diffuse`: none is glossy), else one receiver at a time.
+// in SSE lanes (a glossy receiver's lobe too, its power one receiver at a time; `diffuse`:
+// none is glossy), one receiver at a time where there are none.
 void shade4(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset, bool diffuse,
             Shading4& out);
 void shade4_one_by_one(const Receiver* const r[4], const Node& node, const ShadingParams& sp, float ray_offset,
@@ -252,9 +252,8 @@ public:
     // entry(i, node, mgv).key > threshold, with the bound evaluated only where the estimates
     // cannot answer (Coherent Lightcuts' coherence test).
     bool needs(std::size_t i, int32_t node, Vec3 mgv, float threshold);
-    // For the tests: shade4() at points i[0..3] toward a node's representative (lanes for a
-    // positional one) into out[0], and shade4_one_by_one() into out[1]; the two must be the
-    // same floats.
+    // For the tests: shade4() at points i[0..3] toward a node's representative (in lanes)
+    // into out[0], and shade4_one_by_one() into out[1]; the two must be the same floats.
     void shade4_two_ways(const std::size_t i[4], int32_t node, Shading4 out[2]) const;
     // For the tests: two clusters' entries at point i three ways, into out[0..5]: entries()
     // (a refinement's pair, in SSE lanes where it can be), entry() of each, and the scalar

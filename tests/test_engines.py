@@ -258,7 +258,7 @@ def test_the_coherence_tests_shortcuts_answer_as_the_bound_does():
 @pytest.mark.parametrize("min_distance2, ray_offset", [(0.0, 1e-4), (0.04, 0.0)])
 def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offset):
     """A coherent block shades the refined cluster's representative at four points at a time
-    (shade4: SSE lanes for a positional VPL). M*G, the ray direction and tfar must be the
+    (shade4: SSE lanes). M*G, the ray direction and tfar must be the
     floats that contribution() and shadow_ray() give point by point, for every kind of VPL,
     lit and unlit, behind an oriented VPL, inside the singularity clamp, for a point at the
     representative itself (no direction: unlit; with no ray offset, the ray's fallback
