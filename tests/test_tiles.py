@@ -66,3 +66,32 @@ def test_the_shared_render_pickles_without_tracer_or_stop_flag():
     assert pickle.loads(pickle.dumps(shared)).get_tracer() is first  # one tracer per token and process
     with pytest.raises(Exception):
         pickle.dumps(shared.tracer)  # the tracer itself cannot travel: it wraps embree objects
+
+
+def test_an_executors_tasks_are_twice_as_large_where_every_worker_still_gets_enough_of_them():
+    """TASK_TILE, or twice it where the image makes TASKS_PER_WORKER tasks a worker of those;
+    threads' tiles and brute force's tasks keep their sides; Coherent's stay whole blocks."""
+    pool = object()
+    per = tiles.TASKS_PER_WORKER
+    assert tiles.tile_side("lightcuts", 16, pool, 640, 480, workers=20 // per) == 128  # 5 x 4 tasks of 128
+    assert tiles.tile_side("lightcuts", 16, pool, 640, 480, workers=20 // per + 1) == 64
+    assert tiles.tile_side("coherent", 16, pool, 128, 64, workers=1) == 64
+    assert tiles.tile_side("coherent", 48, pool, 4096, 4096, workers=1) == 144  # 128 in whole blocks
+    assert tiles.tile_side("brute", 16, pool, 4096, 4096, workers=1) == tiles.TASK_TILE["brute"]
+    assert tiles.tile_side("lightcuts", 16, None, 4096, 4096, workers=1) == tiles.TILE["lightcuts"]
+
+
+def test_a_process_pools_larger_tasks_render_the_threads_image():
+    """A task of 128x128 pixels (a one-process pool, an image of 8 such squares) renders the
+    threads' 32x32 tiles: the same image, maps and largest tile."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    scene = load_scene("cornell-direct")
+    threads = render(scene, method="lightcuts", width=512, height=256, workers=2)
+    with ProcessPoolExecutor(1) as pool:
+        processes = render(scene, method="lightcuts", width=512, height=256, executor=pool)
+    assert (processes.stats["task_side"], processes.stats["tile_side"]) == (128, 32)
+    assert processes.stats["tile_memory_bytes_max"] == threads.stats["tile_memory_bytes_max"]
+    assert processes.image.tobytes() == threads.image.tobytes()
+    for name in threads.maps:
+        assert processes.maps[name].tobytes() == threads.maps[name].tobytes(), name

@@ -332,7 +332,9 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     """Every tile's results, gathered into per-point arrays and summed counters."""
     from tqdm.auto import tqdm
 
-    side = tiles.tile_side(shared.method, shared.block, executor)
+    if executor is not None:  # how many tasks run at once
+        workers = tiles.executor_workers(executor, workers)
+    side = tiles.tile_side(shared.method, shared.block, executor, scene.camera.width, scene.camera.height, workers)
     planned = tiles.plan(points, scene.camera.width, scene.camera.height, side)
     radiance = np.zeros((len(points), 3))
     per_point: dict = {}
@@ -340,8 +342,6 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
                 "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0, "cubemaps_built": 0,
                 "blocks_split": 0, "block_memory_bytes": 0}
     summed = [k for k in counters if k not in tiles.MAXIMA]
-    if executor is not None:  # how many tasks to keep in flight
-        workers = getattr(executor, "_max_workers", None) or workers
     workers = min(workers, len(planned))
     t0 = time.perf_counter()
     report: dict = {}  # what a cluster's dispatch adds: workers used, data shipped

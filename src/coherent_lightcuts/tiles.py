@@ -43,6 +43,12 @@ TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
 #: a 64x64 square's work. A task renders its square as tiles of ``TILE``.
 TASK_TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
+#: The cut methods' tasks are squares of twice ``TASK_TILE`` where the image still makes this
+#: many of them for each of the executor's workers: a task's overhead then counts a quarter
+#: as much, and the workers still have tasks to share out at the end (on Dask, 2 workers,
+#: 640x480: speed-up over one thread 1.74 at 64x64, 1.82 at 128x128; distributed.md).
+TASKS_PER_WORKER = 8
+
 #: A tile's counters that combine over tiles as their maximum (memory held at once); the
 #: other numbers add up.
 MAXIMA = ("memory_bytes", "block_memory_bytes")
@@ -150,11 +156,29 @@ def _process_tracer(token: str, vertices: np.ndarray, faces: np.ndarray) -> Trac
         return _TRACERS[token]
 
 
-def tile_side(method: str, block: int, executor: Executor | None = None) -> int:
-    """The tiles' side in pixels: ``TILE``, or ``TASK_TILE`` for an ``executor``'s tasks; a
-    multiple of ``block`` for Coherent Lightcuts (its tiles are unions of whole blocks)."""
-    side = (TILE if executor is None else TASK_TILE)[method]
-    return block * -(-side // block) if method == "coherent" else side
+def tile_side(method: str, block: int, executor: Executor | None = None, width: int = 0, height: int = 0,
+              workers: int = 1) -> int:
+    """The tiles' side in pixels: ``TILE``; for an ``executor``'s tasks, ``TASK_TILE`` or twice
+    that where an image of ``width`` x ``height`` pixels still makes ``TASKS_PER_WORKER`` tasks
+    for each of its ``workers``. A multiple of ``block`` for Coherent Lightcuts (its tiles are
+    unions of whole blocks)."""
+    def fit(side: int) -> int:
+        return block * -(-side // block) if method == "coherent" else side
+
+    if executor is None:
+        return fit(TILE[method])
+    side = fit(TASK_TILE[method])
+    twice = fit(2 * TASK_TILE[method])
+    many = -(-width // twice) * -(-height // twice) >= TASKS_PER_WORKER * max(1, workers)
+    return twice if method != "brute" and many else side
+
+
+def executor_workers(executor, default: int) -> int:
+    """How many tasks ``executor`` runs at once: a Dask client's worker threads, a pool's
+    ``_max_workers``, else ``default``."""
+    if is_dask_client(executor):
+        return max(1, sum(executor.nthreads().values()))
+    return getattr(executor, "_max_workers", None) or default
 
 
 def plan(points: GatherPoints, width: int, height: int, side: int) -> list[Tile]:
