@@ -40,7 +40,8 @@ from .vpl import VPLSet
 TILE = {"brute": 32, "lightcuts": 32, "coherent": 32}
 #: The squares of an executor's tasks (other processes or machines), each of which costs its
 #: own overhead: ~15 ms of CPU a task on Dask (benchmarks/results/distributed.md), a tenth of
-#: a 64x64 square's work. A task renders its square as tiles of ``TILE``.
+#: a 64x64 square's work (but see TASKS_PER_WORKER). A task renders its square as tiles of
+#: ``TILE``.
 TASK_TILE = {"brute": 32, "lightcuts": 64, "coherent": 64}
 
 #: The cut methods' tasks are squares of twice ``TASK_TILE`` where the image still makes this
