@@ -99,7 +99,7 @@ void shade4_sse(const Receiver* const r[4], const Node& node, const ShadingParam
         geometric = _mm_div_ps(cosine, _mm_max_ps(dist2, _mm_set1_ps(sp.min_distance2)));
         lit = _mm_and_ps(_mm_cmpgt_ps(dist, zero), _mm_cmpgt_ps(geometric, zero));
     }
-    // material_term() of a diffuse receiver, times G.
+    // material_term() (its diffuse part, then a glossy receiver's lobe), times G.
     const __m128 n[3] = {lanes([](const Receiver& q) { return q.n.col[2]; }),
                          lanes([](const Receiver& q) { return q.n.col[5]; }),
                          lanes([](const Receiver& q) { return q.n.col[8]; })};
@@ -406,9 +406,9 @@ bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, cons
     return true;
 }
 
-// The material bound of the cluster of lanes k, k + 1: kd * (cos_ub / pi), plus a glossy
-// receiver's ks * lobe (infinite for a receiver inside a positional cluster's box), as in
-// material_bound(); where cos_ub <= 0 cluster_upper drops it.
+// The material bound of the cluster of lanes k, k + 1, as in material_bound(): kd * (cos_ub /
+// pi), to which glossy_upper() adds a glossy receiver's ks * lobe (infinite for a receiver
+// inside a positional cluster's box); where cos_ub <= 0 cluster_upper drops it.
 template <int k>
 __m128 material_upper(const PairBounds& p, __m128 kd) {
     return _mm_mul_ps(kd, _mm_div_ps(lane<k>(p.cos), _mm_set1_ps(kPi)));
@@ -478,9 +478,9 @@ __m128 upper(const PairBounds& p, __m128 m, __m128 intensity) {
 }
 #endif
 
-// entry() for two clusters at once (the children of a refinement): the same values, for a
-// diffuse receiver in SSE lanes. (Inlined into refine(), its one caller: as calls of their
-// own they spilled their lanes and cost more than they saved.)
+// entry() for two clusters at once (the children of a refinement): the same values, in SSE
+// lanes. (Inlined into refine(), its one caller: as calls of their own they spilled their
+// lanes and cost more than they saved.)
 [[gnu::always_inline]] inline void LightcutsTile::entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b,
                                                           const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
 #ifdef CLC_SSE2

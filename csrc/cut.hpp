@@ -294,11 +294,11 @@ private:
         std::vector<int32_t> refined;   // global node ids (when tracking)
     };
 
-    // entry() by the scalar bounds (glossy points, non-SSE builds, boxes that need rescaling).
+    // entry() by the scalar bounds (non-SSE builds, boxes that need rescaling, pairs of two kinds).
     CutEntry scalar_entry(const Receiver& r, int32_t node, Vec3 mgv) const;
     // entry() for two clusters at once (refine()'s children; the same values).
     void entries(std::size_t i, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea, CutEntry& eb);
-    // entries() and entry() for a diffuse receiver in SSE lanes (false, with nothing written,
+    // entries() and entry() in SSE lanes, diffuse or glossy receiver (false, with nothing written,
     // where they cannot be; see there).
     bool entries_sse(const Receiver& r, int32_t a, const Vec3& mgv_a, int32_t b, const Vec3& mgv_b, CutEntry& ea,
                      CutEntry& eb) const;
