@@ -349,10 +349,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
         for k, value, arrays, stats in tiles.run(shared, planned, points, workers, executor, report):
             index = planned[k].gather
             radiance[index] = value
-            for name, a in arrays.items():
-                if name not in per_point:
-                    per_point[name] = np.zeros((len(points), *a.shape[1:]), a.dtype)
-                per_point[name][index] = a
+            tiles.scatter(per_point, arrays, index, len(points))
             for key in summed:
                 counters[key] += stats.get(key, 0)
             for key in tiles.MAXIMA:

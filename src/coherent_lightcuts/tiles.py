@@ -209,21 +209,27 @@ def render_tile(shared: SharedRender, task: TileTask):
     t0 = time.perf_counter()
     side = tile_side(shared.method, shared.block)
     within = task.x[1] - task.x[0] < side and task.y[1] - task.y[0] < side  # a thread's tile
-    tiles = [] if within else plan(task.points, shared.width, task.y[1] + 1, side)
-    if len(tiles) <= 1:
+    parts = [] if within else plan(task.points, shared.width, task.y[1] + 1, side)
+    if len(parts) <= 1:
         radiance, per_point, counters = _render_points(shared, task.points)
     else:
         radiance, per_point, counters = np.zeros((len(task.points), 3)), {}, {}
-        for tile in tiles:
-            value, arrays, stats = _render_points(shared, task.points.subset(tile.gather))
-            radiance[tile.gather] = value
-            for name, a in arrays.items():
-                if name not in per_point:
-                    per_point[name] = np.zeros((len(task.points), *a.shape[1:]), a.dtype)
-                per_point[name][tile.gather] = a
+        for part in parts:
+            value, arrays, stats = _render_points(shared, task.points.subset(part.gather))
+            radiance[part.gather] = value
+            scatter(per_point, arrays, part.gather, len(task.points))
             add_counters(counters, stats)
     counters["time_tile_s"] = time.perf_counter() - t0
     return task.index, radiance, per_point, counters
+
+
+def scatter(out: dict, arrays: dict, index: np.ndarray, n: int) -> None:
+    """Puts a tile's per-point ``arrays`` at rows ``index`` of ``out``'s arrays of ``n`` rows
+    (each made, zero, on its first tile)."""
+    for name, a in arrays.items():
+        if name not in out:
+            out[name] = np.zeros((n, *a.shape[1:]), a.dtype)
+        out[name][index] = a
 
 
 def add_counters(total: dict, stats: dict) -> None:
