@@ -341,7 +341,6 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
     counters = {"shadow_rays": 0, "bound_evals": 0, "time_estimate_s": 0.0, "time_error_s": 0.0,
                 "time_trace_s": 0.0, "time_tile_s": 0.0, "memory_bytes": 0, "cubemaps_built": 0,
                 "blocks_split": 0, "block_memory_bytes": 0}
-    summed = [k for k in counters if k not in tiles.MAXIMA]
     workers = min(workers, len(planned))
     t0 = time.perf_counter()
     report: dict = {}  # what a cluster's dispatch adds: workers used, data shipped
@@ -350,12 +349,7 @@ def _run_tiles(shared: tiles.SharedRender, scene: Scene, points: GatherPoints, w
             index = planned[k].gather
             radiance[index] = value
             tiles.scatter(per_point, arrays, index, len(points))
-            for key in summed:
-                counters[key] += stats.get(key, 0)
-            for key in tiles.MAXIMA:
-                counters[key] = max(counters[key], int(stats.get(key, 0)))
-            if "levels" in stats:
-                counters["levels"] = stats["levels"]
+            tiles.add_counters(counters, stats)
             bar.update()
     counters["time_tiles_wall_s"] = time.perf_counter() - t0
     counters["workers"] = workers
