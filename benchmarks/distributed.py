@@ -174,7 +174,6 @@ def main(argv: list[str] | None = None) -> None:
 
 def summary(runs: dict, load_s: float, name: str, width: int, height: int, method: str) -> dict:
     """The figures: T = wall seconds, C = CPU seconds of every process taking part."""
-
     info = runs["cluster"]["result"].stats["cluster"]
     tasks = info["tiles"]
     t1, t2, tc = (runs[k]["wall_s"] for k in ("local 1 thread", "local 2 threads", "cluster"))
