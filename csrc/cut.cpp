@@ -309,7 +309,8 @@ __m128 error_keys(__m128 ea, __m128 ua, __m128 eb, __m128 ub, Vec3 w) {
     columns3(ea, ua, eb, ub, c);
     const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(c[0], _mm_set1_ps(w.x)), _mm_mul_ps(c[1], _mm_set1_ps(w.y))),
                                 _mm_mul_ps(c[2], _mm_set1_ps(w.z)));
-    return _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));  // fmax(est, upper - est)
+    const __m128 key = _mm_max_ps(y, _mm_sub_ps(_mm_shuffle_ps(y, y, _MM_SHUFFLE(2, 3, 0, 1)), y));
+    return _mm_add_ps(key, _mm_setzero_ps());  // fmax(est, upper - est) + 0
 }
 
 // The bounds of two clusters a, b of one kind at a diffuse receiver: box_cos_bound4 of the
@@ -521,13 +522,13 @@ CutCounters LightcutsTile::counters() const {
     return c;
 }
 
-void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_push(st.heap, e); }
+void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_push(st.heap, e, HeapOrder{}); }
 
 void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_ptr<const SharedCut> shared,
                          uint32_t member, const double L[3], int32_t cut, bool active) {
     PointState& st = state_[i];
     st.heap = std::move(heap);
-    std::make_heap(st.heap.begin(), st.heap.end());
+    std::make_heap(st.heap.begin(), st.heap.end(), HeapOrder{});
     st.shared = std::move(shared);
     st.member = member;
     st.next = 0;
@@ -710,7 +711,7 @@ void LightcutsTile::refine(std::size_t i) {
             if (!c.sent) {
                 if (c.leaf) continue;
                 if (popped) push(st, c.bound);
-                else heap_replace_top(st.heap, c.bound);
+                else heap_replace_top(st.heap, c.bound, HeapOrder{});
                 popped = true;
                 continue;
             }
@@ -733,7 +734,7 @@ void LightcutsTile::refine(std::size_t i) {
             add(L_hi, f.est);
             waiting = true;
         }
-        if (!popped) heap_pop(st.heap);
+        if (!popped) heap_pop(st.heap, HeapOrder{});
     }
     st.count = static_cast<uint32_t>(records_.size()) - st.first;
     if (st.count > 0) {

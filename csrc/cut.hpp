@@ -19,6 +19,7 @@
 // all its refinements of the wave, and a tile needs fewer, fuller waves.
 #pragma once
 #include <cstdint>
+#include <cstring>
 #include <memory>
 #include <vector>
 
@@ -162,9 +163,20 @@ struct CutEntry {
 inline bool operator<(const CutEntry& a, const CutEntry& b) {
     return a.key < b.key || (a.key == b.key && a.node < b.node);
 }
+// The same order as one integer, for the heaps: keys are canonical (error_key never gives
+// -0, which equals +0 as a float but not as bits) bounds of non-negative estimates' errors,
+// and the bits of non-negative floats order as the floats do; nodes are non-negative.
+inline uint64_t heap_rank(const CutEntry& e) {
+    uint64_t v;  // key in the low half, node in the high one
+    std::memcpy(&v, &e, sizeof v);
+    return v << 32 | v >> 32;
+}
+struct HeapOrder {
+    bool operator()(const CutEntry& a, const CutEntry& b) const { return heap_rank(a) < heap_rank(b); }
+};
 
 // The error bound max(L^, Y(U) - L^) of an estimate of luminance `est` (paper eq. 6).
-inline float error_key(float est, float upper) { return fmax(est, upper - est); }
+inline float error_key(float est, float upper) { return fmax(est, upper - est) + 0.f; }  // (+0: no -0)
 
 // A block's cut as its points take it over (Coherent Lightcuts' hand-off), shared by them
 // and read-only: the block's clusters by decreasing (E, node), E bounding the cluster's error

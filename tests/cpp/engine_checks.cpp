@@ -184,5 +184,23 @@ int main() {
             if (heap_pop(heap) != largest) return expect(false, "the heap's last pops are out of order");
         }
     });
+    check("heap_rank_orders_cut_entries_as_their_comparison_does", [&] {
+        // The heaps compare one integer (heap_rank); every key error_key gives, zeros of
+        // either sign, subnormals and infinities among its inputs, must order as operator<.
+        const float values[] = {0.f, -0.f, 1e-45f, 1e-38f, 0.5f, 1.f, 2.f, 3e38f, INFINITY};
+        std::vector<CutEntry> entries;
+        for (float est : values) {
+            if (est < 0.f || std::signbit(est)) continue;  // estimates are >= +0
+            for (float upper : values)
+                for (int32_t node : {0, 1, 7, 2147483647}) entries.push_back({error_key(est, upper), node, {}, {}});
+        }
+        entries.push_back({error_key(0.f, -0.f), 3, {}, {}});  // an upper bound of -0 (0 * -x)
+        for (const CutEntry& a : entries)
+            for (const CutEntry& b : entries)
+                if (std::isnan(a.key) || std::isnan(b.key)) continue;  // (inf - inf: no order either way)
+                else if (HeapOrder{}(a, b) != (a < b))
+                    return expect(false, "heap_rank orders keys " + std::to_string(a.key) + ", " +
+                                             std::to_string(b.key) + " otherwise than operator<");
+    });
     return failures ? 1 : 0;
 }
