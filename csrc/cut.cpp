@@ -530,6 +530,9 @@ void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_
     st.heap = std::move(heap);
     std::make_heap(st.heap.begin(), st.heap.end(), HeapOrder{});
     st.shared = std::move(shared);
+    // An active point's heap takes shared clusters and refinements' children next: room for
+    // them, as begin() makes for a Lightcuts point, rather than growing from a few entries.
+    if (active) st.heap.reserve(kHeapReserve);
     st.member = member;
     st.next = 0;
     for (int c = 0; c < 3; ++c) st.L[c] = L[c];
