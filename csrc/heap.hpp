@@ -41,7 +41,7 @@ T heap_pop(std::vector<T>& h, Less less) {
     std::size_t hole = 0, child = 0;
     while (child < (len - 1) / 2) {
         child = 2 * (child + 1);
-        if (less(h[child], h[child - 1])) --child;
+        child -= static_cast<std::size_t>(less(h[child], h[child - 1]));  // (no branch to mispredict)
         h[hole] = h[child];
         hole = child;
     }
@@ -60,12 +60,16 @@ T heap_pop(std::vector<T>& h, Less less) {
 template <typename T, typename Less>
 void heap_replace_top(std::vector<T>& h, const T& value, Less less) {
     const std::size_t len = h.size();
-    std::size_t hole = 0;
-    for (;;) {
-        std::size_t child = 2 * hole + 1;
-        if (child >= len) break;
-        if (child + 1 < len && less(h[child], h[child + 1])) ++child;
+    std::size_t hole = 0, child = 1;
+    // While both children exist, the larger one by arithmetic: which it is is a coin toss that
+    // a branch mispredicted about half the time.
+    for (; child + 1 < len; child = 2 * hole + 1) {
+        child += static_cast<std::size_t>(less(h[child], h[child + 1]));
         if (!less(value, h[child])) break;
+        h[hole] = h[child];
+        hole = child;
+    }
+    if (child + 1 == len && less(value, h[child])) {  // a last child alone
         h[hole] = h[child];
         hole = child;
     }
