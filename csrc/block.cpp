@@ -426,7 +426,8 @@ void CoherentTile::refine(Block& b) {
     const Forest& forest = cuts_.forest();
     const Node& p = forest[r.parent.node];
     // The child that shares the parent's representative, left or right (the tree's layout
-    // guarantees one does: the binding checks it; LightcutsTile::refine tests both alike).
+    // guarantees exactly one does: the binding checks it, and LightcutsTile::refine tests the
+    // left child alone).
     if (forest[p.left].rep != p.rep && forest[p.right].rep != p.rep)
         throw std::invalid_argument("tree " + std::to_string(forest.tree_of(r.parent.node)) + ", node " +
                                     std::to_string(forest.local(r.parent.node)) +

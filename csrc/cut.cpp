@@ -624,6 +624,37 @@ void LightcutsTile::visit(std::size_t i, const uint8_t* occluded) {
     refine(i);
 }
 
+// `a` if `first`, else `b`, without a branch on `first` (a coin toss in refine()).
+inline Vec3 in_order(bool first, const Vec3& a, const Vec3& b) {
+#ifdef CLC_SSE2
+    const __m128 mask = _mm_castsi128_ps(_mm_set1_epi32(-static_cast<int>(first)));
+    return vec3(blend(mask, lanes3(a), lanes3(b)));
+#else
+    return first ? a : b;
+#endif
+}
+
+// A child in flight joins this wave's records (built in place: a copy from the stack, stored
+// field by field and loaded back in wider pieces, stalled on store forwarding); `pending`
+// becomes the largest error bound it may get, if larger.
+[[gnu::always_inline]] inline void LightcutsTile::record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est,
+                                                         bool leaf, const CutEntry& bound, CutEntry& pending) {
+    InFlight& f = records_.emplace_back();
+    f.node = node;
+    f.ray = ray;
+    f.mg = mg;
+    f.est = est;
+    f.leaf = leaf;
+    if (!leaf) {
+        f.upper = bound.upper;
+        f.key_visible = bound.key;
+        f.key_occluded = error_key(0.f, luminance(bound.upper));
+        const CutEntry worst{fmax(f.key_visible, f.key_occluded), node, {}, {}};
+        if (pending < worst) pending = worst;
+    }
+    ++counters_.shadow_rays;
+}
+
 // Refine point i until it is done, or until what it does next depends on rays in flight.
 void LightcutsTile::refine(std::size_t i) {
     PointState& st = state_[i];
@@ -663,7 +694,6 @@ void LightcutsTile::refine(std::size_t i) {
         // The parent leaves the heap with its first child that joins it at once (one sift
         // instead of a pop's and a push's), or alone below.
         const CutEntry parent = top;
-        bool popped = false;
         const Node& p = forest_[parent.node];
         const Vec3 est = parent.mgv * p.intensity;
         subtract(st.L, est);
@@ -672,72 +702,57 @@ void LightcutsTile::refine(std::size_t i) {
         ++counters_.refinements;
         if (track_) st.refined.push_back(parent.node);
         // The children: one shares the parent's representative (its M*G*V is known), the
-        // other needs its M*G and, if its estimate can be non-zero, a shadow ray.
-        struct Child {
-            int32_t node;
-            bool reuse, leaf, sent;
-            Vec3 mgv, est;       // M*G*V (the sent child's: unoccluded), and times I
-            uint32_t ray;
-            CutEntry bound;
-        } children[2];
+        // other needs its M*G and, if its estimate can be non-zero, a shadow ray. Which is left
+        // and which right is a coin toss: they are taken by role (the binding checks that
+        // exactly one shares), with selects rather than branches on which.
         const uint64_t t0 = timing_ ? ticks() : 0;
-        for (int k = 0; k < 2; ++k) {
-            Child& c = children[k];
-            c.node = k ? p.right : p.left;
-            const Node& d = forest_[c.node];
-            c.reuse = d.rep == p.rep;
-            c.leaf = d.is_leaf();
-            c.sent = false;
-            c.mgv = c.reuse ? parent.mgv : contribution(i, c.node);
-            c.est = c.mgv * d.intensity;
-            if (!c.reuse) {
-                c.sent = max_component(c.est) > 0.f;
-                if (c.sent) c.ray = append_shadow_ray(*rays_, receivers_[i], d, params_.ray_offset);
-                else c.mgv = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
-            }
-        }
+        const bool right_shares = forest_[p.left].rep != p.rep;
+        const int32_t shared = right_shares ? p.right : p.left, other = right_shares ? p.left : p.right;
+        const Node& ds = forest_[shared];
+        const Node& dother = forest_[other];
+        const bool shared_leaf = ds.is_leaf(), other_leaf = dother.is_leaf();
+        const Vec3 shared_est = parent.mgv * ds.intensity;
+        Vec3 other_mgv = contribution(i, other);
+        const Vec3 other_est = other_mgv * dother.intensity;
+        const bool sent = max_component(other_est) > 0.f;
+        uint32_t ray = 0;
+        if (sent) ray = append_shadow_ray(*rays_, receivers_[i], dother, params_.ray_offset);
+        else other_mgv = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
         if (timing_) {
             split_.shading += split_.since(t0);
             ++reads_;
         }
-        if (!children[0].leaf && !children[1].leaf)
-            entries(i, children[0].node, children[0].mgv, children[1].node, children[1].mgv, children[0].bound,
-                    children[1].bound);
-        else
-            for (Child& c : children)
-                if (!c.leaf) c.bound = entry(i, c.node, c.mgv);
-        for (const Child& c : children) {
-            if (c.reuse) {
-                add(st.L, c.est);
-                add(L_hi, c.est);
+        // Their bounds (the same floats in either lane of a pair).
+        CutEntry shared_bound, other_bound;
+        if (!shared_leaf && !other_leaf)
+            entries(i, shared, parent.mgv, other, other_mgv, shared_bound, other_bound);
+        else if (!shared_leaf)
+            shared_bound = entry(i, shared, parent.mgv);
+        else if (!other_leaf)
+            other_bound = entry(i, other, other_mgv);
+        add(st.L, shared_est);
+        // L_hi takes the shared child's estimate and the sent one's in left-to-right order, the
+        // order of its rounding before (+0 where no ray was sent: x + 0 is x).
+        const Vec3 sent_est = sent ? other_est : Vec3{0.f, 0.f, 0.f};
+        add(L_hi, in_order(right_shares, sent_est, shared_est));
+        add(L_hi, in_order(right_shares, shared_est, sent_est));
+        // The parent leaves the heap with the first child that joins it (left to right).
+        if (!sent && !other_leaf) [[unlikely]] {  // an unlit cluster joins it too
+            if (shared_leaf) {
+                heap_replace_top(st.heap, other_bound, HeapOrder{});
+            } else {
+                heap_replace_top(st.heap, right_shares ? other_bound : shared_bound, HeapOrder{});
+                push(st, right_shares ? shared_bound : other_bound);
             }
-            if (!c.sent) {
-                if (c.leaf) continue;
-                if (popped) push(st, c.bound);
-                else heap_replace_top(st.heap, c.bound, HeapOrder{});
-                popped = true;
-                continue;
-            }
-            // Built in place (a copy from the stack, stored field by field and loaded back in
-            // wider pieces, stalled on store forwarding).
-            InFlight& f = records_.emplace_back();
-            f.node = c.node;
-            f.ray = c.ray;
-            f.mg = c.mgv;
-            f.est = c.est;
-            f.leaf = c.leaf;
-            if (!c.leaf) {
-                f.upper = c.bound.upper;
-                f.key_visible = c.bound.key;
-                f.key_occluded = error_key(0.f, luminance(c.bound.upper));
-                const CutEntry worst{fmax(f.key_visible, f.key_occluded), c.node, {}, {}};
-                if (pending < worst) pending = worst;
-            }
-            ++counters_.shadow_rays;
-            add(L_hi, f.est);
+        } else if (!shared_leaf) {
+            heap_replace_top(st.heap, shared_bound, HeapOrder{});
+        } else {
+            heap_pop(st.heap, HeapOrder{});
+        }
+        if (sent) {
+            record(other, ray, other_mgv, other_est, other_leaf, other_bound, pending);
             waiting = true;
         }
-        if (!popped) heap_pop(st.heap, HeapOrder{});
     }
     st.count = static_cast<uint32_t>(records_.size()) - st.first;
     if (st.count > 0) {

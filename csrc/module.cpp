@@ -238,7 +238,7 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
     if (m < 1) throw std::invalid_argument(name + " has no nodes");
     // The layout of light_tree.py: leaves first, children before their parent, one parent
     // for every node but the root (the last node), and each internal node's representative
-    // one of its children's (so a leaf below it): the engines reuse that child's estimate.
+    // exactly one of its children's (so a leaf below it): the engines reuse that child's estimate.
     std::vector<uint8_t> parents(static_cast<std::size_t>(m), 0);
     py::ssize_t first_internal = -1;
     const auto node = [&name](py::ssize_t k) { return name + ": node " + std::to_string(k); };  // for messages
@@ -264,6 +264,9 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
             throw std::invalid_argument(node(k) + " has representative " + std::to_string(t.rep[k]) +
                                         ", neither child's (" + std::to_string(t.rep[t.left[k]]) + ", " +
                                         std::to_string(t.rep[t.right[k]]) + ")");
+        if (t.rep[t.left[k]] == t.rep[t.right[k]])  // one VPL below both: leaves repeat it
+            throw std::invalid_argument(node(k) + ": both children have representative " +
+                                        std::to_string(t.rep[t.left[k]]) + " (a VPL in two leaves)");
     }
     for (py::ssize_t k = 0; k + 1 < m; ++k)
         if (!parents[k])

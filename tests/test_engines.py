@@ -120,6 +120,18 @@ def test_a_representative_neither_child_shares_is_a_value_error(engine, rep, mes
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_vpl_in_two_leaves_below_one_node_is_a_value_error(engine):
+    """Both children of node 3 represented by VPL 0 (leaves 0 and 1 both VPL 0): the cuts
+    take the child that shares the parent's representative as the one whose estimate they
+    reuse, and exactly one must."""
+    points, materials, vpls, px, py, _ = lit_floor()
+    tree = hand_built_tree([0, 0], vpls)
+    tree["rep"][1] = 0
+    with pytest.raises(ValueError, match=r"trees\[0\]: node 3: both children have representative 0"):
+        make_tile(engine, points, materials, vpls, [tree], px, py)
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
 @pytest.mark.parametrize("left, right, message", [
     ([-1, -1, 0, -1, 2], [-1, -1, 1, -1, 3], r"node 3 is a leaf after the internal node 2 \(leaves come first\)"),
     ([-1, -1, -1, 0, 0], [-1, -1, -1, 1, 2], r"node 0 has more than one parent"),

@@ -377,6 +377,7 @@ def test_light_tree_validates_arrays():
     ("right", 4, 0, r"node 0 has 2 parents"),                              # a child of two nodes
     ("rep", 4, 99, r"node 4 has representative 99, neither child's"),      # not a leaf below it
     ("rep", -1, -1, r"node 4 has a negative representative"),
+    ("rep", 0, 1, r"node 3: both children have representative 1 \(a VPL in two leaves\)"),  # VPL 1 twice
 ])
 def test_light_tree_validates_its_layout(field, node, value, message):
     """Leaves first, children before parents, one parent each, the root last, and every

@@ -150,6 +150,11 @@ class LightTree:
             i = int(np.argmax(bad))
             raise ValueError(f"LightTree: node {int(inner[i])} has representative {int(self.rep[inner[i]])}, "
                              f"neither child's ({int(self.rep[left[i]])}, {int(self.rep[right[i]])})")
+        both = self.rep[left] == self.rep[right]  # one VPL in two leaves: the cuts take one child by it
+        if both.any():
+            i = int(np.argmax(both))
+            raise ValueError(f"LightTree: node {int(inner[i])}: both children have representative "
+                             f"{int(self.rep[left[i]])} (a VPL in two leaves)")
 
     def __len__(self) -> int:
         return len(self.left)
