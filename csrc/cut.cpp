@@ -32,6 +32,14 @@ constexpr float kBelowBoundMargin = 1.f + 1e-5f;
 // Clusters a point's heap has room for from the start.
 constexpr std::size_t kHeapReserve = 64;
 
+// A point's cut: a max-heap of four children a slot by heap_rank (heap.hpp).
+constexpr std::size_t kArity = 4;
+constexpr auto rank_of = [](const CutEntry& e) { return heap_rank(e); };
+void heap_add(std::vector<CutEntry>& h, const CutEntry& e) { dary_push<kArity>(h, e, rank_of); }
+void heap_replace(std::vector<CutEntry>& h, const CutEntry& e) { dary_replace_top<kArity>(h, e, rank_of); }
+void heap_remove_top(std::vector<CutEntry>& h) { dary_pop<kArity>(h, rank_of); }
+void heap_make(std::vector<CutEntry>& h) { dary_make<kArity>(h, rank_of); }
+
 void add(double* L, Vec3 v) {
     L[0] += v.x;
     L[1] += v.y;
@@ -522,13 +530,13 @@ CutCounters LightcutsTile::counters() const {
     return c;
 }
 
-void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_push(st.heap, e, HeapOrder{}); }
+void LightcutsTile::push(PointState& st, const CutEntry& e) { heap_add(st.heap, e); }
 
 void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_ptr<const SharedCut> shared,
                          uint32_t member, const double L[3], int32_t cut, bool active) {
     PointState& st = state_[i];
     st.heap = std::move(heap);
-    std::make_heap(st.heap.begin(), st.heap.end(), HeapOrder{});
+    heap_make(st.heap);
     st.shared = std::move(shared);
     // An active point's heap takes shared clusters and refinements' children next: room for
     // them, as begin() makes for a Lightcuts point, rather than growing from a few entries.
@@ -739,15 +747,15 @@ void LightcutsTile::refine(std::size_t i) {
         // The parent leaves the heap with the first child that joins it (left to right).
         if (!sent && !other_leaf) [[unlikely]] {  // an unlit cluster joins it too
             if (shared_leaf) {
-                heap_replace_top(st.heap, other_bound, HeapOrder{});
+                heap_replace(st.heap, other_bound);
             } else {
-                heap_replace_top(st.heap, right_shares ? other_bound : shared_bound, HeapOrder{});
+                heap_replace(st.heap, right_shares ? other_bound : shared_bound);
                 push(st, right_shares ? shared_bound : other_bound);
             }
         } else if (!shared_leaf) {
-            heap_replace_top(st.heap, shared_bound, HeapOrder{});
+            heap_replace(st.heap, shared_bound);
         } else {
-            heap_pop(st.heap, HeapOrder{});
+            heap_remove_top(st.heap);
         }
         if (sent) {
             record(other, ray, other_mgv, other_est, other_leaf, other_bound, pending);

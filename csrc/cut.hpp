@@ -163,7 +163,7 @@ struct CutEntry {
 inline bool operator<(const CutEntry& a, const CutEntry& b) {
     return a.key < b.key || (a.key == b.key && a.node < b.node);
 }
-// The same order as one integer, for the heaps: keys are canonical (error_key never gives
+// The same order as one integer, for a point's heap (cut.cpp): keys are canonical (error_key never gives
 // -0, which equals +0 as a float but not as bits) bounds of non-negative estimates' errors,
 // and the bits of non-negative floats order as the floats do; nodes are non-negative.
 inline uint64_t heap_rank(const CutEntry& e) {
@@ -171,9 +171,6 @@ inline uint64_t heap_rank(const CutEntry& e) {
     std::memcpy(&v, &e, sizeof v);
     return v << 32 | v >> 32;
 }
-struct HeapOrder {
-    bool operator()(const CutEntry& a, const CutEntry& b) const { return heap_rank(a) < heap_rank(b); }
-};
 
 // The error bound max(L^, Y(U) - L^) of an estimate of luminance `est` (paper eq. 6).
 inline float error_key(float est, float upper) { return fmax(est, upper - est) + 0.f; }  // (+0: no -0)

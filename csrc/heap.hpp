@@ -1,8 +1,8 @@
-// Binary max-heaps over a std::vector, as std::push_heap / std::pop_heap lay them out (the
-// same moves, so the same order of elements), written so that the element being placed
-// stays in registers: std::push_heap's pattern (store at the end, then load it back field by
-// field) defeated store-to-load forwarding on the 32-byte cut entries and cost more than the
-// sift itself.
+// Max-heaps over a std::vector. Binary ones as std::push_heap / std::pop_heap lay them out
+// (the same moves, so the same order of elements: a block's cut), and D-ary ones by an
+// integer rank (a point's cut), both written so that the element being placed stays in
+// registers: std::push_heap's pattern (store at the end, then load it back field by field)
+// defeated store-to-load forwarding on the 32-byte cut entries and cost more than the sift.
 #pragma once
 #include <cstddef>
 #include <vector>
@@ -74,6 +74,64 @@ void heap_replace_top(std::vector<T>& h, const T& value, Less less) {
         hole = child;
     }
     h[hole] = value;
+}
+
+// D-ary max-heaps by an integer rank that orders the elements totally (so the top does not
+// depend on the layout): the children of slot k at D k + 1 .. D k + D. Fewer levels than a
+// binary heap, and the largest of a slot's children found by compares of ranks, which
+// compile to conditional moves, not branches (which child is largest is a coin toss).
+template <std::size_t D, typename T, typename Rank>
+void dary_sift_down(std::vector<T>& h, std::size_t hole, const T& value, Rank rank) {
+    const std::size_t len = h.size();
+    const auto v = rank(value);
+    for (;;) {
+        const std::size_t first = D * hole + 1;
+        if (first >= len) break;
+        const std::size_t end = first + D < len ? first + D : len;
+        std::size_t best = first;
+        auto top = rank(h[first]);
+        for (std::size_t c = first + 1; c < end; ++c) {
+            const auto r = rank(h[c]);
+            best = top < r ? c : best;
+            top = top < r ? r : top;
+        }
+        if (!(v < top)) break;
+        h[hole] = h[best];
+        hole = best;
+    }
+    h[hole] = value;
+}
+
+template <std::size_t D, typename T, typename Rank>
+void dary_push(std::vector<T>& h, const T& value, Rank rank) {
+    std::size_t hole = h.size();
+    h.emplace_back();
+    const auto v = rank(value);
+    while (hole > 0) {
+        const std::size_t parent = (hole - 1) / D;
+        if (!(rank(h[parent]) < v)) break;
+        h[hole] = h[parent];
+        hole = parent;
+    }
+    h[hole] = value;
+}
+
+// Replaces the largest element by `value` (h must not be empty).
+template <std::size_t D, typename T, typename Rank>
+void dary_replace_top(std::vector<T>& h, const T& value, Rank rank) { dary_sift_down<D>(h, 0, value, rank); }
+
+// Removes the largest element (h must not be empty).
+template <std::size_t D, typename T, typename Rank>
+void dary_pop(std::vector<T>& h, Rank rank) {
+    const T last = h.back();
+    h.pop_back();
+    if (!h.empty()) dary_sift_down<D>(h, 0, last, rank);
+}
+
+template <std::size_t D, typename T, typename Rank>
+void dary_make(std::vector<T>& h, Rank rank) {
+    if (h.size() < 2) return;
+    for (std::size_t k = (h.size() - 2) / D + 1; k-- > 0;) dary_sift_down<D>(h, k, T(h[k]), rank);
 }
 
 template <typename T>

@@ -37,4 +37,4 @@ def test_the_engines_check_their_own_preconditions(engine_checks):
     ran = subprocess.run([str(engine_checks)], capture_output=True, text=True, env=env, timeout=120)
     lines = ran.stdout.splitlines()
     assert ran.returncode == 0 and lines and all(line.startswith("ok ") for line in lines), ran.stdout + ran.stderr
-    assert len(lines) == 6, lines
+    assert len(lines) == 7, lines

@@ -11,6 +11,7 @@
 #include <functional>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "block.hpp"
@@ -184,6 +185,48 @@ int main() {
             if (heap_pop(heap) != largest) return expect(false, "the heap's last pops are out of order");
         }
     });
+    check("dary_heaps_give_the_largest_first_through_pushes_pops_replacements_and_builds", [&] {
+        // The same against a sorted reference for heaps of 2, 3 and 4 children a slot (ranks
+        // made unique, as a cut's are, from value and step), and heaps built from any order.
+        const auto run = [&](auto arity) -> bool {
+            constexpr std::size_t D = decltype(arity)::value;
+            const auto rank = [](uint64_t v) { return v; };
+            std::vector<uint64_t> heap, reference;
+            uint32_t state = 777;
+            const auto next = [&] { return state = state * 1664525u + 1013904223u; };
+            for (uint64_t step = 0; step < 100000; ++step) {
+                const uint64_t value = (uint64_t(next() >> 24) % 50) << 32 | step;
+                const uint32_t op = (next() >> 16) % 4;
+                if (op == 0 || heap.empty()) {
+                    dary_push<D>(heap, value, rank);
+                    reference.push_back(value);
+                } else if (op == 3 && step % 97 == 0) {  // rebuilt from its elements, reversed
+                    std::reverse(heap.begin(), heap.end());
+                    dary_make<D>(heap, rank);
+                } else {
+                    const uint64_t largest = *std::max_element(reference.begin(), reference.end());
+                    if (heap.front() != largest) return expect(false, "the top is not the largest element"), false;
+                    reference.erase(std::find(reference.begin(), reference.end(), largest));
+                    if (op == 1) {
+                        dary_pop<D>(heap, rank);
+                    } else {
+                        dary_replace_top<D>(heap, value, rank);
+                        reference.push_back(value);
+                    }
+                }
+                if (heap.size() != reference.size()) return expect(false, "the heap lost or gained an element"), false;
+            }
+            std::sort(reference.begin(), reference.end());
+            while (!heap.empty()) {
+                if (heap.front() != reference.back()) return expect(false, "the last pops are out of order"), false;
+                reference.pop_back();
+                dary_pop<D>(heap, rank);
+            }
+            return true;
+        };
+        run(std::integral_constant<std::size_t, 2>{}) && run(std::integral_constant<std::size_t, 3>{}) &&
+            run(std::integral_constant<std::size_t, 4>{});
+    });
     check("heap_rank_orders_cut_entries_as_their_comparison_does", [&] {
         // The heaps compare one integer (heap_rank); every key error_key gives, zeros of
         // either sign, subnormals and infinities among its inputs, must order as operator<.
@@ -198,7 +241,7 @@ int main() {
         for (const CutEntry& a : entries)
             for (const CutEntry& b : entries)
                 if (std::isnan(a.key) || std::isnan(b.key)) continue;  // (inf - inf: no order either way)
-                else if (HeapOrder{}(a, b) != (a < b))
+                else if ((heap_rank(a) < heap_rank(b)) != (a < b))
                     return expect(false, "heap_rank orders keys " + std::to_string(a.key) + ", " +
                                              std::to_string(b.key) + " otherwise than operator<");
     });
