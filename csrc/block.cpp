@@ -338,6 +338,9 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             init_geometry(c);
         }
         const float t_min = threshold_min(c);
+        // Room for the quarter's refinements too: a slot a refinement (new_slot), each growth a
+        // copy of every estimate so far.
+        c.mgv.reserve(2 * b.heap.size() * m);
         c.mgv.resize(b.heap.size() * m);
         std::vector<uint32_t> stale;  // eq. 1: the clusters whose E exceeds the quarter's T(min L)
         for (std::size_t e = 0; e < b.heap.size(); ++e) {
