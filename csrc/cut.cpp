@@ -699,8 +699,6 @@ void LightcutsTile::refine(std::size_t i) {
         }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
-        // The parent leaves the heap with its first child that joins it at once (one sift
-        // instead of a pop's and a push's), or alone below.
         const CutEntry parent = top;
         const Node& p = forest_[parent.node];
         const Vec3 est = parent.mgv * p.intensity;
@@ -744,7 +742,8 @@ void LightcutsTile::refine(std::size_t i) {
         const Vec3 sent_est = sent ? other_est : Vec3{0.f, 0.f, 0.f};
         add(L_hi, in_order(right_shares, sent_est, shared_est));
         add(L_hi, in_order(right_shares, shared_est, sent_est));
-        // The parent leaves the heap with the first child that joins it (left to right).
+        // The parent leaves the heap with the first child that joins it, left to right (one
+        // sift instead of a pop's and a push's), or alone.
         if (!sent && !other_leaf) [[unlikely]] {  // an unlit cluster joins it too
             if (shared_leaf) {
                 heap_replace(st.heap, other_bound);

@@ -18,6 +18,7 @@
 // of every decision taken ahead. A point is visited once a wave: its heap stays in cache for
 // all its refinements of the wave, and a tile needs fewer, fuller waves.
 #pragma once
+#include <cstddef>
 #include <cstdint>
 #include <cstring>
 #include <memory>
@@ -163,9 +164,11 @@ struct CutEntry {
 inline bool operator<(const CutEntry& a, const CutEntry& b) {
     return a.key < b.key || (a.key == b.key && a.node < b.node);
 }
-// The same order as one integer, for a point's heap (cut.cpp): keys are canonical (error_key never gives
-// -0, which equals +0 as a float but not as bits) bounds of non-negative estimates' errors,
-// and the bits of non-negative floats order as the floats do; nodes are non-negative.
+// The same order as one integer, for a point's heap (cut.cpp): keys are bounds of
+// non-negative estimates' errors, canonical (error_key never gives -0, which equals +0 as a
+// float but not as bits), and the bits of non-negative floats order as the floats do; nodes
+// are non-negative.
+static_assert(offsetof(CutEntry, key) == 0 && offsetof(CutEntry, node) == 4, "heap_rank reads key and node as one");
 inline uint64_t heap_rank(const CutEntry& e) {
     uint64_t v;  // key in the low half, node in the high one
     std::memcpy(&v, &e, sizeof v);

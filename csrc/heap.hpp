@@ -54,28 +54,6 @@ T heap_pop(std::vector<T>& h, Less less) {
     return top;
 }
 
-// Replaces the largest element by `value` (h must not be empty): one sift down from the
-// root, where a pop and a push would sift twice. The same set of elements as heap_pop then
-// heap_push, in another layout.
-template <typename T, typename Less>
-void heap_replace_top(std::vector<T>& h, const T& value, Less less) {
-    const std::size_t len = h.size();
-    std::size_t hole = 0, child = 1;
-    // While both children exist, the larger one by arithmetic: which it is is a coin toss that
-    // a branch mispredicted about half the time.
-    for (; child + 1 < len; child = 2 * hole + 1) {
-        child += static_cast<std::size_t>(less(h[child], h[child + 1]));
-        if (!less(value, h[child])) break;
-        h[hole] = h[child];
-        hole = child;
-    }
-    if (child + 1 == len && less(value, h[child])) {  // a last child alone
-        h[hole] = h[child];
-        hole = child;
-    }
-    h[hole] = value;
-}
-
 // D-ary max-heaps by an integer rank that orders the elements totally (so the top does not
 // depend on the layout): the children of slot k at D k + 1 .. D k + D. Fewer levels than a
 // binary heap, and the largest of a slot's children found by compares of ranks, which
@@ -145,7 +123,5 @@ void heap_push(std::vector<T>& h, const T& value) { heap_push(h, value, DefaultL
 template <typename T>
 T heap_pop(std::vector<T>& h) { return heap_pop(h, DefaultLess<T>{}); }
 
-template <typename T>
-void heap_replace_top(std::vector<T>& h, const T& value) { heap_replace_top(h, value, DefaultLess<T>{}); }
 
 }  // namespace clc

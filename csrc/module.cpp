@@ -238,7 +238,8 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
     if (m < 1) throw std::invalid_argument(name + " has no nodes");
     // The layout of light_tree.py: leaves first, children before their parent, one parent
     // for every node but the root (the last node), and each internal node's representative
-    // exactly one of its children's (so a leaf below it): the engines reuse that child's estimate.
+    // exactly one of its children's (so a leaf below it): the engines reuse that child's
+    // estimate.
     std::vector<uint8_t> parents(static_cast<std::size_t>(m), 0);
     py::ssize_t first_internal = -1;
     const auto node = [&name](py::ssize_t k) { return name + ": node " + std::to_string(k); };  // for messages

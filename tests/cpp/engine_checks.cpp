@@ -153,9 +153,8 @@ int main() {
         const std::vector<double> got = run(tile, own_cuts), expected = run(reference, own_cuts);
         expect(got == expected, "the image changed with the pixel coordinates");
     });
-    check("heap_gives_the_largest_first_through_pushes_pops_and_replacements", [&] {
-        // Random pushes, pops and replacements of the top (Lightcuts' refinement: its parent
-        // leaves with a child joining) against a sorted reference, many keys equal.
+    check("heap_gives_the_largest_first_through_pushes_and_pops", [&] {
+        // Random pushes and pops (a block's cut) against a sorted reference, many keys equal.
         std::vector<int> heap, reference;
         uint32_t state = 12345;
         const auto next = [&] { return state = state * 1664525u + 1013904223u; };
@@ -171,8 +170,9 @@ int main() {
                 reference.erase(std::find(reference.begin(), reference.end(), largest));
                 if (op == 1) {
                     if (heap_pop(heap) != largest) return expect(false, "heap_pop gave another element");
-                } else {
-                    heap_replace_top(heap, value);
+                } else {  // the top out and another in
+                    heap_pop(heap);
+                    heap_push(heap, value);
                     reference.push_back(value);
                 }
             }
