@@ -644,9 +644,9 @@ inline Vec3 in_order(bool first, const Vec3& a, const Vec3& b) {
 
 // A child in flight joins this wave's records (built in place: a copy from the stack, stored
 // field by field and loaded back in wider pieces, stalled on store forwarding); `pending`
-// becomes the largest error bound it may get, if larger.
+// becomes the heap_rank of the largest error bound it may get, if larger.
 [[gnu::always_inline]] inline void LightcutsTile::record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est,
-                                                         bool leaf, const CutEntry& bound, CutEntry& pending) {
+                                                         bool leaf, const CutEntry& bound, uint64_t& pending) {
     InFlight& f = records_.emplace_back();
     f.node = node;
     f.ray = ray;
@@ -657,8 +657,8 @@ inline Vec3 in_order(bool first, const Vec3& a, const Vec3& b) {
         f.upper = bound.upper;
         f.key_visible = bound.key;
         f.key_occluded = error_key(0.f, luminance(bound.upper));
-        const CutEntry worst{fmax(f.key_visible, f.key_occluded), node, {}, {}};
-        if (pending < worst) pending = worst;
+        const uint64_t worst = heap_rank({fmax(f.key_visible, f.key_occluded), node, {}, {}});
+        pending = pending < worst ? worst : pending;
     }
     ++counters_.shadow_rays;
 }
@@ -669,7 +669,9 @@ void LightcutsTile::refine(std::size_t i) {
     st.first = static_cast<uint32_t>(records_.size());
     double L_hi[3] = {st.L[0], st.L[1], st.L[2]};  // the estimate if every ray in flight is unoccluded
     bool waiting = false;
-    CutEntry pending{-INFINITY, -1, {}, {}};  // the largest error bound a cluster in flight may get
+    // The heap_rank of the largest error bound a cluster in flight may get: 0 (below any
+    // cluster that could be refined) while there is none.
+    uint64_t pending = 0;
     while (!st.heap.empty() || shared_left(st) > 0) {
         if (shared_left(st) > 0) {
             const SharedCut::Cluster& c = st.shared->clusters[st.next];
@@ -698,7 +700,7 @@ void LightcutsTile::refine(std::size_t i) {
             }
         }
         const CutEntry& top = st.heap.front();
-        if (waiting ? !(pending < top && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
+        if (waiting ? !(pending < heap_rank(top) && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
         const CutEntry parent = top;
         const Node& p = forest_[parent.node];
         const Vec3 est = parent.mgv * p.intensity;
