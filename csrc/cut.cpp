@@ -574,6 +574,26 @@ void LightcutsTile::start(std::size_t i) {
     }
 }
 
+// A cluster in flight joins this wave's records (built in place: a copy from the stack,
+// stored field by field and loaded back in wider pieces, stalled on store forwarding), with
+// `bound`, its error bound if its ray is not occluded (not read for a leaf). Returns the
+// heap_rank of the largest error bound it may get (0 for a leaf).
+[[gnu::always_inline]] inline uint64_t LightcutsTile::record(int32_t node, uint32_t ray, const Vec3& mg,
+                                                             const Vec3& est, bool leaf, const CutEntry& bound) {
+    InFlight& f = records_.emplace_back();
+    f.node = node;
+    f.ray = ray;
+    f.mg = mg;
+    f.est = est;
+    f.leaf = leaf;
+    ++counters_.shadow_rays;
+    if (leaf) return 0;
+    f.upper = bound.upper;
+    f.key_visible = bound.key;
+    f.key_occluded = error_key(0.f, luminance(bound.upper));
+    return heap_rank({fmax(f.key_visible, f.key_occluded), node, {}, {}});
+}
+
 // A cluster with a new representative joins point i's cut: if its estimate can be non-zero,
 // its shadow ray joins the wave (returns true); otherwise its estimate is 0 and no ray is needed.
 bool LightcutsTile::send(std::size_t i, int32_t node) {
@@ -588,15 +608,7 @@ bool LightcutsTile::send(std::size_t i, int32_t node) {
         ++reads_;
     }
     if (!seen) return false;
-    InFlight f{node, ray, mg, e, {}, 0.f, 0.f, d.is_leaf()};
-    ++counters_.shadow_rays;
-    if (!f.leaf) {
-        const CutEntry visible = entry(i, node, mg);
-        f.upper = visible.upper;
-        f.key_visible = visible.key;
-        f.key_occluded = error_key(0.f, luminance(visible.upper));
-    }
-    records_.push_back(f);
+    record(node, ray, mg, e, d.is_leaf(), d.is_leaf() ? CutEntry{} : entry(i, node, mg));
     return true;
 }
 
@@ -640,27 +652,6 @@ inline Vec3 in_order(bool first, const Vec3& a, const Vec3& b) {
 #else
     return first ? a : b;
 #endif
-}
-
-// A child in flight joins this wave's records (built in place: a copy from the stack, stored
-// field by field and loaded back in wider pieces, stalled on store forwarding); `pending`
-// becomes the heap_rank of the largest error bound it may get, if larger.
-[[gnu::always_inline]] inline void LightcutsTile::record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est,
-                                                         bool leaf, const CutEntry& bound, uint64_t& pending) {
-    InFlight& f = records_.emplace_back();
-    f.node = node;
-    f.ray = ray;
-    f.mg = mg;
-    f.est = est;
-    f.leaf = leaf;
-    if (!leaf) {
-        f.upper = bound.upper;
-        f.key_visible = bound.key;
-        f.key_occluded = error_key(0.f, luminance(bound.upper));
-        const uint64_t worst = heap_rank({fmax(f.key_visible, f.key_occluded), node, {}, {}});
-        pending = pending < worst ? worst : pending;
-    }
-    ++counters_.shadow_rays;
 }
 
 // Refine point i until it is done, or until what it does next depends on rays in flight.
@@ -759,7 +750,8 @@ void LightcutsTile::refine(std::size_t i) {
             heap_remove_top(st.heap);
         }
         if (sent) {
-            record(other, ray, other_mgv, other_est, other_leaf, other_bound, pending);
+            const uint64_t worst = record(other, ray, other_mgv, other_est, other_leaf, other_bound);
+            pending = pending < worst ? worst : pending;
             waiting = true;
         }
     }

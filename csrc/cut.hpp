@@ -328,8 +328,8 @@ private:
     template <typename F> void sampled(F&& work);        // runs a visit, timed if sampled
     void refine(std::size_t i);                          // as far as the answers allow
     bool send(std::size_t i, int32_t node);              // a new representative's ray
-    void record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est, bool leaf, const CutEntry& bound,
-                uint64_t& pending);                      // a refined child in flight
+    uint64_t record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est, bool leaf,
+                    const CutEntry& bound);              // a cluster in flight
     void push(PointState& st, const CutEntry& e);
     // The shared clusters a point has not taken yet.
     static std::size_t shared_left(const PointState& st) {
