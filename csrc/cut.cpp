@@ -219,7 +219,8 @@ LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, VPLs vpls
 LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, std::shared_ptr<const Forest> forest,
                              CutParams params, bool roots)
     : shared_forest_(std::move(forest)), forest_(*shared_forest_), receivers_(clc::receivers(points, materials, params)),
-      params_(params), state_(points.count), roots_(roots) {}
+      params_(params), state_(points.count), settled_bound_(3 * points.count), settled_largest_(points.count),
+      roots_(roots) {}
 
 float LightcutsTile::threshold_at(const double L[3]) const {
     return params_.error * fmax(0.f, luminance(L)) + params_.floor;
@@ -547,6 +548,7 @@ void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_
     st.cut = cut;
     st.count = 0;
     st.active = active;
+    if (!active) settle(i);
     if (active) {
         const auto t0 = Clock::now();
         sampled([&] { refine(i); });
@@ -617,6 +619,8 @@ const ShadowRays& LightcutsTile::begin() {
     rays_->clear();
     // A fresh start, also when called again: begin() twice used to add the roots twice.
     state_.assign(receivers_.size(), PointState{});
+    std::fill(settled_bound_.begin(), settled_bound_.end(), 0.0);
+    std::fill(settled_largest_.begin(), settled_largest_.end(), 0.f);
     records_.clear();
     active_.clear();
     if (roots_) {
@@ -760,6 +764,7 @@ void LightcutsTile::refine(std::size_t i) {
         active_.push_back(static_cast<uint32_t>(i));
     } else {
         st.active = false;
+        settle(i);
     }
 }
 
@@ -866,16 +871,20 @@ void add_error(double* e, Vec3 est, Vec3 upper) {
 
 }  // namespace
 
+void LightcutsTile::settle(std::size_t i) {
+    const PointState& st = state_[i];
+    double* e = &settled_bound_[3 * i];
+    e[0] = e[1] = e[2] = 0.0;
+    for (const CutEntry& h : st.heap) add_error(e, h.mgv * forest_[h.node].intensity, h.upper);
+    settled_largest_[i] = st.heap.empty() ? 0.f : st.heap.front().key;
+}
+
 void LightcutsTile::errors(double* bound, float* largest) const {
+    std::copy(settled_bound_.begin(), settled_bound_.end(), bound);
+    std::copy(settled_largest_.begin(), settled_largest_.end(), largest);
     std::vector<const SharedCut*> views;
-    for (std::size_t i = 0; i < state_.size(); ++i) {
-        const PointState& st = state_[i];
-        double* e = bound + 3 * i;
-        e[0] = e[1] = e[2] = 0.0;
-        for (const CutEntry& h : st.heap) add_error(e, h.mgv * forest_[h.node].intensity, h.upper);
-        largest[i] = st.heap.empty() ? 0.f : st.heap.front().key;
+    for (const PointState& st : state_)
         if (shared_left(st) > 0) views.push_back(st.shared.get());
-    }
     std::sort(views.begin(), views.end(), std::less<const SharedCut*>());  // (< does not order unrelated pointers)
     views.erase(std::unique(views.begin(), views.end()), views.end());
     for (const SharedCut* view : views) {
@@ -924,7 +933,8 @@ std::size_t LightcutsTile::memory_bytes() const {
     std::size_t bytes = sizeof(*this) + state_.capacity() * sizeof(PointState) +
                         receivers_.capacity() * sizeof(Receiver) + (owns_forest_ ? forest_.memory_bytes() : 0) +
                         (records_.capacity() + answered_.capacity()) * sizeof(InFlight) +
-                        (active_.capacity() + visiting_.capacity()) * sizeof(uint32_t);
+                        (active_.capacity() + visiting_.capacity()) * sizeof(uint32_t) +
+                        settled_bound_.capacity() * sizeof(double) + settled_largest_.capacity() * sizeof(float);
     std::unordered_set<const SharedCut*> shared;
     for (const PointState& s : state_) {
         bytes += s.heap.capacity() * sizeof(CutEntry) + s.refined.capacity() * sizeof(int32_t);

@@ -331,6 +331,7 @@ private:
     uint64_t record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est, bool leaf,
                     const CutEntry& bound);              // a cluster in flight
     void push(PointState& st, const CutEntry& e);
+    void settle(std::size_t i);                          // a finished point's heap terms of errors()
     // The shared clusters a point has not taken yet.
     static std::size_t shared_left(const PointState& st) {
         return st.shared ? st.shared->clusters.size() - st.next : 0;
@@ -344,6 +345,10 @@ private:
     std::vector<Receiver> receivers_;
     CutParams params_;
     std::vector<PointState> state_;
+    // errors()'s terms of each finished point's heap, summed as it finishes, while its heap is
+    // in cache (at the end of a tile its heaps are not: 1024 points' are ~3 MB).
+    std::vector<double> settled_bound_;  // (n, 3)
+    std::vector<float> settled_largest_;  // (n,)
     std::vector<InFlight> records_, answered_;  // this wave's clusters in flight, the last wave's
     std::vector<uint32_t> active_, visiting_;   // points with clusters in flight, this wave's and the last's
     ShadowRays own_rays_;

@@ -177,16 +177,20 @@ def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
             pytest.fail(name)
 
 
-def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), **settings):
-    """A tile big enough that its waves take milliseconds: n points on z = 0 under k omni VPLs
-    at `heights` (VPLs near the plane make blocks incoherent)."""
+def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), exponent: float = 0,
+              wo=(0, 0, 1), extent: float = 1.0, **settings):
+    """A tile big enough that its waves take milliseconds: n points on z = 0, a square of side
+    `extent`, under k omni VPLs at `heights` (VPLs near the plane make blocks incoherent),
+    seen from `wo`; `exponent` > 0: a Phong lobe of that exponent too."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     px, py = (np.arange(n) % side).astype(np.int32), (np.arange(n) // side).astype(np.int32)
     up = np.tile([0, 0, 1.0], (n, 1))
-    points = {"position": f32(np.c_[px / side, py / side, np.zeros(n)]), "normal": f32(up), "geo_normal": f32(up),
-              "wo": f32(up), "material": np.zeros(n, np.int32)}
-    materials = {"diffuse": f32([[0.5, 0.5, 0.5]]), "specular": f32([[0, 0, 0]]), "exponent": f32([1])}
+    view = np.tile(np.asarray(wo, float) / np.linalg.norm(wo), (n, 1))
+    points = {"position": f32(np.c_[extent * px / side, extent * py / side, np.zeros(n)]), "normal": f32(up),
+              "geo_normal": f32(up), "wo": f32(view), "material": np.zeros(n, np.int32)}
+    materials = {"diffuse": f32([[0.5, 0.5, 0.5]]), "specular": f32([[0.3, 0.3, 0.3] if exponent else [0, 0, 0]]),
+                 "exponent": f32([exponent or 1])}
     vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(*heights, k)],
                        intensity=rng.uniform(0.01, 0.1, (k, 3)))
     trees = [t.as_core() for t in build_light_trees(vpls)]
@@ -358,17 +362,34 @@ def _bounds_tile(rng, **settings):
     return tile, pairs, n
 
 
-@pytest.mark.parametrize("seed, n, k, heights", [(0, 4096, 500, (0.2, 1.0)), (0, 1024, 300, (0.01, 0.1)),
-                                                (1, 1024, 300, (0.01, 0.3)), (2, 1024, 300, (0.01, 3.0))])
-def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(seed, n, k, heights):
-    """result() sums a point's errors over its own clusters, then over the shared cut of its
-    block that it has not taken, cluster by cluster over the block's points. Point by point
-    (its reference) must give the same floats: a cluster counted twice, or one skipped, did
-    not fail the oracle, which checks Coherent's maps from below only."""
-    tile = busy_tile("coherent", n=n, k=k, seed=seed, heights=heights, min_points=10)
-    rng = np.random.default_rng(seed)
-    result = run_tile(tile, occluded=lambda n: rng.random(n) < 0.2)
-    assert tile.counters()["points_handed_off"] > 0  # some go on from a shared cut (the first tile: a quarter)
+# A busy tile, the share of its rays occluded, and whether its points also finish in blocks
+# with clusters of their own (glossy ones, whose E was tightened per point: a tilted view of
+# a small tile, every ray unoccluded) or only hand off.
+ERROR_MAP_TILES = [
+    (dict(seed=0, n=4096, k=500, heights=(0.2, 1.0)), 0.2),
+    (dict(seed=0, n=1024, k=300, heights=(0.01, 0.1)), 0.2),
+    (dict(seed=1, n=1024, k=300, heights=(0.01, 0.3)), 0.2),
+    (dict(seed=2, n=1024, k=300, heights=(0.01, 3.0)), 0.2),
+    (dict(seed=0, n=1024, k=300, heights=(0.5, 2.0), exponent=100, wo=(1, 0, 1), extent=0.3, max_cut=1000), 0.0),
+]
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+@pytest.mark.parametrize("case, occluded", ERROR_MAP_TILES)
+def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(engine, case, occluded):
+    """result() sums a point's errors over its own clusters as the point finishes (a point
+    finished in its block: as the block leaves it), then over the shared cut of its block
+    that it has not taken, cluster by cluster over the block's points. Point by point at the
+    end (its reference) must give the same floats: a cluster counted twice, or one skipped,
+    did not fail the oracle, which checks Coherent's maps from below only."""
+    settings = {"min_points": 10} if engine == "coherent" else {}
+    tile = busy_tile(engine, **case, **settings)
+    rng = np.random.default_rng(case["seed"])
+    result = run_tile(tile, occluded=lambda n: rng.random(n) < occluded)
+    if engine == "coherent":
+        handed_off = tile.counters()["points_handed_off"]
+        assert handed_off > 0  # some go on from a shared cut
+        assert case["n"] < 4096 or handed_off < case["n"] / 2  # the first: most finish in their block
     reference = tile._error_maps_point_by_point()
     for key in ("error_bound", "largest_error"):
         assert result[key].tobytes() == reference[key].tobytes(), key
