@@ -29,8 +29,14 @@ constexpr float kAheadMargin = 1.f + 1e-5f;
 // operations (a few float roundings each, ~1e-7 relative).
 constexpr float kBelowBoundMargin = 1.f + 1e-5f;
 
-// Clusters a point's heap has room for from the start.
-constexpr std::size_t kHeapReserve = 64;
+// Clusters a point's heap has room for from the start: at a = 2% the final heaps' median is
+// 67-86 clusters and their 90th percentile 77-148 (Lightcuts at 320x240 on the three floor
+// scenes), so with room for 64 most points copied their heap once.
+constexpr std::size_t kHeapReserve = 128;
+
+// Clusters in flight a Lightcuts tile's wave has room for, per point: a tile's largest wave
+// has a median of 13-15 rays a point (conference-diffuse, cornell-direct at 320x240).
+constexpr std::size_t kRecordsReserve = 16;
 
 // A point's cut: a max-heap of four children a slot by heap_rank (heap.hpp).
 constexpr std::size_t kArity = 4;
@@ -624,9 +630,10 @@ const ShadowRays& LightcutsTile::begin() {
     records_.clear();
     active_.clear();
     if (roots_) {
-        // Room for the usual cuts (a heap of ~60 clusters at a = 2%) and a wave's rays, so that
-        // the vectors rarely grow (each growth a copy, and fresh pages for the kernel to zero).
-        records_.reserve(2 * receivers_.size());
+        // Room for the usual cuts and waves, so that the vectors rarely grow (each growth a
+        // copy, and fresh pages for the kernel to zero). The two sets of records swap each wave.
+        records_.reserve(kRecordsReserve * receivers_.size());
+        answered_.reserve(kRecordsReserve * receivers_.size());
         for (PointState& st : state_) st.heap.reserve(kHeapReserve);
         for (std::size_t i = 0; i < receivers_.size(); ++i) sampled([&] { start(i); });
     }
