@@ -554,11 +554,12 @@ void LightcutsTile::seed(std::size_t i, std::vector<CutEntry> heap, std::shared_
     st.cut = cut;
     st.count = 0;
     st.active = active;
-    if (!active) settle(i);
     if (active) {
         const auto t0 = Clock::now();
         sampled([&] { refine(i); });
         counters_.points_s += seconds_since(t0);
+    } else {
+        settle(i);
     }
 }
 

@@ -123,5 +123,4 @@ void heap_push(std::vector<T>& h, const T& value) { heap_push(h, value, DefaultL
 template <typename T>
 T heap_pop(std::vector<T>& h) { return heap_pop(h, DefaultLess<T>{}); }
 
-
 }  // namespace clc

@@ -362,9 +362,9 @@ def _bounds_tile(rng, **settings):
     return tile, pairs, n
 
 
-# A busy tile, the share of its rays occluded, and whether its points also finish in blocks
-# with clusters of their own (glossy ones, whose E was tightened per point: a tilted view of
-# a small tile, every ray unoccluded) or only hand off.
+# Busy tiles and the share of their rays occluded. In the first, most of Coherent's points
+# finish in their blocks; in the last, blocks also finish with clusters of their own (glossy
+# ones, whose E was tightened per point: a tilted view of a small tile, every ray unoccluded).
 ERROR_MAP_TILES = [
     (dict(seed=0, n=4096, k=500, heights=(0.2, 1.0)), 0.2),
     (dict(seed=0, n=1024, k=300, heights=(0.01, 0.1)), 0.2),
