@@ -783,8 +783,18 @@ py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const c
 
 }  // namespace
 
-PYBIND11_MODULE(_core, mod) {
+// The build's name (CMakeLists.txt): _core_baseline, or _core_v3 for x86-64-v3.
+#ifndef CLC_MODULE
+#define CLC_MODULE _core_baseline
+#endif
+
+PYBIND11_MODULE(CLC_MODULE, mod) {
     mod.doc() = "coherent_lightcuts core: shading kernels and cut refinement (C++).";
+#ifdef __AVX2__
+    mod.attr("build") = "x86-64-v3";  // compiled for it (CMakeLists.txt): AVX2, VEX encoding
+#else
+    mod.attr("build") = "baseline";
+#endif
 #ifdef CLC_SSE2
     mod.attr("simd") = "sse2";  // the bounds' lanes (bounds.hpp)
 #else

@@ -1,9 +1,15 @@
-"""The portable core against this build: csrc/ compiled here with CLC_NO_SIMD (the CMake
-option of that name), the scalar code that a machine without SSE2 runs (an ARM Mac, say),
-must render the same floats as the build under test, which on x86-64 takes the bounds in
-SSE lanes. Built with the system's C++ compiler and pybind11's headers, as
-tests/test_engines_cpp.py builds its checks, with the package's float flags (no fused
-multiply-adds, no fast math: IEEE results, whatever the optimisation level)."""
+"""The builds of the core against each other: they must render the same floats.
+
+- The portable core: csrc/ compiled here with CLC_NO_SIMD (the CMake option of that name),
+  the scalar code that a machine without SSE2 runs (an ARM Mac, say), against the build
+  under test, which on x86-64 takes the bounds in SSE or AVX2 lanes. Built with the system's
+  C++ compiler and pybind11's headers, as tests/test_engines_cpp.py builds its checks, with
+  the package's float flags (no fused multiply-adds, no fast math: IEEE results, whatever
+  the optimisation level).
+- The installed baseline build against the x86-64-v3 one (the same code, compiled for AVX2),
+  where this CPU runs the latter: ``COHERENT_LIGHTCUTS_CORE=baseline`` loads the former in a
+  process of its own (one build a process, see _core.py).
+"""
 
 from __future__ import annotations
 
@@ -21,7 +27,7 @@ import numpy as np
 import pytest
 
 import coherent_lightcuts
-from coherent_lightcuts import _core, load_scene, render
+from coherent_lightcuts import _core, _cpu, load_scene, render
 from coherent_lightcuts.data import builtin_scenes_dir, data_dir
 
 pybind11 = pytest.importorskip("pybind11")
@@ -46,7 +52,7 @@ from coherent_lightcuts import _core, load_scene, render
 def digest(a):
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
-out = {"simd": _core.simd, "core": _core.__file__, "renders": {}}
+out = {"simd": _core.simd, "build": _core.build, "core": _core.__file__, "renders": {}}
 width, height = int(sys.argv[1]), int(sys.argv[2])
 for path in sys.argv[3:]:
     scene = load_scene(path)
@@ -70,7 +76,10 @@ def portable_package(tmp_path_factory) -> Path:
         pytest.skip("no csrc/ beside the tests")
     root = tmp_path_factory.mktemp("portable")
     package = root / "coherent_lightcuts"
-    shutil.copytree(Path(coherent_lightcuts.__file__).parent, package, ignore=shutil.ignore_patterns("_core*"))
+    # The package without its builds of the core (an editable install keeps its compiled
+    # modules elsewhere: _cpu comes from where it is).
+    shutil.copytree(Path(coherent_lightcuts.__file__).parent, package, ignore=shutil.ignore_patterns("_core_*", "_cpu*"))
+    shutil.copy2(_cpu.__file__, package)
     includes = [f"-I{pybind11.get_include()}", f"-I{sysconfig.get_paths()['include']}", f"-I{ROOT / 'csrc'}"]
 
     def compile_one(name: str) -> Path:
@@ -82,7 +91,7 @@ def portable_package(tmp_path_factory) -> Path:
 
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
         objects = list(pool.map(compile_one, SOURCES))
-    module = package / f"_core{sysconfig.get_config_var('EXT_SUFFIX')}"
+    module = package / f"_core_baseline{sysconfig.get_config_var('EXT_SUFFIX')}"
     linked = subprocess.run([COMPILER, "-shared", *map(str, objects), "-o", str(module)], capture_output=True,
                             text=True)
     assert linked.returncode == 0, linked.stderr
@@ -96,33 +105,90 @@ def scene_files() -> list[str]:
     return [str(f) for f in files]
 
 
-def renders_of(package_root: Path, files: list[str]) -> dict:
-    # -S: no site module, so no .pth file runs (an editable install's hook, in one, would
-    # import this build instead); site-packages come after the portable package instead.
-    site = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(package_root), *site]))
+def renders_of(files: list[str], package_root: Path | None = None) -> dict:
+    """The renders of `files` in a process of their own that loads the baseline build: the
+    installed one, or the package at `package_root`."""
+    env = dict(os.environ, COHERENT_LIGHTCUTS_CORE="baseline")
+    args = [sys.executable, "-c", RENDERS]
+    if package_root is not None:
+        # -S: no site module, so no .pth file runs (an editable install's hook, in one, would
+        # import this build instead); site-packages come after the portable package instead.
+        site = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
+        env["PYTHONPATH"] = os.pathsep.join([str(package_root), *site])
+        args.insert(1, "-S")
     if data_dir() is not None:
         env["COHERENT_LIGHTCUTS_DATA"] = str(data_dir())
-    run = subprocess.run([sys.executable, "-S", "-c", RENDERS, *map(str, SIZE), *files], env=env,
-                         capture_output=True, text=True, timeout=900)
+    run = subprocess.run([*args, *map(str, SIZE), *files], env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr
-    return json.loads(run.stdout)
+    return json.loads(run.stdout.strip().splitlines()[-1])  # (the last line: an editable build may talk first)
 
 
 def digest(a) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
-def test_the_portable_core_renders_the_same_floats_as_this_build(portable_package):
-    files = scene_files()
-    portable = renders_of(portable_package, files)
-    assert portable["simd"] == "none", portable
-    assert Path(portable["core"]).is_relative_to(portable_package), portable["core"]
-    for path in files:
+@pytest.fixture(scope="module")
+def these_renders() -> dict:
+    """The renders of scene_files() by this process's build."""
+    out = {}
+    for path in scene_files():
         scene = load_scene(path)
         for method in ("lightcuts", "coherent"):
             r = render(scene, method, width=SIZE[0], height=SIZE[1], workers=1, seed=1)
-            here = {"image": digest(r.image), **{k: digest(v) for k, v in sorted(r.maps.items())},
-                    "shadow_rays": r.stats["shadow_rays"], "bound_evals": r.stats["bound_evals"]}
-            there = portable["renders"][f"{path} {method}"]
-            assert here == there, f"{Path(path).stem}, {method}: the portable core differs from this build"
+            out[f"{path} {method}"] = {
+                "image": digest(r.image), **{k: digest(v) for k, v in sorted(r.maps.items())},
+                "shadow_rays": r.stats["shadow_rays"], "bound_evals": r.stats["bound_evals"]}
+    return out
+
+
+def assert_same(here: dict, there: dict, what: str) -> None:
+    assert here.keys() == there.keys()
+    for key, values in here.items():
+        path, method = key.rsplit(" ", 1)
+        assert values == there[key], f"{Path(path).stem}, {method}: {what} differs from this build ({_core.build})"
+
+
+def test_the_portable_core_renders_the_same_floats_as_this_build(portable_package, these_renders):
+    portable = renders_of(scene_files(), portable_package)
+    assert portable["simd"] == "none", portable
+    assert Path(portable["core"]).is_relative_to(portable_package), portable["core"]
+    assert_same(these_renders, portable["renders"], "the portable core")
+
+
+def test_the_baseline_build_renders_the_same_floats_as_the_x86_64_v3_build(these_renders):
+    if _core.build != "x86-64-v3":
+        pytest.skip(f"this process runs the {_core.build} build, not x86-64-v3's (its CPU, or how it was built)")
+    baseline = renders_of(scene_files())
+    assert baseline["build"] == "baseline" and baseline["simd"] == _core.simd, baseline
+    assert Path(baseline["core"]).name.startswith("_core_baseline"), baseline["core"]
+    assert_same(these_renders, baseline["renders"], "the baseline build")
+
+
+def test_the_cpu_check_agrees_with_the_kernels_cpu_flags():
+    """_cpu.x86_64_v3() against /proc/cpuinfo (Linux): the flags of x86-64-v3, which the
+    kernel lists only where the OS saves the AVX registers."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.is_file():
+        pytest.skip("no /proc/cpuinfo")
+    flags = next((set(line.split(":", 1)[1].split()) for line in cpuinfo.read_text().splitlines()
+                  if line.startswith("flags")), set())
+    if not flags:
+        pytest.skip("/proc/cpuinfo lists no x86 flags")
+    v3 = {"avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm", "xsave"} <= flags  # (abm: LZCNT)
+    assert _cpu.x86_64_v3() == v3, sorted(flags)
+    built = any(Path(_core.__file__).parent.glob("_core_v3*"))
+    assert _core.build == ("x86-64-v3" if v3 and built else "baseline")
+
+
+@pytest.mark.parametrize("value, message", [
+    ("avx2", "COHERENT_LIGHTCUTS_CORE='avx2': expected one of baseline, x86-64-v3"),
+    ("baseline", None),
+])
+def test_the_core_build_is_picked_by_its_environment_variable(value, message):
+    run = subprocess.run([sys.executable, "-c", "import coherent_lightcuts as c; print(c._core.build)"],
+                         env=dict(os.environ, COHERENT_LIGHTCUTS_CORE=value), capture_output=True, text=True)
+    if message is None:
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.strip().splitlines()[-1] == value
+    else:
+        assert run.returncode != 0 and message in run.stderr, run.stderr

@@ -13,7 +13,7 @@ try:
     from . import _core  # noqa: F401  (the compiled module: fail early and clearly)
 except ImportError as e:  # pragma: no cover - depends on the installation
     raise ImportError(
-        "coherent_lightcuts._core (the C++ module) is missing or failed to load: install the "
+        f"coherent_lightcuts._core (the C++ module) is missing or failed to load ({e}): install the "
         "package with `pip install .` from the repository root, which compiles it"
     ) from e
 

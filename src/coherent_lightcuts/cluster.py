@@ -183,7 +183,10 @@ def fingerprint() -> str:
 
         digest = hashlib.sha256()
         package = Path(__file__).parent
-        for path in sorted(package.glob("*.py")) + [Path(_core.__file__)]:
+        # Every build of the core (a worker may run another build than the client's: they
+        # give the same floats), beside the one loaded (an editable install's are elsewhere).
+        cores = sorted(Path(_core.__file__).parent.glob("_core_*"))
+        for path in sorted(package.glob("*.py")) + cores:
             digest.update(path.name.encode() + b"\0" + path.read_bytes())
         _FINGERPRINT = (f"{__version__} ({digest.hexdigest()[:12]}; numpy {version('numpy')}, "
                         f"embreex {version('embreex')})")

@@ -1,0 +1,44 @@
+"""The compiled core (csrc/), in the build this CPU runs best: for x86-64-v3 (AVX2 CPUs)
+where it has them, else for the baseline (SSE2 lanes on x86-64, scalar code elsewhere). The
+two give the same floats (tests/test_portable_core.py). ``COHERENT_LIGHTCUTS_CORE`` names
+one: ``baseline`` or ``x86-64-v3``.
+
+Importing this module gives the compiled module itself, so ``_core.LightcutsTile`` and the
+rest are the build's. Only one build is loaded in a process (their classes share names).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from importlib import import_module
+
+from . import _cpu
+
+BUILDS = {"baseline": "_core_baseline", "x86-64-v3": "_core_v3"}
+ENV = "COHERENT_LIGHTCUTS_CORE"
+
+
+def _build() -> str:
+    wanted = os.environ.get(ENV, "").strip()
+    if wanted and wanted not in BUILDS:
+        raise ImportError(f"{ENV}={wanted!r}: expected one of {', '.join(BUILDS)} (or unset: the best this CPU runs)")
+    if wanted == "x86-64-v3" and not _cpu.x86_64_v3():
+        raise ImportError(f"{ENV}=x86-64-v3, but this CPU does not run x86-64-v3 code (AVX2, FMA, BMI2)")
+    if wanted:
+        return wanted
+    return "x86-64-v3" if _cpu.x86_64_v3() else "baseline"
+
+
+def _load():
+    build = _build()
+    try:
+        return import_module(f".{BUILDS[build]}", __package__)
+    except ModuleNotFoundError:
+        if build != "x86-64-v3" or os.environ.get(ENV):
+            raise
+        # Built without it (not x86-64, or with CLC_NO_SIMD): the baseline is the build.
+        return import_module(f".{BUILDS['baseline']}", __package__)
+
+
+sys.modules[__name__] = _load()
