@@ -216,7 +216,7 @@ def write(rows: list[dict], args, load: str) -> None:
         w.writerows(rows)
     lines = [f"Render time against the shadow-ray floor (embreex alone: BVH build + the render's shadow rays), "
              f"{args.workers} thread(s), error 2%, max cut 1000, 16x16 blocks; fastest of {args.repeat}; "
-             f"load average at the start {load}.", "",
+             f"the core's {_core.build} build; load average at the start {load}.", "",
              "| scene | size | method | time (s) | floor (s) | × floor | goal | Coh./LC | rays | cut | "
              "setup | trace | shading | bounds | bookkeeping |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from floor import fresh  # noqa: E402  (a scene as loaded, VPLs generated, nothing else derived yet)
 
-from coherent_lightcuts import color, render  # noqa: E402
+from coherent_lightcuts import _core, color, render  # noqa: E402
 
 SCENES = ["shirley6", "conference", "conference-diffuse", "conference-diffuse-gi", "statues",
           "statues-diffuse", "cornell-direct"]
@@ -82,7 +82,8 @@ def write(rows: list[dict], args) -> None:
             w.writeheader()
             w.writerows(rows)
     setting = (f"{args.width}x{args.height}, error 2%, max cut 1000, {args.block}x{args.block} initial blocks, "
-               f"{args.workers} thread(s); times are wall seconds of the render (scene and VPLs excluded).")
+               f"{args.workers} thread(s), the core's {_core.build} build; times are wall seconds of the render "
+               f"(scene and VPLs excluded).")
     t1 = [f"Table I. {setting}", "",
           "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | MB/block |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
