@@ -41,8 +41,13 @@ constexpr std::size_t kRecordsReserve = 16;
 // A point's cut: a max-heap of four children a slot by heap_rank (heap.hpp).
 constexpr std::size_t kArity = 4;
 constexpr auto rank_of = [](const CutEntry& e) { return heap_rank(e); };
-void heap_add(std::vector<CutEntry>& h, const CutEntry& e) { dary_push<kArity>(h, e, rank_of); }
-void heap_replace(std::vector<CutEntry>& h, const CutEntry& e) { dary_replace_top<kArity>(h, e, rank_of); }
+// An entry to place was just built: its rank from its fields.
+void heap_add(std::vector<CutEntry>& h, const CutEntry& e) {
+    dary_push<kArity>(h, e, heap_rank(e.key, e.node), rank_of);
+}
+void heap_replace(std::vector<CutEntry>& h, const CutEntry& e) {
+    dary_replace_top<kArity>(h, e, heap_rank(e.key, e.node), rank_of);
+}
 void heap_remove_top(std::vector<CutEntry>& h) { dary_pop<kArity>(h, rank_of); }
 void heap_make(std::vector<CutEntry>& h) { dary_make<kArity>(h, rank_of); }
 
@@ -600,7 +605,7 @@ void LightcutsTile::start(std::size_t i) {
     f.upper = bound.upper;
     f.key_visible = bound.key;
     f.key_occluded = error_key(0.f, luminance(bound.upper));
-    return heap_rank({fmax(f.key_visible, f.key_occluded), node, {}, {}});
+    return heap_rank(fmax(f.key_visible, f.key_occluded), node);
 }
 
 // A cluster with a new representative joins point i's cut: if its estimate can be non-zero,

@@ -174,6 +174,12 @@ inline uint64_t heap_rank(const CutEntry& e) {
     std::memcpy(&v, &e, sizeof v);
     return v << 32 | v >> 32;
 }
+// The same from a key and a node (for an entry just built: see dary_sift_down).
+inline uint64_t heap_rank(float key, int32_t node) {
+    uint32_t k;
+    std::memcpy(&k, &key, sizeof k);
+    return static_cast<uint64_t>(k) << 32 | static_cast<uint32_t>(node);
+}
 
 // The error bound max(L^, Y(U) - L^) of an estimate of luminance `est` (paper eq. 6).
 inline float error_key(float est, float upper) { return fmax(est, upper - est) + 0.f; }  // (+0: no -0)

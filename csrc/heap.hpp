@@ -58,10 +58,14 @@ T heap_pop(std::vector<T>& h, Less less) {
 // depend on the layout): the children of slot k at D k + 1 .. D k + D. Fewer levels than a
 // binary heap, and the largest of a slot's children found by compares of ranks, which
 // compile to conditional moves, not branches (which child is largest is a coin toss).
-template <std::size_t D, typename T, typename Rank>
-void dary_sift_down(std::vector<T>& h, std::size_t hole, const T& value, Rank rank) {
+//
+// The element being placed comes with its rank `v`, which its caller may compute from the
+// element's fields: an element just built was stored field by field, and a rank loaded in
+// one piece across two of those stores waits for them to reach the cache (a failed
+// store-to-load forwarding: 8% of a Lightcuts refinement's samples where it was so).
+template <std::size_t D, typename T, typename Rank, typename K>
+void dary_sift_down(std::vector<T>& h, std::size_t hole, const T& value, K v, Rank rank) {
     const std::size_t len = h.size();
-    const auto v = rank(value);
     for (;;) {
         const std::size_t first = D * hole + 1;
         if (first >= len) break;
@@ -80,11 +84,10 @@ void dary_sift_down(std::vector<T>& h, std::size_t hole, const T& value, Rank ra
     h[hole] = value;
 }
 
-template <std::size_t D, typename T, typename Rank>
-void dary_push(std::vector<T>& h, const T& value, Rank rank) {
+template <std::size_t D, typename T, typename Rank, typename K>
+void dary_push(std::vector<T>& h, const T& value, K v, Rank rank) {
     std::size_t hole = h.size();
     h.emplace_back();
-    const auto v = rank(value);
     while (hole > 0) {
         const std::size_t parent = (hole - 1) / D;
         if (!(rank(h[parent]) < v)) break;
@@ -95,21 +98,24 @@ void dary_push(std::vector<T>& h, const T& value, Rank rank) {
 }
 
 // Replaces the largest element by `value` (h must not be empty).
-template <std::size_t D, typename T, typename Rank>
-void dary_replace_top(std::vector<T>& h, const T& value, Rank rank) { dary_sift_down<D>(h, 0, value, rank); }
+template <std::size_t D, typename T, typename Rank, typename K>
+void dary_replace_top(std::vector<T>& h, const T& value, K v, Rank rank) { dary_sift_down<D>(h, 0, value, v, rank); }
 
 // Removes the largest element (h must not be empty).
 template <std::size_t D, typename T, typename Rank>
 void dary_pop(std::vector<T>& h, Rank rank) {
     const T last = h.back();
     h.pop_back();
-    if (!h.empty()) dary_sift_down<D>(h, 0, last, rank);
+    if (!h.empty()) dary_sift_down<D>(h, 0, last, rank(last), rank);
 }
 
 template <std::size_t D, typename T, typename Rank>
 void dary_make(std::vector<T>& h, Rank rank) {
     if (h.size() < 2) return;
-    for (std::size_t k = (h.size() - 2) / D + 1; k-- > 0;) dary_sift_down<D>(h, k, T(h[k]), rank);
+    for (std::size_t k = (h.size() - 2) / D + 1; k-- > 0;) {
+        const T value = h[k];
+        dary_sift_down<D>(h, k, value, rank(value), rank);
+    }
 }
 
 template <typename T>

@@ -198,7 +198,7 @@ int main() {
                 const uint64_t value = (uint64_t(next() >> 24) % 50) << 32 | step;
                 const uint32_t op = (next() >> 16) % 4;
                 if (op == 0 || heap.empty()) {
-                    dary_push<D>(heap, value, rank);
+                    dary_push<D>(heap, value, rank(value), rank);
                     reference.push_back(value);
                 } else if (op == 3 && step % 97 == 0) {  // rebuilt from its elements, reversed
                     std::reverse(heap.begin(), heap.end());
@@ -210,7 +210,7 @@ int main() {
                     if (op == 1) {
                         dary_pop<D>(heap, rank);
                     } else {
-                        dary_replace_top<D>(heap, value, rank);
+                        dary_replace_top<D>(heap, value, rank(value), rank);
                         reference.push_back(value);
                     }
                 }
@@ -238,6 +238,10 @@ int main() {
                 for (int32_t node : {0, 1, 7, 2147483647}) entries.push_back({error_key(est, upper), node, {}, {}});
         }
         entries.push_back({error_key(0.f, -0.f), 3, {}, {}});  // an upper bound of -0 (0 * -x)
+        for (const CutEntry& a : entries)  // the rank from the fields (an entry just built) is the same
+            if (heap_rank(a.key, a.node) != heap_rank(a))
+                return expect(false, "heap_rank(key, node) differs from heap_rank(entry) at key " +
+                                         std::to_string(a.key) + ", node " + std::to_string(a.node));
         for (const CutEntry& a : entries)
             for (const CutEntry& b : entries)
                 if (std::isnan(a.key) || std::isnan(b.key)) continue;  // (inf - inf: no order either way)
