@@ -192,3 +192,18 @@ def test_the_core_build_is_picked_by_its_environment_variable(value, message):
         assert run.stdout.strip().splitlines()[-1] == value
     else:
         assert run.returncode != 0 and message in run.stderr, run.stderr
+
+
+def test_a_package_without_the_x86_64_v3_build_loads_the_baseline(portable_package):
+    """The portable package has one build (as a non-x86 wheel has): with nothing asked,
+    it loads that one; asked for x86-64-v3 on a CPU that runs it, it says what is missing."""
+    site = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
+    env = {k: v for k, v in os.environ.items() if k != "COHERENT_LIGHTCUTS_CORE"}
+    env["PYTHONPATH"] = os.pathsep.join([str(portable_package), *site])
+    code = "import coherent_lightcuts as c; print(c._core.build, c._core.simd)"
+    run = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True)
+    assert run.returncode == 0 and run.stdout.split() == ["baseline", "none"], run.stderr
+    if _cpu.x86_64_v3():
+        run = subprocess.run([sys.executable, "-S", "-c", code], env=dict(env, COHERENT_LIGHTCUTS_CORE="x86-64-v3"),
+                             capture_output=True, text=True)
+        assert run.returncode != 0 and "_core_v3" in run.stderr, run.stderr

@@ -19,26 +19,28 @@ BUILDS = {"baseline": "_core_baseline", "x86-64-v3": "_core_v3"}
 ENV = "COHERENT_LIGHTCUTS_CORE"
 
 
-def _build() -> str:
+def _build() -> tuple[str, bool]:
+    """The build to load, and whether the environment asked for it."""
     wanted = os.environ.get(ENV, "").strip()
     if wanted and wanted not in BUILDS:
         raise ImportError(f"{ENV}={wanted!r}: expected one of {', '.join(BUILDS)} (or unset: the best this CPU runs)")
     if wanted == "x86-64-v3" and not _cpu.x86_64_v3():
         raise ImportError(f"{ENV}=x86-64-v3, but this CPU does not run x86-64-v3 code (AVX2, FMA, BMI2)")
     if wanted:
-        return wanted
-    return "x86-64-v3" if _cpu.x86_64_v3() else "baseline"
+        return wanted, True
+    return ("x86-64-v3" if _cpu.x86_64_v3() else "baseline"), False
 
 
 def _load():
-    build = _build()
+    build, asked = _build()
+    name = f"{__package__}.{BUILDS[build]}"
     try:
-        return import_module(f".{BUILDS[build]}", __package__)
-    except ModuleNotFoundError:
-        if build != "x86-64-v3" or os.environ.get(ENV):
+        return import_module(name)
+    except ModuleNotFoundError as e:
+        if build != "x86-64-v3" or asked or e.name != name:
             raise
         # Built without it (not x86-64, or with CLC_NO_SIMD): the baseline is the build.
-        return import_module(f".{BUILDS['baseline']}", __package__)
+        return import_module(f"{__package__}.{BUILDS['baseline']}")
 
 
 sys.modules[__name__] = _load()
