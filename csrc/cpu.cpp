@@ -4,15 +4,14 @@
 
 namespace {
 
-// x86-64-v3 (AVX2, FMA, BMI1/2, F16C, LZCNT, MOVBE) with the OS saving the AVX registers.
+// x86-64-v3 with the OS saving the AVX registers (libgcc's and compiler-rt's "avx" test
+// that too). Its features one by one: not every compiler that builds this knows the level's
+// name. LZCNT and MOVBE, the level's other two, come with these on every CPU that has them.
 bool x86_64_v3() {
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
     __builtin_cpu_init();
-    return __builtin_cpu_supports("x86-64-v3");
-#elif defined(__x86_64__) && defined(__clang__)
-    __builtin_cpu_init();
-    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi") &&
-           __builtin_cpu_supports("bmi2") && __builtin_cpu_supports("f16c");
+    return __builtin_cpu_supports("avx") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+           __builtin_cpu_supports("bmi") && __builtin_cpu_supports("bmi2") && __builtin_cpu_supports("f16c");
 #else
     return false;
 #endif
