@@ -155,9 +155,10 @@ def test_the_portable_core_renders_the_same_floats_as_this_build(portable_packag
     assert_same(these_renders, portable["renders"], "the portable core")
 
 
-def test_the_baseline_build_renders_the_same_floats_as_the_x86_64_v3_build(these_renders):
+def test_the_baseline_build_renders_the_same_floats_as_the_x86_64_v3_build(request):
     if _core.build != "x86-64-v3":
         pytest.skip(f"this process runs the {_core.build} build, not x86-64-v3's (its CPU, or how it was built)")
+    these_renders = request.getfixturevalue("these_renders")  # (only once the test runs)
     baseline = renders_of(scene_files())
     assert baseline["build"] == "baseline" and baseline["simd"] == _core.simd, baseline
     assert Path(baseline["core"]).name.startswith("_core_baseline"), baseline["core"]
@@ -177,7 +178,8 @@ def test_the_cpu_check_agrees_with_the_kernels_cpu_flags():
     v3 = {"avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm", "xsave"} <= flags  # (abm: LZCNT)
     assert _cpu.x86_64_v3() == v3, sorted(flags)
     built = any(Path(_core.__file__).parent.glob("_core_v3*"))
-    assert _core.build == ("x86-64-v3" if v3 and built else "baseline")
+    asked = os.environ.get("COHERENT_LIGHTCUTS_CORE", "").strip()  # (the suite run on one build)
+    assert _core.build == (asked or ("x86-64-v3" if v3 and built else "baseline"))
 
 
 @pytest.mark.parametrize("value, message", [
