@@ -2,10 +2,10 @@
 
 - The portable core: csrc/ compiled here with CLC_NO_SIMD (the CMake option of that name),
   the scalar code that a machine without SSE2 runs (an ARM Mac, say), against the build
-  under test, which on x86-64 takes the bounds in SSE or AVX2 lanes. Built with the system's
-  C++ compiler and pybind11's headers, as tests/test_engines_cpp.py builds its checks, with
-  the package's float flags (no fused multiply-adds, no fast math: IEEE results, whatever
-  the optimisation level).
+  under test, which on x86-64 takes the bounds in SSE lanes (VEX-encoded in the x86-64-v3
+  build). Built with the system's C++ compiler and pybind11's headers, as
+  tests/test_engines_cpp.py builds its checks, with the package's float flags (no fused
+  multiply-adds, no fast math: IEEE results, whatever the optimisation level).
 - The installed baseline build against the x86-64-v3 one (the same code, compiled for AVX2),
   where this CPU runs the latter: ``COHERENT_LIGHTCUTS_CORE=baseline`` loads the former in a
   process of its own (one build a process, see _core.py).
