@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -23,11 +22,10 @@ import sysconfig
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import coherent_lightcuts
-from coherent_lightcuts import _core, _cpu, load_scene, render
+from coherent_lightcuts import _core, _cpu
 from coherent_lightcuts.data import builtin_scenes_dir, data_dir
 
 pybind11 = pytest.importorskip("pybind11")
@@ -44,24 +42,51 @@ SCENES = ["cornell-direct", "cornell", "shirley6"]
 DATA_SCENES = ["conference", "statues", "conference-diffuse"]
 SIZE = (64, 48)
 
+# The renders a build makes, run in a process of the build's own (python -c) and in this one:
+# images, maps and counts, and the points' float64 radiance straight from the core (an image
+# rounds it to float32, which hides how the running sums were rounded).
 RENDERS = """
 import hashlib, json, sys
 import numpy as np
 from coherent_lightcuts import _core, load_scene, render
+from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, lightcuts
+from coherent_lightcuts.gather import camera_hits
+from coherent_lightcuts.light_tree import build_light_trees
+from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
+from coherent_lightcuts.visibility import Tracer
+
 
 def digest(a):
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
-out = {"simd": _core.simd, "build": _core.build, "core": _core.__file__, "renders": {}}
-width, height = int(sys.argv[1]), int(sys.argv[2])
-for path in sys.argv[3:]:
-    scene = load_scene(path)
-    for method in ("lightcuts", "coherent"):
-        r = render(scene, method, width=width, height=height, workers=1, seed=1)
-        out["renders"][f"{path} {method}"] = {
-            "image": digest(r.image), **{k: digest(v) for k, v in sorted(r.maps.items())},
-            "shadow_rays": r.stats["shadow_rays"], "bound_evals": r.stats["bound_evals"]}
-print(json.dumps(out))
+
+def radiance(scene, method):
+    tracer = Tracer(scene.geometry.vertices, scene.geometry.faces)
+    points, _ = camera_hits(scene, tracer)
+    materials, vpls = material_arrays(scene), scene.vpls(seed=1)
+    trees = build_light_trees(vpls, seed=1)
+    la = estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, 1)
+    settings = CutSettings(error=0.02, floor=0.002 * la, max_cut=1000, ray_offset=scene.ray_offset)
+    if method == "lightcuts":
+        return lightcuts(points, materials, vpls, trees, tracer, settings)[0]
+    return coherent_lightcuts(points, materials, vpls, trees, tracer, settings, scene.camera.width, 16)[0]
+
+
+def renders(width, height, files):
+    out = {"simd": _core.simd, "build": _core.build, "core": _core.__file__, "renders": {}}
+    for path in files:
+        scene = load_scene(path)
+        for method in ("lightcuts", "coherent"):
+            r = render(scene, method, width=width, height=height, workers=1, seed=1)
+            out["renders"][f"{path} {method}"] = {
+                "image": digest(r.image), **{k: digest(v) for k, v in sorted(r.maps.items())},
+                "radiance": digest(radiance(scene.with_resolution(width, height), method)),
+                "shadow_rays": r.stats["shadow_rays"], "bound_evals": r.stats["bound_evals"]}
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(renders(int(sys.argv[1]), int(sys.argv[2]), sys.argv[3:])))
 """
 
 
@@ -123,22 +148,12 @@ def renders_of(files: list[str], package_root: Path | None = None) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])  # (the last line: an editable build may talk first)
 
 
-def digest(a) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-
-
 @pytest.fixture(scope="module")
 def these_renders() -> dict:
     """The renders of scene_files() by this process's build."""
-    out = {}
-    for path in scene_files():
-        scene = load_scene(path)
-        for method in ("lightcuts", "coherent"):
-            r = render(scene, method, width=SIZE[0], height=SIZE[1], workers=1, seed=1)
-            out[f"{path} {method}"] = {
-                "image": digest(r.image), **{k: digest(v) for k, v in sorted(r.maps.items())},
-                "shadow_rays": r.stats["shadow_rays"], "bound_evals": r.stats["bound_evals"]}
-    return out
+    script = {"__name__": "renders"}
+    exec(RENDERS, script)
+    return script["renders"](*SIZE, scene_files())["renders"]
 
 
 def assert_same(here: dict, there: dict, what: str) -> None:
