@@ -31,6 +31,37 @@ constexpr float kAheadMargin = 1.f + 1e-5f;
 // The side of a block's quarters (the last row and column may be narrower: side 3 gives 2).
 int64_t quarter_side(int64_t side) { return (side + 1) / 2; }
 
+#ifdef CLC_SSE2
+// Four points' RGB values, contiguous (x0 y0 z0 x1 | y1 z1 x2 y2 | z2 x3 y3 z3), as three
+// lanes of floats; a factor of every point's channels repeats in them as `repeat` makes it.
+struct Four3 {
+    __m128 v[3];
+};
+inline Four3 load_four(const Vec3* p) {
+    const float* f = &p->x;
+    return {{_mm_loadu_ps(f), _mm_loadu_ps(f + 4), _mm_loadu_ps(f + 8)}};
+}
+inline Four3 repeat(Vec3 f) {
+    return {{_mm_setr_ps(f.x, f.y, f.z, f.x), _mm_setr_ps(f.y, f.z, f.x, f.y), _mm_setr_ps(f.z, f.x, f.y, f.z)}};
+}
+inline Four3 operator*(const Four3& a, const Four3& b) {
+    return {{_mm_mul_ps(a.v[0], b.v[0]), _mm_mul_ps(a.v[1], b.v[1]), _mm_mul_ps(a.v[2], b.v[2])}};
+}
+// Channels by lanes (x, y, z of points 0..3) as the points' contiguous values.
+inline Four3 interleave(__m128 x, __m128 y, __m128 z) {
+    const __m128 xy_lo = _mm_unpacklo_ps(x, y), xy_hi = _mm_unpackhi_ps(x, y);  // x0 y0 x1 y1, x2 y2 x3 y3
+    const __m128 zx_lo = _mm_unpacklo_ps(z, x), zx_hi = _mm_unpackhi_ps(z, x);  // z0 x0 z1 x1, z2 x2 z3 x3
+    const __m128 yz_lo = _mm_unpacklo_ps(y, z), yz_hi = _mm_unpackhi_ps(y, z);  // y0 z0 y1 z1, y2 z2 y3 z3
+    return {{_mm_shuffle_ps(xy_lo, zx_lo, _MM_SHUFFLE(3, 0, 1, 0)), _mm_shuffle_ps(yz_lo, xy_hi, _MM_SHUFFLE(1, 0, 3, 2)),
+             _mm_shuffle_ps(zx_hi, yz_hi, _MM_SHUFFLE(3, 2, 3, 0))}};
+}
+// Its c-th pair of values in double (c = 0..5), as the scalar code converts each float.
+inline __m128d wide(const Four3& a, int c) {
+    const __m128 v = a.v[c / 2];
+    return _mm_cvtps_pd(c % 2 ? _mm_movehl_ps(v, v) : v);
+}
+#endif
+
 }  // namespace
 
 struct CoherentTile::Timed {
@@ -487,7 +518,59 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const auto add = [](double* L, Vec3 v) { L[0] += v.x, L[1] += v.y, L[2] += v.z; };
     Shading4 lanes;
     const Receiver* four[4];
-    for (std::size_t k = 0; k < n; ++k) {
+    std::size_t k = 0;
+#ifdef CLC_SSE2
+    // Four points at a time: each value the scalar loop's operations in the same order (below),
+    // in lanes; their RGB values contiguous, so that no lane is packed.
+    const Four3 i_parent = repeat(p.intensity), i_share = repeat(share.intensity), i_other = repeat(other.intensity);
+    const Vec3* mgv_parent = &b.mgv[r.parent.slot * n];
+    Vec3* mgv_other = &b.mgv[r.other_slot * n];
+    __m128 y_max = _mm_setzero_ps();
+    for (; k + 4 <= n; k += 4) {
+        for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
+        shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+        // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
+        __m128 mg[3], own[3];
+        for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(lanes.mg[c]);
+        own[0] = _mm_mul_ps(mg[0], _mm_set1_ps(other.intensity.x));
+        own[1] = _mm_mul_ps(mg[1], _mm_set1_ps(other.intensity.y));
+        own[2] = _mm_mul_ps(mg[2], _mm_set1_ps(other.intensity.z));
+        const __m128 sent = _mm_cmpgt_ps(_mm_max_ps(own[0], _mm_max_ps(own[1], own[2])), _mm_setzero_ps());
+        const int sent_bits = _mm_movemask_ps(sent);
+        const Four3 mg_kept = interleave(_mm_and_ps(sent, mg[0]), _mm_and_ps(sent, mg[1]), _mm_and_ps(sent, mg[2]));
+        for (int c = 0; c < 3; ++c) _mm_storeu_ps(&mgv_other[k].x + 4 * c, mg_kept.v[c]);
+        const Four3 parent_mgv = load_four(mgv_parent + k);
+        const Four3 est = parent_mgv * i_parent, shared = parent_mgv * i_share;
+        const Four3 own_sent = mg_kept * i_other;  // 0 where no ray: x + 0 is x
+        double* L = &b.L[3 * k];
+        double* hi = &b.L_hi[3 * k];
+        for (int c = 0; c < 6; ++c) {
+            const __m128d e = wide(est, c), sh = wide(shared, c), o = wide(own_sent, c);
+            const __m128d l = _mm_loadu_pd(L + 2 * c);
+            __m128d h = first ? l : _mm_loadu_pd(hi + 2 * c);
+            h = _mm_sub_pd(h, e);
+            h = share_left ? _mm_add_pd(_mm_add_pd(h, sh), o) : _mm_add_pd(_mm_add_pd(h, o), sh);
+            _mm_storeu_pd(L + 2 * c, _mm_add_pd(_mm_sub_pd(l, e), sh));
+            _mm_storeu_pd(hi + 2 * c, h);
+        }
+        // dot(own, luminance) of the lit points, +0 elsewhere (all are >= +0: their largest is
+        // the scalar loop's, whatever the order).
+        const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(own[0], _mm_set1_ps(params_.luminance.x)),
+                                               _mm_mul_ps(own[1], _mm_set1_ps(params_.luminance.y))),
+                                    _mm_mul_ps(own[2], _mm_set1_ps(params_.luminance.z)));
+        y_max = _mm_max_ps(y_max, _mm_and_ps(sent, y));
+        for (int j = 0; j < 4; ++j) {
+            ray[k + j] = -1;
+            if (!(sent_bits >> j & 1)) continue;
+            ray[k + j] = rays_.push(four[j]->origin, lanes.dir_of(j), lanes.tfar[j]);
+            ++cuts_.counters_mut().shadow_rays;
+        }
+    }
+    alignas(16) float y4[4];
+    _mm_store_ps(y4, y_max);
+    for (float y : y4) other_max = fmax(other_max, y);
+#endif
+    for (; k < n; ++k) {
         const std::size_t j = k % 4;
         if (j == 0) {  // the other child's M*G and rays at the next four points (the last repeated)
             for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[std::min(k + q, n - 1)]);
