@@ -10,6 +10,7 @@
 
 #include "block_bounds.hpp"
 #include "heap.hpp"
+#include "shade4.hpp"
 
 namespace clc {
 
@@ -133,6 +134,17 @@ void CoherentTile::init_geometry(Block& b) const {
     g.normal_axis = len > 1e-6f ? sum * (1.f / len) : Vec3{0.f, 0.f, 1.f};
     g.normal_cos = len > 1e-6f ? 1.f : -1.f;
     g.normal = frame(g.normal_axis);
+    b.fields.clear();
+#ifdef CLC_SSE2
+    if (!g.glossy) {  // the receivers' fields that shade4_lanes() reads, each a row of n
+        const std::size_t n = b.pts.size();
+        b.fields.resize(kReceiverFields * n);
+        for (std::size_t k = 0; k < n; ++k) {
+            const Receiver& q = cuts_.receiver(b.pts[k]);
+            for (int f = 0; f < kReceiverFields; ++f) b.fields[f * n + k] = receiver_field(q, f);
+        }
+    }
+#endif
     if (len > 1e-6f)
         for (uint32_t i : b.pts) g.normal_cos = fmin(g.normal_cos, dot(g.normal_axis, load3(points_.normal + 3 * i)));
     // Widen the cone by ~1e-6 rad so float rounding of the axis never excludes a normal.
@@ -526,9 +538,14 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const Vec3* mgv_parent = &b.mgv[r.parent.slot * n];
     Vec3* mgv_other = &b.mgv[r.other_slot * n];
     __m128 y_max = _mm_setzero_ps();
+    const float* origin = b.fields.empty() ? nullptr : &b.fields[kOriginX * n];  // (3, n)
     for (; k + 4 <= n; k += 4) {
-        for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
-        shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+        if (origin) {
+            shade4_lanes(FieldLanes{&b.fields[k], n}, other, params_.shading, params_.ray_offset, false, lanes);
+        } else {
+            for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
+            shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+        }
         // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
         __m128 mg[3], own[3];
         for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(lanes.mg[c]);
@@ -562,7 +579,9 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
         for (int j = 0; j < 4; ++j) {
             ray[k + j] = -1;
             if (!(sent_bits >> j & 1)) continue;
-            ray[k + j] = rays_.push(four[j]->origin, lanes.dir_of(j), lanes.tfar[j]);
+            const std::size_t q = k + static_cast<std::size_t>(j);
+            const Vec3 o = origin ? Vec3{origin[q], origin[n + q], origin[2 * n + q]} : four[j]->origin;
+            ray[q] = rays_.push(o, lanes.dir_of(j), lanes.tfar[j]);
             ++cuts_.counters_mut().shadow_rays;
         }
     }
@@ -673,6 +692,7 @@ std::size_t CoherentTile::memory_bytes(const Block& b) const {
            (b.L.capacity() + b.L_hi.capacity()) * sizeof(double) +
            (b.heap.capacity() + b.deferred.capacity()) * sizeof(Entry) + b.mgv.capacity() * sizeof(Vec3) +
            b.ray.capacity() * sizeof(int64_t) + b.pending.capacity() * sizeof(InFlight) +
+           b.fields.capacity() * sizeof(float) +
            (b.cube ? sizeof(Cubemap) : 0);
 }
 

@@ -155,6 +155,7 @@ private:
         std::vector<InFlight> pending;
         std::vector<int64_t> ray;  // (pending, n) ray index in the wave, -1 for none
         std::vector<double> L_hi;  // (n, 3) the estimates if every ray in flight is unoccluded
+        std::vector<float> fields;  // a diffuse block's points by field, for shade4_lanes (FieldLanes)
     };
 
     void init_geometry(Block& b) const;  // also picks the coherence-test sample
