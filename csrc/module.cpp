@@ -469,9 +469,10 @@ public:
         return out;
     }
 
-    // LightcutsTile::shade4_two_ways (tests): M*G (2, 4, 3), ray directions (2, 4, 3) and tfar
-    // (2, 4) float32 of a node's representative at four points, by shade4() and point by point.
-    py::dict shade4_two_ways(std::array<py::ssize_t, 4> points, int32_t node) {
+    // LightcutsTile::shade4_each_way (tests): M*G (3, 4, 3), ray directions (3, 4, 3) and tfar
+    // (3, 4) float32 of a node's representative at four points, by shade4(), point by point and
+    // from a diffuse block's rows.
+    py::dict shade4_each_way(std::array<py::ssize_t, 4> points, int32_t node) {
         const Use use(*this);
         const LightcutsTile& t = per_point(*engine_);
         std::size_t i[4];
@@ -482,11 +483,11 @@ public:
         }
         if (node < 0 || static_cast<std::size_t>(node) >= t.forest().size())
             throw std::invalid_argument("node " + std::to_string(node) + " out of range");
-        Shading4 s[2];
-        t.shade4_two_ways(i, node, s);
-        py::array_t<float> mg({py::ssize_t(2), py::ssize_t(4), py::ssize_t(3)}),
-            dir({py::ssize_t(2), py::ssize_t(4), py::ssize_t(3)}), tfar({py::ssize_t(2), py::ssize_t(4)});
-        for (int w = 0; w < 2; ++w)
+        Shading4 s[3];
+        t.shade4_each_way(i, node, s);
+        py::array_t<float> mg({py::ssize_t(3), py::ssize_t(4), py::ssize_t(3)}),
+            dir({py::ssize_t(3), py::ssize_t(4), py::ssize_t(3)}), tfar({py::ssize_t(3), py::ssize_t(4)});
+        for (int w = 0; w < 3; ++w)
             for (int j = 0; j < 4; ++j) {
                 for (int c = 0; c < 3; ++c) {
                     mg.mutable_data()[(w * 4 + j) * 3 + c] = s[w].mg[c][j];
@@ -776,7 +777,7 @@ py::class_<PyTile<Engine>> bind_tile(py::module_& mod, const char* name, const c
                               py::arg("b"), py::arg("mgv_a"), py::arg("mgv_b"))
                          .def("_needs", &T::needs, py::arg("point"), py::arg("node"), py::arg("mgv"),
                               py::arg("threshold"))
-                         .def("_shade4_two_ways", &T::shade4_two_ways, py::arg("points"), py::arg("node"))
+                         .def("_shade4_each_way", &T::shade4_each_way, py::arg("points"), py::arg("node"))
                          .def("remaining", &T::remaining)
                          .def("counters", &T::counters));
 }
