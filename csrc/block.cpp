@@ -576,6 +576,17 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
                                                _mm_mul_ps(own[1], _mm_set1_ps(params_.luminance.y))),
                                     _mm_mul_ps(own[2], _mm_set1_ps(params_.luminance.z)));
         y_max = _mm_max_ps(y_max, _mm_and_ps(sent, y));
+        if (sent_bits == 0xf && origin) {  // four rays (the usual case), one store a field
+            const ShadowRays::Four to = rays_.push4();
+            const Four3 o = interleave(_mm_loadu_ps(origin + k), _mm_loadu_ps(origin + n + k),
+                                       _mm_loadu_ps(origin + 2 * n + k));
+            const Four3 d = interleave(_mm_loadu_ps(lanes.dir[0]), _mm_loadu_ps(lanes.dir[1]), _mm_loadu_ps(lanes.dir[2]));
+            for (int c = 0; c < 3; ++c) _mm_storeu_ps(to.origin + 4 * c, o.v[c]), _mm_storeu_ps(to.direction + 4 * c, d.v[c]);
+            _mm_storeu_ps(to.tfar, _mm_loadu_ps(lanes.tfar));
+            for (int j = 0; j < 4; ++j) ray[k + j] = to.first + j;
+            cuts_.counters_mut().shadow_rays += 4;
+            continue;
+        }
         for (int j = 0; j < 4; ++j) {
             ray[k + j] = -1;
             if (!(sent_bits >> j & 1)) continue;

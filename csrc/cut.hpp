@@ -64,6 +64,19 @@ public:
         now_.tfar[size_] = far;
         return static_cast<uint32_t>(size_++);
     }
+    // Room for four rays at the end of the wave, for a caller that writes them itself: their
+    // origins and directions as 12 floats each (x0 y0 z0 x1 ...), their 4 tfar.
+    struct Four {
+        float *origin, *direction, *tfar;
+        uint32_t first;  // the first one's index in the wave
+    };
+    Four push4() {
+        if (size_ + 4 > now_.capacity) grow();
+        const Four f{now_.origin.get() + 3 * size_, now_.direction.get() + 3 * size_, now_.tfar.get() + size_,
+                     static_cast<uint32_t>(size_)};
+        size_ += 4;
+        return f;
+    }
     const float* origin() const { return now_.origin.get(); }
     const float* direction() const { return now_.direction.get(); }
     const float* tfar() const { return now_.tfar.get(); }
