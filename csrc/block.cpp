@@ -539,16 +539,12 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     Vec3* mgv_other = &b.mgv[r.other_slot * n];
     __m128 y_max = _mm_setzero_ps();
     const float* origin = b.fields.empty() ? nullptr : &b.fields[kOriginX * n];  // (3, n)
-    for (; k + 4 <= n; k += 4) {
-        if (origin) {
-            shade4_lanes(FieldLanes{&b.fields[k], n}, other, params_.shading, params_.ray_offset, false, lanes);
-        } else {
-            for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
-            shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
-        }
+    // Points k..k+3, their representative's M*G, ray directions and tfar in lanes (`s`, from
+    // lane j0 on).
+    const auto group = [&](std::size_t k, const auto& s, int j0) __attribute__((always_inline)) {
         // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
         __m128 mg[3], own[3];
-        for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(lanes.mg[c]);
+        for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(s.mg[c] + j0);
         own[0] = _mm_mul_ps(mg[0], _mm_set1_ps(other.intensity.x));
         own[1] = _mm_mul_ps(mg[1], _mm_set1_ps(other.intensity.y));
         own[2] = _mm_mul_ps(mg[2], _mm_set1_ps(other.intensity.z));
@@ -580,21 +576,42 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
             const ShadowRays::Four to = rays_.push4();
             const Four3 o = interleave(_mm_loadu_ps(origin + k), _mm_loadu_ps(origin + n + k),
                                        _mm_loadu_ps(origin + 2 * n + k));
-            const Four3 d = interleave(_mm_loadu_ps(lanes.dir[0]), _mm_loadu_ps(lanes.dir[1]), _mm_loadu_ps(lanes.dir[2]));
+            const Four3 d =
+                interleave(_mm_loadu_ps(s.dir[0] + j0), _mm_loadu_ps(s.dir[1] + j0), _mm_loadu_ps(s.dir[2] + j0));
             for (int c = 0; c < 3; ++c) _mm_storeu_ps(to.origin + 4 * c, o.v[c]), _mm_storeu_ps(to.direction + 4 * c, d.v[c]);
-            _mm_storeu_ps(to.tfar, _mm_loadu_ps(lanes.tfar));
+            _mm_storeu_ps(to.tfar, _mm_loadu_ps(s.tfar + j0));
             for (int j = 0; j < 4; ++j) ray[k + j] = to.first + j;
             cuts_.counters_mut().shadow_rays += 4;
-            continue;
+            return;
         }
         for (int j = 0; j < 4; ++j) {
             ray[k + j] = -1;
             if (!(sent_bits >> j & 1)) continue;
             const std::size_t q = k + static_cast<std::size_t>(j);
             const Vec3 o = origin ? Vec3{origin[q], origin[n + q], origin[2 * n + q]} : four[j]->origin;
-            ray[q] = rays_.push(o, lanes.dir_of(j), lanes.tfar[j]);
+            ray[q] = rays_.push(o, {s.dir[0][j0 + j], s.dir[1][j0 + j], s.dir[2][j0 + j]}, s.tfar[j0 + j]);
             ++cuts_.counters_mut().shadow_rays;
         }
+    };
+#ifdef __AVX__
+    if (origin) {  // eight points' shading in the x86-64-v3 build's lanes, then two groups
+        ShadingLanes<8> eight;
+        for (; k + 8 <= n; k += 8) {
+            shade_lanes<Lanes8>(FieldLanes<Lanes8>{&b.fields[k], n}, other, params_.shading, params_.ray_offset,
+                                false, eight);
+            group(k, eight, 0);
+            group(k + 4, eight, 4);
+        }
+    }
+#endif
+    for (; k + 4 <= n; k += 4) {
+        if (origin) {
+            shade4_lanes(FieldLanes<Lanes4>{&b.fields[k], n}, other, params_.shading, params_.ray_offset, false, lanes);
+        } else {
+            for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
+            shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+        }
+        group(k, lanes, 0);
     }
     alignas(16) float y4[4];
     _mm_store_ps(y4, y_max);

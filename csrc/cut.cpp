@@ -166,20 +166,28 @@ void LightcutsTile::entries_three_ways(std::size_t i, int32_t a, Vec3 mgv_a, int
     counters_ = kept;
 }
 
-void LightcutsTile::shade4_each_way(const std::size_t i[4], int32_t node, Shading4 out[3]) const {
+void LightcutsTile::shade4_each_way(const std::size_t i[4], int32_t node, Shading4 out[4]) const {
     const Receiver* r[4];
     bool diffuse = true;
     for (int j = 0; j < 4; ++j) r[j] = &receivers_[i[j]], diffuse = diffuse && !r[j]->mat.glossy;
     shade4(r, forest_[node], params_.shading, params_.ray_offset, diffuse, out[0]);
     shade4_one_by_one(r, forest_[node], params_.shading, params_.ray_offset, out[1]);
-    out[2] = out[1];
+    out[2] = out[3] = out[1];
 #ifdef CLC_SSE2
-    if (diffuse) {  // as a diffuse block's rows hold them (CoherentTile::init_geometry)
-        float rows[kReceiverFields * 4];
-        for (int f = 0; f < kReceiverFields; ++f)
-            for (int j = 0; j < 4; ++j) rows[f * 4 + j] = receiver_field(*r[j], f);
-        shade4_lanes(FieldLanes{rows, 4}, forest_[node], params_.shading, params_.ray_offset, false, out[2]);
-    }
+    if (!diffuse) return;
+    // As a diffuse block's rows hold them (CoherentTile::init_geometry): four points, and the
+    // same four twice in eight lanes (the second four into out[3]).
+    float rows[kReceiverFields * 8];
+    for (int f = 0; f < kReceiverFields; ++f)
+        for (int j = 0; j < 8; ++j) rows[f * 8 + j] = receiver_field(*r[j % 4], f);
+    shade4_lanes(FieldLanes<Lanes4>{rows, 8}, forest_[node], params_.shading, params_.ray_offset, false, out[2]);
+#ifdef __AVX__
+    ShadingLanes<8> eight;
+    shade_lanes<Lanes8>(FieldLanes<Lanes8>{rows, 8}, forest_[node], params_.shading, params_.ray_offset, false, eight);
+    for (int c = 0; c < 3; ++c)
+        for (int j = 0; j < 4; ++j) out[3].mg[c][j] = eight.mg[c][4 + j], out[3].dir[c][j] = eight.dir[c][4 + j];
+    for (int j = 0; j < 4; ++j) out[3].tfar[j] = eight.tfar[4 + j];
+#endif
 #endif
 }
 

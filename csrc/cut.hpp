@@ -285,8 +285,9 @@ public:
     bool needs(std::size_t i, int32_t node, Vec3 mgv, float threshold);
     // For the tests: shade4() at points i[0..3] toward a node's representative (in lanes)
     // into out[0], shade4_one_by_one() into out[1], and where the four are diffuse, the lanes
-    // from a block's rows of their fields into out[2] (else out[1] again): the same floats.
-    void shade4_each_way(const std::size_t i[4], int32_t node, Shading4 out[3]) const;
+    // from a block's rows of their fields into out[2], and in the x86-64-v3 build's eight
+    // lanes into out[3] (else out[1] again): the same floats.
+    void shade4_each_way(const std::size_t i[4], int32_t node, Shading4 out[4]) const;
     // For the tests: two clusters' entries at point i three ways, into out[0..5]: entries()
     // (a refinement's pair, in SSE lanes where it can be), entry() of each, and the scalar
     // bounds of each; the three must be the same floats. Counters unchanged.

@@ -469,9 +469,9 @@ public:
         return out;
     }
 
-    // LightcutsTile::shade4_each_way (tests): M*G (3, 4, 3), ray directions (3, 4, 3) and tfar
-    // (3, 4) float32 of a node's representative at four points, by shade4(), point by point and
-    // from a diffuse block's rows.
+    // LightcutsTile::shade4_each_way (tests): M*G (4, 4, 3), ray directions (4, 4, 3) and tfar
+    // (4, 4) float32 of a node's representative at four points, by shade4(), point by point and
+    // from a diffuse block's rows in four lanes and in eight.
     py::dict shade4_each_way(std::array<py::ssize_t, 4> points, int32_t node) {
         const Use use(*this);
         const LightcutsTile& t = per_point(*engine_);
@@ -483,11 +483,11 @@ public:
         }
         if (node < 0 || static_cast<std::size_t>(node) >= t.forest().size())
             throw std::invalid_argument("node " + std::to_string(node) + " out of range");
-        Shading4 s[3];
+        Shading4 s[4];
         t.shade4_each_way(i, node, s);
-        py::array_t<float> mg({py::ssize_t(3), py::ssize_t(4), py::ssize_t(3)}),
-            dir({py::ssize_t(3), py::ssize_t(4), py::ssize_t(3)}), tfar({py::ssize_t(3), py::ssize_t(4)});
-        for (int w = 0; w < 3; ++w)
+        py::array_t<float> mg({py::ssize_t(4), py::ssize_t(4), py::ssize_t(3)}),
+            dir({py::ssize_t(4), py::ssize_t(4), py::ssize_t(3)}), tfar({py::ssize_t(4), py::ssize_t(4)});
+        for (int w = 0; w < 4; ++w)
             for (int j = 0; j < 4; ++j) {
                 for (int c = 0; c < 3; ++c) {
                     mg.mutable_data()[(w * 4 + j) * 3 + c] = s[w].mg[c][j];

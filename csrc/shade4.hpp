@@ -1,5 +1,6 @@
-// The representative of a node at four receivers in SSE lanes: what shade4() computes
-// (cut.hpp), from receivers or from a block's points stored by field.
+// The representative of a node at several receivers in SIMD lanes (four SSE lanes, or eight
+// AVX lanes in the x86-64-v3 build): what shade4() computes (cut.hpp), from receivers or
+// from a block's points stored by field.
 #pragma once
 
 #include <cmath>
@@ -8,6 +9,9 @@
 #include "cut.hpp"
 
 #ifdef CLC_SSE2
+#ifdef __AVX__
+#include <immintrin.h>  // the x86-64-v3 build
+#endif
 namespace clc {
 
 // The receivers' fields shade4_lanes() reads in every case, by index: position, shading
@@ -31,6 +35,50 @@ inline float receiver_field(const Receiver& q, int f) {
     }
 }
 
+// The operations shade_lanes() takes, on four SSE lanes or, where the build has AVX (the
+// x86-64-v3 one), eight: each the scalar's (max(a, b) is clc::fmax(a, b): a > b ? a : b;
+// gt(a, b) is a > b, false for NaN; select(m, a, b) is m ? a : b).
+struct Lanes4 {
+    using V = __m128;
+    static constexpr int kWidth = 4;
+    static V set1(float x) { return _mm_set1_ps(x); }
+    static V zero() { return _mm_setzero_ps(); }
+    static V all() { return _mm_castsi128_ps(_mm_set1_epi32(-1)); }
+    static V load(const float* p) { return _mm_loadu_ps(p); }
+    static void store(float* p, V v) { _mm_storeu_ps(p, v); }
+    static V add(V a, V b) { return _mm_add_ps(a, b); }
+    static V sub(V a, V b) { return _mm_sub_ps(a, b); }
+    static V mul(V a, V b) { return _mm_mul_ps(a, b); }
+    static V div(V a, V b) { return _mm_div_ps(a, b); }
+    static V sqrt(V a) { return _mm_sqrt_ps(a); }
+    static V max(V a, V b) { return _mm_max_ps(a, b); }
+    static V gt(V a, V b) { return _mm_cmpgt_ps(a, b); }
+    static V both(V a, V b) { return _mm_and_ps(a, b); }
+    static V flip(V a, V b) { return _mm_xor_ps(a, b); }
+    static V select(V m, V a, V b) { return _mm_or_ps(_mm_and_ps(m, a), _mm_andnot_ps(m, b)); }
+};
+#ifdef __AVX__
+struct Lanes8 {
+    using V = __m256;
+    static constexpr int kWidth = 8;
+    static V set1(float x) { return _mm256_set1_ps(x); }
+    static V zero() { return _mm256_setzero_ps(); }
+    static V all() { return _mm256_castsi256_ps(_mm256_set1_epi32(-1)); }
+    static V load(const float* p) { return _mm256_loadu_ps(p); }
+    static void store(float* p, V v) { _mm256_storeu_ps(p, v); }
+    static V add(V a, V b) { return _mm256_add_ps(a, b); }
+    static V sub(V a, V b) { return _mm256_sub_ps(a, b); }
+    static V mul(V a, V b) { return _mm256_mul_ps(a, b); }
+    static V div(V a, V b) { return _mm256_div_ps(a, b); }
+    static V sqrt(V a) { return _mm256_sqrt_ps(a); }
+    static V max(V a, V b) { return _mm256_max_ps(a, b); }
+    static V gt(V a, V b) { return _mm256_cmp_ps(a, b, _CMP_GT_OQ); }
+    static V both(V a, V b) { return _mm256_and_ps(a, b); }
+    static V flip(V a, V b) { return _mm256_xor_ps(a, b); }
+    static V select(V m, V a, V b) { return _mm256_or_ps(_mm256_and_ps(m, a), _mm256_andnot_ps(m, b)); }
+};
+#endif
+
 // Four receivers, lane j from r[j] (glossy ones too).
 struct ReceiverLanes {
     static constexpr bool kGlossy = true;
@@ -41,30 +89,24 @@ struct ReceiverLanes {
     }
 };
 
-// Four consecutive points of a block whose fields are stored apart, field f of point k at
-// base[f * stride + k] (base: the first point's): diffuse points only.
+// Consecutive points of a block whose fields are stored apart (four, or eight for Lanes8),
+// field f of point k at base[f * stride + k] (base: the first point's): diffuse points only.
+template <typename O>
 struct FieldLanes {
     static constexpr bool kGlossy = false;
     const float* base;
     std::size_t stride;
-    __m128 field(int f) const { return _mm_loadu_ps(base + f * stride); }
+    typename O::V field(int f) const { return O::load(base + f * stride); }
 };
-
-// The lanes' arithmetic, each operation the scalar code's (dot: (x + y) + z).
-namespace sse4 {
-inline __m128 add(__m128 a, __m128 b) { return _mm_add_ps(a, b); }
-inline __m128 mul(__m128 a, __m128 b) { return _mm_mul_ps(a, b); }
-inline __m128 dot(const __m128 a[3], const __m128 b[3]) {
-    return add(add(mul(a[0], b[0]), mul(a[1], b[1])), mul(a[2], b[2]));
-}
-inline __m128 select(__m128 mask, __m128 a, __m128 b) { return _mm_or_ps(_mm_and_ps(mask, a), _mm_andnot_ps(mask, b)); }
-}  // namespace sse4
 
 // material_term()'s lobe at the glossy receivers among r (wi: toward the light, n: the
 // normals, cos_i = n.wi; lit and facing: as in shade4_lanes), added to their terms.
 inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m128 n[3], __m128 cos_i, __m128 lit,
                       __m128 facing, __m128 term[3]) {
-    using namespace sse4;
+    using O = Lanes4;
+    const auto dot = [&](const __m128 a[3], const __m128 b[3]) {
+        return O::add(O::add(O::mul(a[0], b[0]), O::mul(a[1], b[1])), O::mul(a[2], b[2]));
+    };
     const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
     const auto lanes = [&](auto field) { return _mm_setr_ps(field(*r[0]), field(*r[1]), field(*r[2]), field(*r[3])); };
     // hv = wi + wo, h = hv / |hv| where |hv| > 0; nh = fmin(1, fmax(0, n.h)), vh =
@@ -72,9 +114,9 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
     const __m128 wo[3] = {lanes([](const Receiver& q) { return q.wo.x; }),
                           lanes([](const Receiver& q) { return q.wo.y; }),
                           lanes([](const Receiver& q) { return q.wo.z; })};
-    const __m128 hv[3] = {add(wi[0], wo[0]), add(wi[1], wo[1]), add(wi[2], wo[2])};
+    const __m128 hv[3] = {O::add(wi[0], wo[0]), O::add(wi[1], wo[1]), O::add(wi[2], wo[2])};
     const __m128 hlen = _mm_sqrt_ps(dot(hv, hv)), hinv = _mm_div_ps(one, hlen);
-    const __m128 h[3] = {mul(hv[0], hinv), mul(hv[1], hinv), mul(hv[2], hinv)};
+    const __m128 h[3] = {O::mul(hv[0], hinv), O::mul(hv[1], hinv), O::mul(hv[2], hinv)};
     const __m128 nh = _mm_min_ps(one, _mm_max_ps(zero, dot(n, h)));
     const __m128 vh = _mm_max_ps(_mm_set1_ps(1e-20f), dot(wo, h));
     const __m128 nv = lanes([](const Receiver& q) { return q.nv; });
@@ -90,75 +132,87 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
         const float e = r[j]->mat.exponent;
         d4[j] = (e + 2.f) / (2.f * kPi) * std::pow(nh4[j], e);
     }
-    const __m128 two_nh = mul(_mm_set1_ps(2.f), nh);
+    const __m128 two_nh = O::mul(_mm_set1_ps(2.f), nh);
     const __m128 masking =
-        _mm_min_ps(one, _mm_min_ps(_mm_div_ps(mul(two_nh, nv), vh), _mm_div_ps(mul(two_nh, cos_i), vh)));
-    const __m128 spec = _mm_div_ps(mul(_mm_load_ps(d4), masking), mul(_mm_set1_ps(4.f), nv));
+        _mm_min_ps(one, _mm_min_ps(_mm_div_ps(O::mul(two_nh, nv), vh), _mm_div_ps(O::mul(two_nh, cos_i), vh)));
+    const __m128 spec = _mm_div_ps(O::mul(_mm_load_ps(d4), masking), O::mul(_mm_set1_ps(4.f), nv));
     const __m128 ks[3] = {lanes([](const Receiver& q) { return q.mat.ks.x; }),
                           lanes([](const Receiver& q) { return q.mat.ks.y; }),
                           lanes([](const Receiver& q) { return q.mat.ks.z; })};
-    for (int c = 0; c < 3; ++c) term[c] = select(lobe_lanes, add(term[c], mul(ks[c], spec)), term[c]);
+    for (int c = 0; c < 3; ++c) term[c] = O::select(lobe_lanes, O::add(term[c], O::mul(ks[c], spec)), term[c]);
 }
 
-// shade4(): contribution() and shadow_ray() with the same operations in the same order,
-// receiver j in lane j, and their branches as masks (_mm_max_ps(a, b) is clc::fmax(a, b):
-// a > b ? a : b); where `glossy` (some receiver is), material_term()'s lobe too, its power
-// one lit glossy receiver at a time.
-template <typename Source>
-inline void shade4_lanes(const Source& src, const Node& node, const ShadingParams& sp, float ray_offset, bool glossy,
-                         Shading4& out) {
-    using namespace sse4;
-    const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
-    const __m128 p[3] = {_mm_set1_ps(node.rep_position.x), _mm_set1_ps(node.rep_position.y),
-                         _mm_set1_ps(node.rep_position.z)};
+// One node's representative at W receivers (Shading4 for W = 4).
+template <int W>
+struct ShadingLanes {
+    float mg[3][W], dir[3][W], tfar[W];
+};
+
+// shade4() in lanes: contribution() and shadow_ray() with the same operations in the same
+// order, receiver j in lane j, and their branches as masks; where `glossy` (some receiver
+// is: four receivers only), material_term()'s lobe too, its power one lit glossy receiver at
+// a time. `src.field(f)` gives field f of the W receivers.
+template <typename O, typename Source, typename Out>
+inline void shade_lanes(const Source& src, const Node& node, const ShadingParams& sp, float ray_offset, bool glossy,
+                        Out& out) {
+    using V = typename O::V;
+    const auto dot = [](const V a[3], const V b[3]) {
+        return O::add(O::add(O::mul(a[0], b[0]), O::mul(a[1], b[1])), O::mul(a[2], b[2]));
+    };
+    const auto fields = [&](int f, V v[3]) {
+        for (int c = 0; c < 3; ++c) v[c] = src.field(f + c);
+    };
+    const V zero = O::zero(), one = O::set1(1.f);
+    const V p[3] = {O::set1(node.rep_position.x), O::set1(node.rep_position.y), O::set1(node.rep_position.z)};
     const bool directional = node.kind() == kDirectional;  // p is the unit direction toward it
     // sample_light(): toward the representative, and G (1 for a directional one).
-    __m128 wi[3] = {p[0], p[1], p[2]}, geometric = one, lit = _mm_cmpeq_ps(zero, zero);
+    V wi[3] = {p[0], p[1], p[2]}, geometric = one, lit = O::all();
     if (!directional) {
-        const __m128 d[3] = {_mm_sub_ps(p[0], src.field(kPositionX)),
-                             _mm_sub_ps(p[1], src.field(kPositionX + 1)),
-                             _mm_sub_ps(p[2], src.field(kPositionX + 2))};
-        const __m128 dist2 = dot(d, d), dist = _mm_sqrt_ps(dist2), inv = _mm_div_ps(one, dist);
-        for (int c = 0; c < 3; ++c) wi[c] = mul(d[c], inv);
-        __m128 cosine = one;
+        V d[3];
+        fields(kPositionX, d);
+        for (int c = 0; c < 3; ++c) d[c] = O::sub(p[c], d[c]);
+        const V dist2 = dot(d, d), dist = O::sqrt(dist2), inv = O::div(one, dist);
+        for (int c = 0; c < 3; ++c) wi[c] = O::mul(d[c], inv);
+        V cosine = one;
         if (node.kind() == kOriented) {
-            const __m128 nl[3] = {_mm_set1_ps(node.rep_normal.x), _mm_set1_ps(node.rep_normal.y),
-                                  _mm_set1_ps(node.rep_normal.z)};
-            cosine = _mm_max_ps(zero, _mm_xor_ps(dot(nl, wi), _mm_set1_ps(-0.f)));
+            const V nl[3] = {O::set1(node.rep_normal.x), O::set1(node.rep_normal.y), O::set1(node.rep_normal.z)};
+            cosine = O::max(zero, O::flip(dot(nl, wi), O::set1(-0.f)));
         }
-        geometric = _mm_div_ps(cosine, _mm_max_ps(dist2, _mm_set1_ps(sp.min_distance2)));
-        lit = _mm_and_ps(_mm_cmpgt_ps(dist, zero), _mm_cmpgt_ps(geometric, zero));
+        geometric = O::div(cosine, O::max(dist2, O::set1(sp.min_distance2)));
+        lit = O::both(O::gt(dist, zero), O::gt(geometric, zero));
     }
     // material_term() (its diffuse part, then a glossy receiver's lobe), times G.
-    const __m128 n[3] = {src.field(kNormalX),
-                         src.field(kNormalX + 1),
-                         src.field(kNormalX + 2)};
-    const __m128 cos_i = dot(n, wi), facing = _mm_cmpgt_ps(cos_i, zero);
-    const __m128 s = _mm_div_ps(cos_i, _mm_set1_ps(kPi));
-    const __m128 kd[3] = {src.field(kDiffuseX),
-                          src.field(kDiffuseX + 1),
-                          src.field(kDiffuseX + 2)};
-    __m128 term[3] = {mul(kd[0], s), mul(kd[1], s), mul(kd[2], s)};
+    V n[3], kd[3];
+    fields(kNormalX, n);
+    fields(kDiffuseX, kd);
+    const V cos_i = dot(n, wi), facing = O::gt(cos_i, zero);
+    const V s = O::div(cos_i, O::set1(kPi));
+    V term[3] = {O::mul(kd[0], s), O::mul(kd[1], s), O::mul(kd[2], s)};
     if constexpr (Source::kGlossy) {
         if (glossy) add_lobes(src.r, wi, n, cos_i, lit, facing, term);
     }
     for (int c = 0; c < 3; ++c)
-        _mm_storeu_ps(out.mg[c], select(lit, mul(select(facing, term[c], zero), geometric), zero));
+        O::store(out.mg[c], O::select(lit, O::mul(O::select(facing, term[c], zero), geometric), zero));
     // shadow_ray(): toward a directional representative p itself, unbounded
     if (directional) {
-        for (int c = 0; c < 3; ++c) _mm_storeu_ps(out.dir[c], p[c]);
-        _mm_storeu_ps(out.tfar, _mm_set1_ps(INFINITY));
+        for (int c = 0; c < 3; ++c) O::store(out.dir[c], p[c]);
+        O::store(out.tfar, O::set1(INFINITY));
         return;
     }
-    const __m128 e[3] = {_mm_sub_ps(p[0], src.field(kOriginX)),
-                         _mm_sub_ps(p[1], src.field(kOriginX + 1)),
-                         _mm_sub_ps(p[2], src.field(kOriginX + 2))};
-    const __m128 len = _mm_sqrt_ps(dot(e, e)), rinv = _mm_div_ps(one, len), away = _mm_cmpgt_ps(len, zero);
-    const __m128 fallback[3] = {zero, zero, one};
-    for (int c = 0; c < 3; ++c) _mm_storeu_ps(out.dir[c], select(away, mul(e[c], rinv), fallback[c]));
-    _mm_storeu_ps(out.tfar, _mm_max_ps(zero, _mm_sub_ps(len, _mm_set1_ps(ray_offset))));
+    V e[3];
+    fields(kOriginX, e);
+    for (int c = 0; c < 3; ++c) e[c] = O::sub(p[c], e[c]);
+    const V len = O::sqrt(dot(e, e)), rinv = O::div(one, len), away = O::gt(len, zero);
+    const V fallback[3] = {zero, zero, one};
+    for (int c = 0; c < 3; ++c) O::store(out.dir[c], O::select(away, O::mul(e[c], rinv), fallback[c]));
+    O::store(out.tfar, O::max(zero, O::sub(len, O::set1(ray_offset))));
 }
 
+template <typename Source>
+inline void shade4_lanes(const Source& src, const Node& node, const ShadingParams& sp, float ray_offset, bool glossy,
+                         Shading4& out) {
+    shade_lanes<Lanes4>(src, node, sp, ray_offset, glossy, out);
+}
 
 }  // namespace clc
 #endif

@@ -275,9 +275,9 @@ def test_the_coherence_tests_shortcuts_answer_as_the_bound_does():
 def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offset):
     """A coherent block shades the refined cluster's representative at four points at a time
     (shade4: SSE lanes, from the receivers or, for diffuse points, from the block's rows of
-    their fields). M*G, the ray direction and tfar must be the floats that contribution()
-    and shadow_ray() give point by point, for every kind of VPL,
-    lit and unlit, behind an oriented VPL, inside the singularity clamp, for a point at the
+    their fields, in eight AVX lanes in the x86-64-v3 build). M*G, the ray direction and tfar
+    must be the floats that contribution() and shadow_ray() give point by point, for every
+    kind of VPL, lit and unlit, behind an oriented VPL, inside the singularity clamp, for a point at the
     representative itself (no direction: unlit; with no ray offset, the ray's fallback
     direction), and for diffuse, glossy and mixed fours (exponents 1 to 1000, coloured and
     one-channel specular, views away from the normal)."""
@@ -320,11 +320,11 @@ def test_a_blocks_shading_in_lanes_is_that_of_each_point(min_distance2, ray_offs
         for node in range(nodes):
             got = tile._shade4_each_way(four, node)
             for name in ("mg", "dir", "tfar"):
-                lanes, scalar, rows = got[name]
-                assert lanes.tobytes() == scalar.tobytes(), (
-                    f"points {four}, node {node}: {name} in lanes\n{lanes}\npoint by point\n{scalar}")
-                assert rows.tobytes() == scalar.tobytes(), (
-                    f"points {four}, node {node}: {name} from a block's rows\n{rows}\npoint by point\n{scalar}")
+                scalar = got[name][1]
+                for way, lanes in zip(("in lanes", "from a block's rows", "from the rows in 8 lanes"),
+                                      got[name][[0, 2, 3]]):
+                    assert lanes.tobytes() == scalar.tobytes(), (
+                        f"points {four}, node {node}: {name} {way}\n{lanes}\npoint by point\n{scalar}")
             lit += int((got["mg"][1].max(axis=1) > 0).sum())
             unlit += int((got["mg"][1].max(axis=1) == 0).sum())
     assert lit > 1000 and unlit > 1000, (lit, unlit)
