@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <map>
 #include <stdexcept>
 #include <string>
@@ -679,19 +680,42 @@ void CoherentTile::consume(Block& b, const uint8_t* occluded) {
     const int64_t* ray = b.ray.data();
     for (const InFlight& r : b.pending) {
         const Vec3 i_other = cuts_.forest()[r.other].intensity;
-        for (std::size_t k = 0; k < n; ++k) {
-            if (ray[k] < 0) continue;  // nothing to see: its estimate is 0
-            Vec3& other = b.mgv[r.other_slot * n + k];
+        Vec3* mgv = &b.mgv[r.other_slot * n];
+        const auto one = [&](std::size_t k) {
+            if (ray[k] < 0) return;  // nothing to see: its estimate is 0
             if (occluded[ray[k]]) {
-                other = {0.f, 0.f, 0.f};
-                continue;
+                mgv[k] = {0.f, 0.f, 0.f};
+                return;
             }
-            const Vec3 est = other * i_other;
+            const Vec3 est = mgv[k] * i_other;
             double* L = &b.L[3 * k];
             L[0] += est.x;
             L[1] += est.y;
             L[2] += est.z;
+        };
+        std::size_t k = 0;
+#ifdef CLC_SSE2
+        // Four lit points whose rays are consecutive (push4's): their answers in one load, then
+        // as shade() does, an occluded point's M*G 0 and its estimate + 0 (x + 0 is x).
+        const Four3 i_four = repeat(i_other);
+        for (; k + 4 <= n; k += 4) {
+            if (ray[k] < 0 || ray[k + 3] != ray[k] + 3) {
+                for (std::size_t q = k; q < k + 4; ++q) one(q);
+                continue;
+            }
+            int32_t answers;
+            std::memcpy(&answers, occluded + ray[k], 4);
+            const __m128i bytes = _mm_cvtsi32_si128(answers), z = _mm_setzero_si128();
+            const __m128 seen = _mm_castsi128_ps(_mm_cmpeq_epi32(_mm_unpacklo_epi16(_mm_unpacklo_epi8(bytes, z), z), z));
+            const Four3 keep = interleave(seen, seen, seen);
+            Four3 mg = load_four(mgv + k);
+            for (int c = 0; c < 3; ++c) _mm_storeu_ps(&mgv[k].x + 4 * c, mg.v[c] = _mm_and_ps(keep.v[c], mg.v[c]));
+            const Four3 est = mg * i_four;
+            double* L = &b.L[3 * k];
+            for (int c = 0; c < 6; ++c) _mm_storeu_pd(L + 2 * c, _mm_add_pd(_mm_loadu_pd(L + 2 * c), wide(est, c)));
         }
+#endif
+        for (; k < n; ++k) one(k);
         ray += n;
     }
 }
