@@ -34,6 +34,13 @@ constexpr float kAheadMargin = 1.f + 1e-5f;
 int64_t quarter_side(int64_t side) { return (side + 1) / 2; }
 
 #ifdef CLC_SSE2
+// A lambda GCC would otherwise make a function of (its calls' state through memory).
+#if defined(__GNUC__) || defined(__clang__)
+#define CLC_INLINE_LAMBDA __attribute__((always_inline))
+#else
+#define CLC_INLINE_LAMBDA
+#endif
+
 // Four points' RGB values, contiguous (x0 y0 z0 x1 | y1 z1 x2 y2 | z2 x3 y3 z3), as three
 // lanes of floats; a factor of every point's channels repeats in them as `repeat` makes it.
 struct Four3 {
@@ -542,7 +549,7 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const float* origin = b.fields.empty() ? nullptr : &b.fields[kOriginX * n];  // (3, n)
     // Points k..k+3, their representative's M*G, ray directions and tfar in lanes (`s`, from
     // lane j0 on).
-    const auto group = [&](std::size_t k, const auto& s, int j0) __attribute__((always_inline)) {
+    const auto group = [&](std::size_t k, const auto& s, int j0) CLC_INLINE_LAMBDA {
         // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
         __m128 mg[3], own[3];
         for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(s.mg[c] + j0);
