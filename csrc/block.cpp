@@ -703,7 +703,8 @@ void CoherentTile::consume(Block& b, const uint8_t* occluded) {
         std::size_t k = 0;
 #ifdef CLC_SSE2
         // Four lit points whose rays are consecutive (push4's): their answers in one load, then
-        // as shade() does, an occluded point's M*G 0 and its estimate + 0 (x + 0 is x).
+        // as shade() does, an occluded point's M*G 0 and its estimate + 0 (x + 0 is x). A
+        // refinement's rays increase with k, so ray[k + 3] == ray[k] + 3 means all four are lit.
         const Four3 i_four = repeat(i_other);
         for (; k + 4 <= n; k += 4) {
             if (ray[k] < 0 || ray[k + 3] != ray[k] + 3) {

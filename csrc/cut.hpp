@@ -142,14 +142,16 @@ inline Vec3 contribution(const Receiver& r, const Node& node, const ShadingParam
     return material_term(r.mat, r.n.axis(), s.wi, r.wo, r.nv) * s.geometric;
 }
 
-// One node's representative at four receivers: M * G (per unit intensity, unoccluded) and
+// One node's representative at W receivers: M * G (per unit intensity, unoccluded) and
 // the shadow ray toward it (direction and tfar; its origin is the receiver's), channel by
 // channel across the receivers: a coherent block refines one cluster for all its points.
-struct Shading4 {
-    float mg[3][4], dir[3][4], tfar[4];
+template <int W>
+struct ShadingLanes {
+    float mg[3][W], dir[3][W], tfar[W];
     Vec3 mg_of(int j) const { return {mg[0][j], mg[1][j], mg[2][j]}; }
     Vec3 dir_of(int j) const { return {dir[0][j], dir[1][j], dir[2][j]}; }
 };
+using Shading4 = ShadingLanes<4>;
 // The same floats as contribution() and shadow_ray() of each receiver (shade4_one_by_one):
 // in SSE lanes (a glossy receiver's lobe too, its power one receiver at a time; `diffuse`:
 // none is glossy), one receiver at a time where there are none.

@@ -142,12 +142,6 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
     for (int c = 0; c < 3; ++c) term[c] = O::select(lobe_lanes, O::add(term[c], O::mul(ks[c], spec)), term[c]);
 }
 
-// One node's representative at W receivers (Shading4 for W = 4).
-template <int W>
-struct ShadingLanes {
-    float mg[3][W], dir[3][W], tfar[W];
-};
-
 // shade4() in lanes: contribution() and shadow_ray() with the same operations in the same
 // order, receiver j in lane j, and their branches as masks; where `glossy` (some receiver
 // is: four receivers only), material_term()'s lobe too, its power one lit glossy receiver at
