@@ -774,9 +774,8 @@ void LightcutsTile::radiance(double* out) const {
 }
 
 // Both error maps in one pass: each point's own clusters first, then the shared clusters it has
-// not taken, cluster by cluster over the view's points (a cluster's estimates are contiguous
-// there, a point's are a block's size apart), adding to each point's sums in the order of
-// its clusters as a pass point by point would.
+// not taken, view by view (a view's estimates read while in cache), adding to each point's
+// sums in the order of its clusters as a pass point by point would.
 namespace {
 
 // A view's estimates were written in its block's phase and are cold by now, and the loop over
@@ -817,20 +816,35 @@ void LightcutsTile::errors(double* bound, float* largest) const {
         if (shared_left(st) > 0) views.push_back(st.shared.get());
     std::sort(views.begin(), views.end(), std::less<const SharedCut*>());  // (< does not order unrelated pointers)
     views.erase(std::unique(views.begin(), views.end()), views.end());
+    // A view's points one by one, each point's sums kept in registers over its clusters (a
+    // pass cluster by cluster loaded and stored them, and tested every point, for each
+    // cluster), from a table of what the clusters share.
+    struct Terms {
+        Vec3 intensity, upper;
+        float y_upper;
+        uint32_t slot;
+    };
+    std::vector<Terms> terms;
     for (const SharedCut* view : views) {
         prefetch(view->mgv.data(), view->mgv.size() * sizeof(Vec3));
-        for (uint32_t j = 0; j < view->clusters.size(); ++j) {
-            const SharedCut::Cluster& c = view->clusters[j];
-            const Vec3 intensity = forest_[c.node].intensity;
-            const float y_upper = luminance(c.upper);
-            for (uint32_t k = 0; k < view->points; ++k) {
-                const uint32_t i = view->point[k];
-                const PointState& st = state_[i];
-                if (st.shared.get() != view || st.next > j) continue;  // taken, or no longer shared
-                const Vec3 est = view->mgv_of(c, k) * intensity;
-                add_error(bound + 3 * i, est, c.upper);
-                largest[i] = fmax(largest[i], error_key(luminance(est), y_upper));
+        terms.clear();
+        for (const SharedCut::Cluster& c : view->clusters)
+            terms.push_back({forest_[c.node].intensity, c.upper, luminance(c.upper), c.slot});
+        const std::size_t n = view->points;
+        for (uint32_t k = 0; k < n; ++k) {
+            const uint32_t i = view->point[k];
+            const PointState& st = state_[i];
+            if (st.shared.get() != view) continue;  // no longer shared
+            double e[3] = {bound[3 * i], bound[3 * i + 1], bound[3 * i + 2]};
+            float worst = largest[i];
+            for (std::size_t j = st.next; j < terms.size(); ++j) {
+                const Terms& t = terms[j];
+                const Vec3 est = view->mgv[t.slot * n + k] * t.intensity;
+                add_error(e, est, t.upper);
+                worst = fmax(worst, error_key(luminance(est), t.y_upper));
             }
+            std::copy(e, e + 3, bound + 3 * i);
+            largest[i] = worst;
         }
     }
 }

@@ -265,8 +265,8 @@ public:
     // (n, 3) sum over the cut of max(L^, U - L^) per channel, and (n,) the luminance error
     // of the worst cluster left.
     void errors(double* bound, float* largest) const;
-    // The same point by point, as errors() was before it read shared cuts cluster by cluster:
-    // its reference, for the tests.
+    // The same point by point over the tile, as errors() was before it read shared cuts view
+    // by view: its reference, for the tests.
     void errors_point_by_point(double* bound, float* largest) const;
     void cut_size(int32_t* out) const;            // (n,)
     void threshold(float* out) const;             // (n,) T at the final estimate

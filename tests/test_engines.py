@@ -382,9 +382,9 @@ ERROR_MAP_TILES = [
 def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(engine, case, occluded):
     """result() sums a point's errors over its own clusters as the point finishes (a point
     finished in its block: as the block leaves it), then over the shared cut of its block
-    that it has not taken, cluster by cluster over the block's points. Point by point at the
-    end (its reference) must give the same floats: a cluster counted twice, or one skipped,
-    did not fail the oracle, which checks Coherent's maps from below only."""
+    that it has not taken, view by view (a view: its block's shared cut). Point by point over
+    the tile at the end (its reference) must give the same floats: a cluster counted twice,
+    or one skipped, did not fail the oracle, which checks Coherent's maps from below only."""
     settings = {"min_points": 10} if engine == "coherent" else {}
     tile = busy_tile(engine, **case, **settings)
     rng = np.random.default_rng(case["seed"])
