@@ -11,6 +11,7 @@ scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its nex
 (they must agree within the threshold on 99% of the pixels).
 
     python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
+    python benchmarks/paper_tables.py --repeat 3         # each time the fastest of 3 (a single run's ratio: ±5%)
     python benchmarks/paper_tables.py cornell-direct --width 320 --height 240
     python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell-direct and shirley6
 
@@ -38,10 +39,17 @@ SIDES = (16, 8, 4, 2)
 QUICK = {"scenes": ["cornell-direct", "shirley6"], "width": 64, "height": 48}
 
 
-def measure(name: str, width: int, height: int, block: int, workers: int) -> dict:
-    lc = render(fresh(name, width, height), method="lightcuts", workers=workers)
-    scene = fresh(name, width, height)
-    coh = render(scene, method="coherent", block=block, workers=workers)
+def fastest(a, b):
+    """The faster of two renders (``a`` may be None)."""
+    return b if a is None or b.stats["time_total_s"] < a.stats["time_total_s"] else a
+
+
+def measure(name: str, width: int, height: int, block: int, workers: int, repeat: int = 1) -> dict:
+    lc = coh = None
+    for _ in range(repeat):  # the two methods in turn: a slow spell of the machine falls on both
+        lc = fastest(lc, render(fresh(name, width, height), method="lightcuts", workers=workers))
+        scene = fresh(name, width, height)
+        coh = fastest(coh, render(scene, method="coherent", block=block, workers=workers))
     if coh.stats["adaptation_luminance"] != lc.stats["adaptation_luminance"]:  # seeded: the same pre-pass
         raise AssertionError(f"{name}: the two renders' L_a differ, so do their thresholds")
     # Table II's optimal shares need every pixel's refinements: tracked in a third render,
@@ -83,7 +91,7 @@ def write(rows: list[dict], args) -> None:
             w.writerows(rows)
     setting = (f"{args.width}x{args.height}, error 2%, max cut 1000, {args.block}x{args.block} initial blocks, "
                f"{args.workers} thread(s), the core's {_core.build} build; times are wall seconds of the render "
-               f"(scene and VPLs excluded).")
+               f"(scene and VPLs excluded)" + (f", the fastest of {args.repeat} of each." if args.repeat > 1 else "."))
     t1 = [f"Table I. {setting}", "",
           "| scene | polygons | lights | LC cut | LC time (s) | Coh. cut | Coh. time (s) | cut | time | LC estimate | LC error | LC rest | rays/s LC | rays/s Coh. | MB/block |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -114,10 +122,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--height", type=int, help="default 480 (--quick: 48)")
     p.add_argument("--block", type=int, default=16)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--repeat", type=int, default=1,
+                   help="render each scene k times by each method, in turn, and keep the fastest of each")
     p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell-direct and shirley6")
     p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error(f"--repeat must be >= 1, got {args.repeat}")
     args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
     args.width = args.width or (QUICK["width"] if args.quick else 640)
     args.height = args.height or (QUICK["height"] if args.quick else 480)
@@ -125,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     with tqdm(args.scenes, desc="paper tables", unit="scene", disable=args.quiet) as bar:
         for name in bar:
             bar.set_postfix_str(name, refresh=True)
-            rows.append(measure(name, args.width, args.height, args.block, args.workers))
+            rows.append(measure(name, args.width, args.height, args.block, args.workers, args.repeat))
             r = rows[-1]
             bar.write(f"{name:22s} LC cut {r['lc_cut']:6.1f} {r['lc_time_s']:6.1f} s | Coh cut {r['coh_cut']:6.1f} "
                       f"{r['coh_time_s']:6.1f} s | ratio {r['time_ratio']:.2f}")
