@@ -14,6 +14,7 @@ import pytest
 
 from coherent_lightcuts import color, load_scene, render
 from coherent_lightcuts.render import estimate_adaptation_luminance
+from coherent_lightcuts.visibility import Tracer
 from oracle import Pipeline, check_cuts
 
 SCENE = """
@@ -120,3 +121,25 @@ def test_the_adaptation_luminance_is_the_log_average_of_brute_force(scene):
     sparse = estimate_adaptation_luminance(points, materials, vpls, tracer, offset, seed)
     assert 0.5 * exact < sparse < 2 * exact, (sparse, exact)
     assert render(scene, "lightcuts", workers=1, **SIZE).stats["adaptation_luminance"] == sparse
+
+
+def test_the_pre_pass_stops_growing_with_the_image(scene, monkeypatch):
+    """One point in ``stride``, but at most ``max_points``: the pre-pass traces at most
+    max_points x samples rays, whatever the image's size."""
+    points, materials, vpls, tracer, offset, seed = _prepass(scene)
+    traced = []
+    occluded = Tracer.occluded
+
+    def counting(self, origins, directions, tfar):
+        traced.append(len(tfar))
+        return occluded(self, origins, directions, tfar)
+
+    monkeypatch.setattr(Tracer, "occluded", counting)
+    samples = 16
+    capped = estimate_adaptation_luminance(points, materials, vpls, tracer, offset, seed, stride=1, samples=samples,
+                                           max_points=50)
+    assert 0 < sum(traced) <= 50 * samples
+    traced.clear()
+    full = estimate_adaptation_luminance(points, materials, vpls, tracer, offset, seed, stride=1, samples=samples)
+    assert len(points) > 50 and sum(traced) > 50 * samples  # (below the default cap: every point)
+    assert capped != full

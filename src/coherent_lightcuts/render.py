@@ -302,20 +302,25 @@ def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
 
 def estimate_adaptation_luminance(points: GatherPoints, materials: dict, vpls: VPLSet, tracer: Tracer,
                                   ray_offset: float, seed: int, stride: int = 64, samples: int = 256,
-                                  min_distance: float = 0.0) -> float:
+                                  min_distance: float = 0.0, max_points: int = 2048) -> float:
     """Log-average luminance of a sparse, unbiased pre-pass (the image's L_a).
 
-    One gather point in ``stride``, drawn at random over the whole image (a regular stride
-    in raster order would see one column when the width divides it), sums ``samples`` VPLs
-    drawn uniformly, scaled by N/samples; points whose estimate is 0 are left out of the
-    log-average. Seeded: the same scene and seed give the same L_a.
+    One gather point in ``stride``, at most ``max_points``, drawn at random over the whole
+    image (a regular stride in raster order would see one column when the width divides
+    it), sums ``samples`` VPLs drawn uniformly, scaled by N/samples; points whose estimate
+    is 0 are left out of the log-average. Seeded: the same scene and seed give the same L_a.
+
+    The cap keeps the pre-pass from growing with the image: 4,800 points at 640x480 cost
+    ~3% of a Coherent render (0.05-0.12 s; 0.03-0.05 s at 2,048), for an L_a whose spread
+    over seeds is 1-3%, against 2% at 2,048 points (conference-diffuse and cornell-direct,
+    8 seeds; 1,200 points, 320x240's: 4%).
     """
     from .reference import brute_force
 
     if len(points) == 0:
         return 0.0
     rng = np.random.default_rng([seed, 0x1A])
-    count = max(1, min(len(points), -(-len(points) // stride)))
+    count = max(1, min(len(points), -(-len(points) // stride), max_points))
     sparse = points.subset(np.sort(rng.choice(len(points), size=count, replace=False)))
     k = min(samples, len(vpls))
     pick = np.sort(rng.choice(len(vpls), size=k, replace=False))
