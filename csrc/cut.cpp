@@ -818,30 +818,28 @@ void LightcutsTile::errors(double* bound, float* largest) const {
     views.erase(std::unique(views.begin(), views.end()), views.end());
     // A view's points one by one, each point's sums kept in registers over its clusters (a
     // pass cluster by cluster loaded and stored them, and tested every point, for each
-    // cluster), from a table of what the clusters share.
+    // cluster), with what every point reads of cluster j in terms[j].
     struct Terms {
-        Vec3 intensity, upper;
+        Vec3 intensity;
         float y_upper;
-        uint32_t slot;
     };
     std::vector<Terms> terms;
     for (const SharedCut* view : views) {
         prefetch(view->mgv.data(), view->mgv.size() * sizeof(Vec3));
         terms.clear();
         for (const SharedCut::Cluster& c : view->clusters)
-            terms.push_back({forest_[c.node].intensity, c.upper, luminance(c.upper), c.slot});
-        const std::size_t n = view->points;
-        for (uint32_t k = 0; k < n; ++k) {
+            terms.push_back({forest_[c.node].intensity, luminance(c.upper)});
+        for (uint32_t k = 0; k < view->points; ++k) {
             const uint32_t i = view->point[k];
             const PointState& st = state_[i];
             if (st.shared.get() != view) continue;  // no longer shared
             double e[3] = {bound[3 * i], bound[3 * i + 1], bound[3 * i + 2]};
             float worst = largest[i];
             for (std::size_t j = st.next; j < terms.size(); ++j) {
-                const Terms& t = terms[j];
-                const Vec3 est = view->mgv[t.slot * n + k] * t.intensity;
-                add_error(e, est, t.upper);
-                worst = fmax(worst, error_key(luminance(est), t.y_upper));
+                const SharedCut::Cluster& c = view->clusters[j];
+                const Vec3 est = view->mgv_of(c, k) * terms[j].intensity;
+                add_error(e, est, c.upper);
+                worst = fmax(worst, error_key(luminance(est), terms[j].y_upper));
             }
             std::copy(e, e + 3, bound + 3 * i);
             largest[i] = worst;
