@@ -18,6 +18,18 @@ def test_luminance_weights_are_colour_sciences_bit_for_bit():
     assert abs(color.luminance_weights().sum() - 1.0) < 1e-12  # white has luminance 1
 
 
+
+def test_luminance_rounds_each_pixel_alike_whatever_the_image_around_it():
+    # An image's luminance and that of one of its pixels (verify, the maps) must agree to the
+    # bit: OpenBLAS's `@` rounds a large array with FMA and a small one without.
+    rng = np.random.default_rng(5)
+    rgb = rng.random((100_000, 3)) * 10.0 ** rng.integers(-3, 4, size=(100_000, 1))
+    whole = color.luminance(rgb)
+    alone = np.array([color.luminance(rgb[i]) for i in range(0, 100_000, 97)])
+    assert whole[::97].tobytes() == alone.tobytes()
+    exact = rgb.astype(np.longdouble) @ color.luminance_weights().astype(np.longdouble)
+    assert np.all(np.abs(whole - exact) <= 4 * np.finfo(np.float64).eps * whole)
+
 SCENE = """
 [camera]
 position = [0, -2, 2]

@@ -514,6 +514,23 @@ def test_is_rotation_takes_rotations_within_the_tolerance_only():
     assert not shapes.is_rotation(np.zeros((3, 3)))
 
 
+
+def test_row_times_rounds_each_row_alike_whatever_the_rows_around_it():
+    # Placements and environment lookups go through row_times: a row's result must not
+    # depend on how many rows share the call (OpenBLAS's `@` rounds large arrays with FMA,
+    # small ones without), and must be the product to the last bits.
+    from coherent_lightcuts import shapes
+
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(100_000, 3)) * 10.0 ** rng.integers(-3, 4, size=(100_000, 1))
+    m = shapes.rotation_matrix([10.0, -35.0, 120.0]) * 1.7
+    whole = shapes.row_times(rows, m)
+    alone = np.concatenate([shapes.row_times(rows[i:i + 1], m) for i in range(0, 100_000, 97)])
+    assert whole[::97].tobytes() == alone.tobytes()
+    exact = np.einsum("ij,jk->ik", rows.astype(np.longdouble), m.astype(np.longdouble))
+    scale = np.abs(rows) @ np.abs(m)  # the terms' size: the rounding is relative to it
+    assert np.all(np.abs(whole - exact) <= 4 * np.finfo(np.float64).eps * scale)
+
 def test_good_envmap_loads(tmp_path):
     from coherent_lightcuts import film
 

@@ -52,8 +52,9 @@ def xyz_to_rgb(xyz) -> np.ndarray:
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Luminance of (..., 3) linear RGB."""
-    return np.asarray(rgb, dtype=np.float64) @ luminance_weights()
+    """Luminance of (..., 3) linear RGB (each row rounded alike, without BLAS: see
+    ``shapes.row_times``)."""
+    return np.einsum("...j,j->...", np.asarray(rgb, dtype=np.float64), luminance_weights())
 
 
 def _spectral_distribution(wavelengths_nm, values, name: str):

@@ -18,6 +18,7 @@ from . import tolerances
 from .data import builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
 from .derived import DerivedCache
 from .errors import SceneError
+from .shapes import row_times
 
 METHODS = ("brute", "lightcuts", "coherent")
 
@@ -115,15 +116,15 @@ class EnvironmentMap:
         theta = (np.arange(h) + 0.5) * np.pi / h
         u = (np.arange(w) + 0.5) / w
         tt, uu = np.meshgrid(theta, u, indexing="ij")
-        dirs = _latlong_to_map(tt, uu, self.layout) @ self.rotation.T
+        dirs = row_times(_latlong_to_map(tt, uu, self.layout).reshape(-1, 3), self.rotation.T)
         # Exact solid angle of each texel: dphi * (cos theta0 - cos theta1).
         band = (2 * np.pi / w) * (np.cos(np.arange(h) * np.pi / h) - np.cos(np.arange(1, h + 1) * np.pi / h))
-        return dirs.reshape(-1, 3), np.repeat(band, w)
+        return dirs, np.repeat(band, w)
 
     def lookup(self, directions: np.ndarray) -> np.ndarray:
         """Radiance (n, 3) float32 seen along world directions (n, 3) (nearest texel)."""
         h, w = self.radiance.shape[:2]
-        local = np.asarray(directions, dtype=np.float64) @ self.rotation  # world -> map
+        local = row_times(directions, self.rotation)  # world -> map
         theta, u = _map_to_latlong(local, self.layout)
         row = np.clip((theta / np.pi * h).astype(np.int64), 0, h - 1)
         col = np.clip((u * w).astype(np.int64), 0, w - 1)

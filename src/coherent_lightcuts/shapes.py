@@ -61,15 +61,24 @@ def is_rotation(m: np.ndarray) -> bool:
     return bool(np.allclose(m.T @ m, np.eye(3), atol=tolerances.ROTATION) and np.linalg.det(m) > 0)
 
 
+def row_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``rows (n, 3) @ matrix (3, k)`` in float64, each row on its own.
+
+    Not ``@``: NumPy hands a large (n, 3) @ (3, 3) to OpenBLAS, whose threads then spin for
+    ~0.2 s on the cores a render's threads and embree's BVH build need, and whose rounding
+    of a row depends on n. ``einsum`` rounds each row alike and starts no thread."""
+    return np.einsum("ij,jk->ik", np.asarray(rows, dtype=np.float64), np.asarray(matrix, dtype=np.float64))
+
+
 def apply_matrix(vertices: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """Vertices (v, 3) through the affine (4, 4) ``matrix`` (row-major, last row 0 0 0 1)."""
     m = np.asarray(matrix, dtype=np.float64)
-    return np.asarray(vertices, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]
+    return row_times(vertices, m[:3, :3].T) + m[:3, 3]
 
 
 def transform(vertices: np.ndarray, scale=1.0, rotate_deg=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)):
     """Scale (scalar or per axis), then rotate, then translate."""
     placed = np.asarray(vertices, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
-    if np.any(np.asarray(rotate_deg) != 0):  # no rotation, no matrix product (BLAS's threads
-        placed = placed @ rotation_matrix(rotate_deg).T  # start slowly on a busy machine)
+    if np.any(np.asarray(rotate_deg) != 0):
+        placed = row_times(placed, rotation_matrix(rotate_deg).T)
     return placed + np.asarray(translate, dtype=np.float64)
