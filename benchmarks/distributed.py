@@ -149,6 +149,7 @@ def main(argv: list[str] | None = None) -> None:
 
     scene = load_scene(name, data_dir=args.data_dir)
     scene.vpls(args.seed)  # outside the timings, as scene loading
+    scene._derived.forget("tracer")  # which indirect VPLs are traced through: the first render builds it
     runs = {"local 1 thread, first": timed(lambda: render(scene, workers=1, **settings))}
     runs["local 1 thread"] = timed(lambda: render(scene, workers=1, **settings))
     runs["local 2 threads"] = timed(lambda: render(scene, workers=2, **settings))

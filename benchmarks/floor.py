@@ -167,6 +167,7 @@ def fresh(name: str, width: int, height: int):
     tracer, trees, gather points and L_a for its next render, which would then skip them)."""
     scene = load_scene(name).with_resolution(width, height)
     scene.vpls()  # outside the timings (as scene loading)
+    scene._derived.forget("tracer")  # which indirect VPLs are traced through: the render builds its own
     return scene
 
 

@@ -164,6 +164,7 @@ def measure(name: str, width: int, height: int, errors, blocks, workers: int, se
         scene keeps them for its next render)."""
         loaded = load_scene(name, data_dir=data_dir).with_resolution(width, height)
         loaded.vpls(seed=seed)
+        loaded._derived.forget("tracer")  # which indirect VPLs are traced through
         return loaded
 
     scene = fresh()

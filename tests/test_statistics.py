@@ -138,6 +138,24 @@ def _block_counts(pipe, cuts, block):
     return least, len(np.unique(members[engine & glossy])), counts[counts >= 10].max()
 
 
+
+def test_a_benchmarks_fresh_scene_leaves_each_render_its_own_bvh(tmp_path):
+    """benchmarks/floor.py's fresh(): VPLs generated outside the timings, nothing else. Indirect
+    VPLs are traced through the scene's tracer; had fresh() kept it, the renders of such a
+    scene (cornell, conference-diffuse-gi in Table I) would skip the BVH the others pay for."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "floor_benchmark", Path(__file__).resolve().parents[1] / "benchmarks" / "floor.py")
+    floor = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(floor)
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE + "\n[render]\nindirect_vpls = 40\n")
+    scene = floor.fresh(str(path), 16, 12)
+    assert scene.vpls().counts()["indirect"] > 0
+    assert render(scene, "lightcuts", workers=1).stats["reused"]["tracer"] is False
+
 def test_reused_says_what_came_from_the_scenes_earlier_renders(tmp_path):
     """stats["reused"]: nothing on a scene's first render, everything on the same render
     again; another resolution keeps the tracer and trees but traces its own camera rays

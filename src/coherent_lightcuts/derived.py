@@ -36,6 +36,11 @@ class DerivedCache:
                 table.popitem(last=False)
             return value, False
 
+    def forget(self, kind: str) -> None:
+        """Drop every value of ``kind`` (a benchmark's render then builds its own)."""
+        with self._lock:
+            self._tables.pop(kind, None)
+
     def clear(self) -> None:
         with self._lock:
             self._tables.clear()
