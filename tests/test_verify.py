@@ -8,6 +8,8 @@ many draws, and be no wider than the spread of the sample requires.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import stats as scistats
@@ -164,3 +166,15 @@ def test_bad_verify_is_a_value_error_naming_it(value):
 def test_brute_force_is_not_verified_against_itself():
     with pytest.raises(ValueError, match="verify.*brute"):
         render(load_scene("cornell-direct").with_resolution(8, 6), "brute", verify=10, workers=1)
+
+
+def test_a_render_without_gather_points_reports_no_figure():
+    # Every camera ray misses: no pixel to measure, so no figure (a mean of 0.00% would claim
+    # a measurement), and the summary says why.
+    scene = load_scene("cornell-direct").with_resolution(8, 6)
+    cam = scene.camera
+    away = replace(cam, look_at=2 * cam.position - cam.look_at)  # the box is behind the camera
+    result = render(replace(scene, camera=away), "lightcuts", verify=10, workers=1)
+    report = result.stats["verify"]
+    assert report["pixels"] == 0 and report["mean"] is None and report["over_error_ci"] == [None, None]
+    assert verify.summary_line(report).startswith("verified no pixel: no camera ray hits the scene")

@@ -30,7 +30,8 @@ accelerated (BCa) bootstrap for the mean (e is skewed, a long tail of few large 
 Student's t then covers too rarely at a hundred pixels), Wilson's score interval for the
 share over a, and the distribution-free interval of order statistics
 (``scipy.stats.quantile_test``) for the 99th percentile; an upper end the sample cannot
-give is None (JSON null). Stratification and drawing without replacement only reduce the
+give is None (JSON null), and so is every figure of a render without gather points (no
+camera ray hits the scene). Stratification and drawing without replacement only reduce the
 true spread, so the intervals err on the wide side (markedly only when the sample is a
 sizeable share of the image). When the sample is the whole image, the figures are exact
 and each interval is its figure.
@@ -106,9 +107,9 @@ def summarise(e: np.ndarray, error: float, population: int, rng: np.random.Gener
     (``rng``: the bootstrap's resampling)."""
     k = len(e)
     out = {"pixels": k}
-    if k == 0:
-        return {**out, "mean": 0.0, "mean_ci": [0.0, 0.0], "p50": 0.0, "p99": 0.0, "p99_ci": [0.0, 0.0],
-                "max": 0.0, "over_error": 0.0, "over_error_ci": [0.0, 0.0]}
+    if k == 0:  # no gather point (no camera ray hits the scene): nothing measured, no figure
+        return {**out, "mean": None, "mean_ci": [None, None], "p50": None, "p99": None, "p99_ci": [None, None],
+                "max": None, "over_error": None, "over_error_ci": [None, None]}
     over = int(np.count_nonzero(e > error))
     mean, p99 = float(np.mean(e)), float(np.percentile(e, 99))
     out.update(mean=mean, p50=float(np.percentile(e, 50)), p99=p99, max=float(np.max(e)), over_error=over / k)
@@ -161,6 +162,8 @@ def verification_report(points: GatherPoints, radiance: np.ndarray, materials: d
 def summary_line(report: dict) -> str:
     """One line for the command line: mean and p99 of e, and the share over a."""
     a = report["error"]
+    if report["pixels"] == 0:
+        return "verified no pixel: no camera ray hits the scene (every pixel is exact)"
     lo, hi = report["over_error_ci"]
     return (f"verified {report['pixels']:,} pixels against brute force: e mean {report['mean']:.2%}, "
             f"p99 {report['p99']:.2%}, {report['over_error']:.1%} over a = {a:.2%} "
