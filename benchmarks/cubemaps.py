@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import tempfile
 import time
 from pathlib import Path
 
@@ -104,9 +105,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--repeat", type=int, default=2, help="keep the fastest of this many runs of each")
     p.add_argument("--quick", action="store_true", help="a tiny run: conference at 48x36")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="print the table only")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="cubemaps-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     if args.quick:
         args.scenes, args.width, args.height, args.repeat = QUICK["scenes"], QUICK["width"], QUICK["height"], 1
     rows = [row for name in (args.scenes or SCENES) for row in measure(name, args.width, args.height, args.repeat,

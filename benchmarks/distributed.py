@@ -37,6 +37,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -138,9 +139,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="folder of external scene data")
     p.add_argument("--quick", action="store_true", help="cornell at 160x120")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="distributed-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     name = args.scene or (QUICK["scene"] if args.quick else "conference-diffuse-gi")
     width = args.width or (QUICK["width"] if args.quick else 640)
     height = args.height or (QUICK["height"] if args.quick else 480)

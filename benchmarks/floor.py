@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import tempfile
 import time
 from pathlib import Path
 
@@ -252,9 +253,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeat", type=int, default=1, help="keep the fastest of this many runs of each")
     p.add_argument("--stride", type=int, default=8, help="brute-force check on every stride-th pixel")
     p.add_argument("--quick", action="store_true", help="a tiny run: cornell-direct at 64x48")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="print the table only")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="floor-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
     args.sizes = args.sizes or (QUICK["sizes"] if args.quick else SIZES)
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())

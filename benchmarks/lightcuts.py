@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import tempfile
 import time
 from pathlib import Path
 
@@ -83,8 +84,12 @@ def main() -> None:
     p.add_argument("--stride", type=int, help="brute force on every stride-th pixel (default 8, --quick: 4)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell-direct and shirley6")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     args = p.parse_args()
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="lightcuts-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
     args.width = args.width or (QUICK["width"] if args.quick else 640)
     args.height = args.height or (QUICK["height"] if args.quick else 480)

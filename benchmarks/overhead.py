@@ -151,9 +151,13 @@ def main(argv=None) -> None:
     p.add_argument("scene", nargs="?", default="conference-diffuse")
     p.add_argument("--quick", action="store_true", help="cornell at small sizes (seconds)")
     p.add_argument("--repeat", type=int, default=3, help="keep the fastest of this many renders")
-    p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="(no progress bars to silence)")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="overhead-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     name = "cornell" if args.quick else args.scene
     large, small, cli_size = ((96, 72), (24, 18), (48, 36)) if args.quick else ((320, 240), (64, 48), (160, 120))
     repeat = 1 if args.quick else args.repeat

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -125,9 +126,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeat", type=int, default=1,
                    help="render each scene k times by each method, in turn, and keep the fastest of each")
     p.add_argument("--quick", action="store_true", help="a tiny run: 64x48, cornell-direct and shirley6")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="paper_tables-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     if args.repeat < 1:
         p.error(f"--repeat must be >= 1, got {args.repeat}")
     args.scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)

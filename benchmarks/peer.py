@@ -47,8 +47,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 # the trade-off study's accuracy, timing, options and output code
-from tradeoff import (Reference, best_of, log_ticks, read_csv, study_arguments, study_settings,  # noqa: E402
-                      write_csv)
+from tradeoff import (Reference, best_of, log_ticks, output_folder, read_csv, study_arguments,  # noqa: E402
+                      study_settings, write_csv)
 
 from coherent_lightcuts import color, load_scene, render  # noqa: E402
 from coherent_lightcuts.gather import camera_hits  # noqa: E402
@@ -261,6 +261,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--summary", type=Path, metavar="CSV",
                    help="render nothing: print the summary of a peer.csv and redraw its plots into --out")
     args = p.parse_args(argv)
+    args.out = output_folder(args, "peer")
     if args.summary:
         rows = read_csv(args.summary)
         args.out.mkdir(parents=True, exist_ok=True)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import tempfile
 import time
 from pathlib import Path
 
@@ -165,9 +166,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--size", default="320x240", help="WxH (default 320x240; --quick: 64x48)")
     p.add_argument("--repeat", type=int, default=3, help="keep the fastest of this many passes of each order")
     p.add_argument("--quick", action="store_true", help="a tiny run: cornell-direct at 64x48")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="print the table only")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="ray_order-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     scenes = args.scenes or (QUICK["scenes"] if args.quick else SCENES)
     width, height = ((QUICK["width"], QUICK["height"]) if args.quick and args.size == "320x240"
                      else (int(v) for v in args.size.lower().split("x")))

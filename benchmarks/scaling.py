@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import tempfile
 import time
 from pathlib import Path
 
@@ -131,9 +132,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="folder of external scene data")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="scaling-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     width = args.width or (QUICK["width"] if args.quick else 80)
     height = args.height or (QUICK["height"] if args.quick else 60)
     counts = sorted(args.counts or (QUICK["counts"] if args.quick else COUNTS))

@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -329,8 +330,18 @@ def study_arguments(p: argparse.ArgumentParser, scenes, quick: str, workers: str
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times, keep the fastest")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="folder of external scene data")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def output_folder(args, name: str) -> Path:
+    """``--out``; else benchmarks/results, or with ``--quick`` a new temporary folder (said)."""
+    if args.out is not None:
+        return args.out
+    out = Path(tempfile.mkdtemp(prefix=f"{name}-quick-")) if args.quick else RESULTS
+    print(f"writing to {out}")
+    return out
 
 
 def study_settings(args) -> tuple[int, int, tuple]:
@@ -348,6 +359,7 @@ def main(argv: list[str] | None = None) -> None:
     study_arguments(p, SCENES, quick="a tiny run: 64x48, errors 2%% and 8%%, blocks 8 and 16")
     p.add_argument("--blocks", type=int, nargs="+", help="initial block sides (default: 4 ... 64)")
     args = p.parse_args(argv)
+    args.out = output_folder(args, "tradeoff")
     width, height, errors = study_settings(args)
     blocks = args.blocks or (QUICK["blocks"] if args.quick else BLOCKS)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,7 @@ import argparse
 import csv
 import dataclasses
 import math
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -148,9 +149,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--quick", action="store_true", help="a tiny run: 32x24, up to 10 000 VPLs")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
+                   "a new temporary folder: a tiny run never replaces the committed figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path(tempfile.mkdtemp(prefix="vpl_convergence-quick-")) if args.quick else RESULTS
+        print(f"writing to {args.out}")
     width = args.width or (QUICK["width"] if args.quick else 64)
     height = args.height or (QUICK["height"] if args.quick else 48)
     counts = tuple(args.counts or (QUICK["counts"] if args.quick else COUNTS))
