@@ -889,3 +889,13 @@ def test_the_scene_box_is_computed_once_for_the_scene_and_its_resolutions(monkey
     assert not box.flags.writeable
     points = np.concatenate([scene.geometry.vertices] + [p.position[None] for p in scene.point_lights])
     np.testing.assert_array_equal(box, [points.min(axis=0), points.max(axis=0)])
+
+
+def test_the_scenes_box_holds_every_vertex_and_point_light(tmp_path):
+    # Scene.bounds (the ray offset's scale) from the box the loader keeps, against the
+    # coordinates themselves: a point light beyond the geometry widens it, on one axis.
+    lights = LIGHT + '[[lights]]\ntype = "point"\nposition = [0.5, -3, 0.25]\nintensity = 1.0\n'
+    scene = load_scene(write(tmp_path, scene_text(lights=lights)))
+    every = np.concatenate([scene.geometry.vertices, [p.position for p in scene.point_lights]])
+    assert scene.bounds.tobytes() == np.stack([every.min(axis=0), every.max(axis=0)]).tobytes()
+    assert scene.bounds[0, 1] == -3 and scene.bounds[1, 2] == 1

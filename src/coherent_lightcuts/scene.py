@@ -194,6 +194,7 @@ class Geometry:
     face_smooth: np.ndarray  # (f,) bool: interpolate vertex normals for shading
     face_emission: np.ndarray  # (f, 3) float32 radiance seen on the front side (emitters)
     vertex_normals: np.ndarray  # (v, 3) float64 unit (area-weighted)
+    box: np.ndarray  # (2, 3) float64: the vertices' least and greatest coordinates, metres
 
     @functools.cached_property
     def face_normals(self) -> np.ndarray:
@@ -238,11 +239,8 @@ class Scene:
         return self._derived.get("bounds", None, self._bounds)[0]
 
     def _bounds(self) -> np.ndarray:
-        # Coordinates as rows: NumPy reduces a contiguous row ~8x faster than a column of
-        # (n, 3) (conference, 1.6M vertices: 25 ms against 130 ms); min and max are exact.
-        pts = np.concatenate([self.geometry.vertices] + [p.position[None] for p in self.point_lights])
-        rows = np.ascontiguousarray(pts.T)
-        box = np.stack([rows.min(axis=1), rows.max(axis=1)])
+        box = np.concatenate([self.geometry.box] + [p.position[None] for p in self.point_lights])
+        box = np.stack([box.min(axis=0), box.max(axis=0)])
         box.flags.writeable = False  # shared by every copy
         return box
 
@@ -405,7 +403,8 @@ class SceneParts:
         tri = v[f]
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         area2 = np.linalg.norm(cross, axis=1)
-        diag = max(np.linalg.norm(v.max(axis=0) - v.min(axis=0)), tolerances.ZERO_LENGTH)
+        box = coordinate_box(v)
+        diag = max(np.linalg.norm(box[1] - box[0]), tolerances.ZERO_LENGTH)
         keep = area2 > 2 * tolerances.DEGENERATE_AREA_RELATIVE * diag**2
         if not np.any(keep):
             raise SceneError(f"{self.file}: every triangle of the scene is degenerate (zero area)")
@@ -414,9 +413,16 @@ class SceneParts:
             np.add.at(normals, f[keep, k], cross[keep])
         normals = _unit_or_zero(normals)
         return Geometry(v, f[keep], np.concatenate(mats)[keep], np.concatenate(smooth)[keep],
-                        np.concatenate(emission)[keep].astype(np.float32), normals)
+                        np.concatenate(emission)[keep].astype(np.float32), normals, box)
 
 
+def coordinate_box(points: np.ndarray) -> np.ndarray:
+    """(2, 3): the least and the greatest coordinates of ``points`` (n >= 1, 3), exactly.
+
+    Coordinates as rows: NumPy reduces a contiguous row ~8x faster than a column of (n, 3)
+    (conference, 1.6M vertices: 25 ms against 130 ms)."""
+    rows = np.ascontiguousarray(np.asarray(points).T)
+    return np.stack([rows.min(axis=1), rows.max(axis=1)])
 
 
 def triangle_normals(tri: np.ndarray) -> np.ndarray:
