@@ -108,6 +108,27 @@ def test_explicit_exposure(tmp_path):
     np.testing.assert_allclose(film.to_srgb(image, exposure=10.0), 1.0)  # clipped
 
 
+@pytest.mark.parametrize("exposure, error", [(float("nan"), ValueError), (float("inf"), ValueError),
+                                             (1e6, ValueError), (-301, ValueError), ("2", TypeError),
+                                             (True, TypeError)])
+def test_exposure_must_be_finite_stops_in_range(tmp_path, exposure, error):
+    image = np.full((2, 2, 3), 0.18)
+    with pytest.raises(error, match="exposure") as info:
+        film.write_png(tmp_path / "a.png", image, exposure)
+    assert repr(exposure) in str(info.value)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+    with pytest.raises(error, match="exposure"):
+        film.to_srgb(image, exposure)
+
+
+def test_exposure_range_reaches_every_float32_value():
+    """At the limits, the smallest float32 radiance shows white (255) and the largest black (0)."""
+    tiny, huge = np.finfo(np.float32).smallest_subnormal, np.finfo(np.float32).max
+    assert film.to_srgb(np.full((1, 1, 3), tiny, np.float32), film.MAX_STOPS).min() > 1 - 0.5 / 255
+    assert film.to_srgb(np.full((1, 1, 3), huge, np.float32), -film.MAX_STOPS).max() < 0.5 / 255
+    assert film.to_srgb(np.full((1, 1, 3), huge, np.float32), np.int64(film.MAX_STOPS)).min() > 1 - 0.5 / 255
+
+
 def test_png_with_non_finite_pixels(tmp_path):
     image = np.full((3, 3, 3), 0.18, np.float32)
     image[0, 0], image[0, 1], image[0, 2] = np.inf, np.nan, -1.0

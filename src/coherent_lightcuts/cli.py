@@ -150,6 +150,8 @@ def _render(args) -> None:
 
     if not args.out.lower().endswith(".exr"):
         raise ValueError(f"--out must name an .exr file, got {args.out!r}")
+    if args.exposure is not None:
+        film.check_exposure(args.exposure, "--exposure")
     for option, path in (("--out", args.out), ("--png", args.png), ("--stats", args.stats)):
         if path is not None and not Path(path).parent.is_dir():  # fail before a long render
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")

@@ -7,12 +7,29 @@ leaves any existing output intact.
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from pathlib import Path
 
 import numpy as np
 
 from . import color
 from .atomic import replacing
+
+
+#: Largest exposure magnitude, stops. Float32 radiance spans 2^-149 to 2^128, so from 277
+#: stops up every pixel is already white or black; and 2^300 times the float32 maximum is
+#: still finite in float64, so no exposure in range overflows.
+MAX_STOPS = 300
+
+
+def check_exposure(exposure, name: str = "exposure") -> float:
+    """``exposure`` in stops as a float, or an error naming ``name`` (an option, say)."""
+    if not isinstance(exposure, numbers.Real) or isinstance(exposure, bool):
+        raise TypeError(f"{name} must be a number of stops, got {exposure!r}")
+    if not (math.isfinite(exposure) and abs(exposure) <= MAX_STOPS):
+        raise ValueError(f"{name} must be finite stops within [-{MAX_STOPS}, {MAX_STOPS}], got {exposure!r}")
+    return float(exposure)
 
 
 def _rgb(image) -> np.ndarray:
@@ -53,7 +70,7 @@ def auto_exposure(image) -> float:
 def to_srgb(image, exposure: float | None = None) -> np.ndarray:
     """(h, w, 3) float64 display values in [0, 1]: scale by 2**exposure, clip, sRGB transfer."""
     image = _rgb(image).astype(np.float64)
-    ev = auto_exposure(image) if exposure is None else exposure
+    ev = auto_exposure(image) if exposure is None else check_exposure(exposure)
     scaled = np.clip(np.nan_to_num(image * 2.0**ev), 0.0, 1.0)
     return np.asarray(color._colour().cctf_encoding(scaled, function="sRGB"), dtype=np.float64)
 
