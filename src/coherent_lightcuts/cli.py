@@ -148,13 +148,9 @@ def _render(args) -> None:
     from . import film
     from .render import render
 
-    if not args.out.lower().endswith(".exr"):
-        raise ValueError(f"--out must name an .exr file, got {args.out!r}")
     if args.exposure is not None:
         film.check_exposure(args.exposure, "--exposure")
-    for option, path in (("--out", args.out), ("--png", args.png), ("--stats", args.stats)):
-        if path is not None and not Path(path).parent.is_dir():  # fail before a long render
-            raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
+    _check_outputs(args)
     scene = _load(args)
     with _executor(args) as executor:
         result = render(scene, method=args.method, error=args.error, max_cut=args.max_cut, block=args.block,
@@ -170,6 +166,24 @@ def _render(args) -> None:
         from .verify import summary_line
 
         print(summary_line(result.stats["verify"]))
+
+
+def _check_outputs(args) -> None:
+    """render's output files: each its own, with its suffix, in a folder that exists (checked
+    before a long render)."""
+    outputs = [(option, path, suffix) for option, path, suffix in
+               (("--out", args.out, ".exr"), ("--png", args.png, ".png"), ("--stats", args.stats, ".json"))
+               if path is not None]
+    named = {}
+    for option, path, _ in outputs:  # a later file would silently replace an earlier one
+        other = named.setdefault(Path(path).resolve(), option)
+        if other != option:
+            raise ValueError(f"{other} and {option} both name {path}: each output needs its own file")
+    for option, path, suffix in outputs:
+        if not path.lower().endswith(suffix):
+            raise ValueError(f"{option} must name a {suffix} file, got {path!r}")
+        if not Path(path).parent.is_dir():
+            raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
 
 
 @contextlib.contextmanager
