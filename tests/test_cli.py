@@ -69,12 +69,12 @@ DESIGN_KEYS = {"method", "width", "height", "vpls", "polygons", "time_total_s", 
                "time_error_s", "time_rest_s", "cut_size_mean", "shadow_rays", "bound_evals", "max_cut_pixels"}
 
 
-def run_cli(*args, cwd) -> subprocess.CompletedProcess:
+def run_cli(*args, cwd, module="coherent_lightcuts.cli") -> subprocess.CompletedProcess:
     """The CLI in a fresh interpreter, with this process's environment and package."""
     package_parent = str(Path(coherent_lightcuts.__file__).resolve().parents[1])
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
-    return subprocess.run([sys.executable, "-m", "coherent_lightcuts.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)],
                           cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -237,6 +237,15 @@ def test_info_json(scene_file, capsys):
     assert info["vpls"]["omni"] == 1 and info["vpls"]["oriented"] == 64 and info["vpls"]["directional"] == 1
     assert set(info["materials"]) == {"white", "red", "emitter"}
     assert info["materials"]["red"]["exponent"] == 20
+
+
+def test_python_m_package_runs_the_cli(tmp_path, scene_file):
+    """``python -m coherent_lightcuts`` is ``coherent-lightcuts``, exit status included."""
+    result = run_cli("info", scene_file, cwd=tmp_path, module="coherent_lightcuts")
+    assert result.returncode == 0, result.stderr
+    assert "16 polygons" in result.stdout
+    result = run_cli("info", "nope.toml", cwd=tmp_path, module="coherent_lightcuts")
+    assert result.returncode == 2 and result.stderr.startswith(PREFIX), result.stderr
 
 
 # ----------------------------------------------------------------------------- bad input
