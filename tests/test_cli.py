@@ -69,13 +69,18 @@ DESIGN_KEYS = {"method", "width", "height", "vpls", "polygons", "time_total_s", 
                "time_error_s", "time_rest_s", "cut_size_mean", "shadow_rays", "bound_evals", "max_cut_pixels"}
 
 
-def run_cli(*args, cwd, module="coherent_lightcuts.cli") -> subprocess.CompletedProcess:
-    """The CLI in a fresh interpreter, with this process's environment and package."""
+def cli_env() -> dict:
+    """This process's environment, with this process's package first on the path."""
     package_parent = str(Path(coherent_lightcuts.__file__).resolve().parents[1])
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
+    return env
+
+
+def run_cli(*args, cwd, module="coherent_lightcuts.cli") -> subprocess.CompletedProcess:
+    """The CLI in a fresh interpreter, with this process's environment and package."""
     return subprocess.run([sys.executable, "-m", module, *map(str, args)],
-                          cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+                          cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=120)
 
 
 @pytest.fixture
@@ -246,6 +251,18 @@ def test_python_m_package_runs_the_cli(tmp_path, scene_file):
     assert "16 polygons" in result.stdout
     result = run_cli("info", "nope.toml", cwd=tmp_path, module="coherent_lightcuts")
     assert result.returncode == 2 and result.stderr.startswith(PREFIX), result.stderr
+
+
+def test_closed_stdout_exits_quietly(tmp_path, scene_file):
+    """`info --json | head -1`: stdout closed before the output is written is no error message."""
+    read, write = os.pipe()
+    os.close(read)  # no reader from the start: the first write fails, however small the output
+    try:
+        result = subprocess.run([sys.executable, "-m", "coherent_lightcuts.cli", "info", str(scene_file), "--json"],
+                                cwd=tmp_path, env=cli_env(), stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert (result.returncode, result.stderr) == (141, "")
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -280,6 +281,13 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
         sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
+def _silence_stdout() -> None:
+    """Points stdout at /dev/null: what is still buffered must not fail again at exit."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     script_args: list[str] = []
@@ -291,6 +299,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = _show_warning
     try:
         {"render": _render, "maps": _maps, "info": _info, "bench": _bench, "convert": _convert}[args.command](args)
+        sys.stdout.flush()  # a closed pipe shows here, not as a traceback at exit
+    except BrokenPipeError:  # stdout closed early (`| head`): quiet, as cat or grep
+        _silence_stdout()
+        return 141  # what the shell reports for a program killed by SIGPIPE (128 + 13)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130
