@@ -265,6 +265,31 @@ def test_closed_stdout_exits_quietly(tmp_path, scene_file):
     assert (result.returncode, result.stderr) == (141, "")
 
 
+def test_warnings_of_the_package_are_one_line(tmp_path, monkeypatch):
+    """A mesh cache that cannot be written (a CacheWarning) is one line, as a SceneWarning is."""
+    (tmp_path / "quad.obj").write_text("v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nf 1 2 3 4\n")
+    (tmp_path / "mesh.toml").write_text(
+        SCENE.replace('shape = "box"\nmin = [-0.4, -0.4, 0]\nmax = [0.2, 0.2, 0.5]', 'file = "quad.obj"'))
+    (tmp_path / "not-a-folder").write_text("")
+    monkeypatch.setenv("COHERENT_LIGHTCUTS_CACHE", str(tmp_path / "not-a-folder" / "cache"))
+    result = run_cli("info", "mesh.toml", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("coherent-lightcuts: warning: the mesh cache ") and "not-a-folder" in lines[0]
+
+
+def test_show_warning_formats_the_package_s_warnings_only(capsys):
+    from coherent_lightcuts.errors import SceneWarning
+    from coherent_lightcuts.mesh_cache import CacheWarning
+
+    for category in (SceneWarning, CacheWarning):
+        cli._show_warning(category("s.xml:3: ignored"), category, "x.py", 1)
+        assert capsys.readouterr().err == "coherent-lightcuts: warning: s.xml:3: ignored\n"
+    cli._show_warning(RuntimeWarning("overflow"), RuntimeWarning, "x.py", 1, line="y = x * x")
+    assert capsys.readouterr().err == "x.py:1: RuntimeWarning: overflow\n  y = x * x\n"
+
+
 # ----------------------------------------------------------------------------- bad input
 BAD_SCENE = SCENE.replace("fov_deg = 50", "fov_deg = 50\nzoom = 2")
 CORRUPT_MESH = SCENE.replace('shape = "box"\nmin = [-0.4, -0.4, 0]\nmax = [0.2, 0.2, 0.5]', 'file = "m.ply"')

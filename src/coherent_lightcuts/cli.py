@@ -14,7 +14,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from .errors import RenderError, SceneError, SceneWarning
+from .errors import RenderError, SceneError
 
 
 PROG = "coherent-lightcuts"
@@ -274,8 +274,9 @@ def _convert(args) -> None:
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
-    """Warnings about the scene (which name their own file and line) on one line each."""
-    if issubclass(category, SceneWarning):
+    """The package's warnings (SceneWarning, CacheWarning, ...: each names its own file, line or
+    folder) on one line each; another library's as Python shows them."""
+    if category.__module__.partition(".")[0] == __package__:
         print(f"{PROG}: warning: {message}", file=sys.stderr)
     else:
         sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
