@@ -339,6 +339,10 @@ BAD_CASES = {
     "--exposure nan": (["render", GOOD, "--out", OUT, "--png", "a.png", "--exposure", "nan"], ["--exposure", "nan"]),
     "--exposure 1e6": (["render", GOOD, "--out", OUT, "--png", "a.png", "--exposure", "1e6"],
                        ["--exposure", "1000000.0"]),
+    "--workers and --scheduler": (["render", "nope.toml", "--out", OUT, "--scheduler", "tcp://127.0.0.1:9",
+                                   "--workers", "2"], ["--workers", "--scheduler"]),  # before the scene loads
+    "maps: --workers and --scheduler": (["maps", "nope.toml", "--out", "maps", "--scheduler", "tcp://127.0.0.1:9",
+                                         "--workers", "2"], ["--workers", "--scheduler"]),
     "unknown method": (["render", GOOD, "--out", OUT, "--method", "fast"], ["--method", "fast"]),
     "no --out": (["render", GOOD], ["--out"]),
     "unknown option": (["render", GOOD, "--out", OUT, "--colour", "red"], ["--colour"]),

@@ -127,6 +127,7 @@ def _maps(args) -> None:
     from .coherence import region_colours, table2_markdown
     from .render import render
 
+    _check_workers(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = _load(args)
@@ -149,6 +150,7 @@ def _render(args) -> None:
     from . import film
     from .render import render
 
+    _check_workers(args)
     if args.exposure is not None:
         film.check_exposure(args.exposure, "--exposure")
     _check_outputs(args)
@@ -187,14 +189,18 @@ def _check_outputs(args) -> None:
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
 
 
+def _check_workers(args) -> None:
+    """--workers and --scheduler exclude each other (checked before the scene loads)."""
+    if args.scheduler is not None and args.workers is not None:
+        raise ValueError("pass --workers or --scheduler, not both: the cluster's workers render the tiles")
+
+
 @contextlib.contextmanager
 def _executor(args):
     """None (threads of this process), or a Dask client of ``--scheduler`` (closed after)."""
     if args.scheduler is None:
         yield None
         return
-    if args.workers is not None:
-        raise ValueError("pass --workers or --scheduler, not both: the cluster's workers render the tiles")
     from .cluster import connect
 
     client = connect(args.scheduler)
