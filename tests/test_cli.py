@@ -308,6 +308,7 @@ def bad_inputs(tmp_path, scene_file):
     (tmp_path / "sky.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 8 +X 16\n" +
                                        np.random.default_rng(1).bytes(40))
     (tmp_path / "data_path.toml").write_text(DATA_PATH)
+    (tmp_path / "folder.png").mkdir()
     return tmp_path
 
 
@@ -327,6 +328,7 @@ BAD_CASES = {
     "--stats folder missing": (["render", GOOD, "--out", OUT, "--stats", "no/such/s.json"], ["--stats", "no/such"]),
     "--png not .png": (["render", GOOD, "--out", OUT, "--png", "a.txt"], ["--png", ".png", "a.txt"]),
     "--stats not .json": (["render", GOOD, "--out", OUT, "--stats", "s.txt"], ["--stats", ".json", "s.txt"]),
+    "--png a folder": (["render", GOOD, "--out", OUT, "--png", "folder.png"], ["--png", "folder.png", "folder"]),
     "--png and --stats one file": (["render", GOOD, "--out", OUT, "--png", "a.png", "--stats", "a.png"],
                                    ["--png", "--stats", "a.png"]),
     "--out and --png one file": (["render", GOOD, "--out", OUT, "--png", f"./{OUT}"], ["--out", "--png", OUT]),

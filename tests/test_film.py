@@ -72,6 +72,27 @@ def test_writing_into_a_missing_folder_names_it(tmp_path, writer, args):
     assert not (tmp_path / "no").exists()
 
 
+@pytest.mark.parametrize("shape", [(0, 4, 3), (4, 0, 3), (0, 0, 3)])
+@pytest.mark.parametrize("writer", [film.write_exr, film.write_png])
+def test_writers_reject_empty_images(tmp_path, shape, writer):
+    with pytest.raises(ValueError, match="pixel") as info:
+        writer(tmp_path / "a.out", np.zeros(shape, np.float32))
+    assert str(shape) in str(info.value)
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
+
+
+@pytest.mark.parametrize("writer, args", [(film.write_exr, (np.zeros((2, 2, 3)),)),
+                                          (film.write_png, (np.zeros((2, 2, 3)),)),
+                                          (film.write_stats, ({"a": 1},)), (film.write_text, ("a",))])
+def test_writing_onto_a_folder_names_it(tmp_path, writer, args):
+    folder = tmp_path / "out.file"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError) as info:
+        writer(folder, *args)
+    assert str(info.value).startswith(f"{folder} is a folder")
+    assert [p.name for p in tmp_path.iterdir()] == ["out.file"] and not any(folder.iterdir())
+
+
 # ----------------------------------------------------------------------------- PNG and exposure
 def test_png_of_an_all_black_image(tmp_path):
     image = np.zeros((6, 9, 3), np.float32)

@@ -20,6 +20,8 @@ def replacing(path: str | os.PathLike, suffix: str):
     path = Path(path)
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: the folder {path.parent} does not exist")
+    if path.is_dir():  # os.replace would refuse only after the write, naming the temporary file
+        raise IsADirectoryError(f"{path} is a folder, not a file to replace")
     tmp = _new_file(path.parent, f".{path.stem}-", suffix)
     try:
         yield tmp

@@ -187,6 +187,8 @@ def _check_outputs(args) -> None:
             raise ValueError(f"{option} must name a {suffix} file, got {path!r}")
         if not Path(path).parent.is_dir():
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
+        if Path(path).is_dir():
+            raise IsADirectoryError(f"{option} {path} is a folder, not a file")
 
 
 def _check_workers(args) -> None:

@@ -39,11 +39,19 @@ def _rgb(image) -> np.ndarray:
     return image
 
 
+def _writable(image) -> np.ndarray:
+    """An image a file can hold: EXR and PNG have none of 0 rows or 0 columns."""
+    image = _rgb(image)
+    if image.size == 0:
+        raise ValueError(f"image must have at least one pixel to be written, got {image.shape}")
+    return image
+
+
 def write_exr(path, image) -> None:
     """Linear RGB radiance as a float32 EXR (ZIP compression)."""
     import OpenEXR
 
-    pixels = np.ascontiguousarray(_rgb(image), dtype=np.float32)
+    pixels = np.ascontiguousarray(_writable(image), dtype=np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with replacing(path, ".exr") as tmp:
         OpenEXR.File(header, {"RGB": pixels}).write(tmp)
@@ -80,7 +88,7 @@ def write_png(path, image, exposure: float | None = None) -> None:
     import OpenImageIO as oiio
 
     # Quantise here, rounding: colour.write_image truncates (1.0 would come out as 254).
-    pixels = np.round(to_srgb(image, exposure) * 255).astype(np.uint8)
+    pixels = np.round(to_srgb(_writable(image), exposure) * 255).astype(np.uint8)
     h, w = pixels.shape[:2]
     with replacing(path, ".png") as tmp:
         out = oiio.ImageOutput.create(tmp)
