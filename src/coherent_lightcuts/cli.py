@@ -62,7 +62,8 @@ def _parser() -> argparse.ArgumentParser:
                               "`coherent-lightcuts bench tradeoff --quick -- --scenes cornell-direct`.")
     b.add_argument("name", choices=list(BENCHMARKS), help="which benchmark (" + ", ".join(
         f"{k}: {v}" for k, v in BENCHMARKS.items()) + ")")
-    b.add_argument("--out", help="results folder (default: the repository's benchmarks/results)")
+    b.add_argument("--out", help="results folder (default: the repository's benchmarks/results; with --quick a "
+                   "new temporary folder)")
     b.add_argument("--quick", action="store_true", help="a tiny run (seconds to a minute)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
