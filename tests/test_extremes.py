@@ -36,6 +36,7 @@ import functools
 import gc
 import json
 import os
+import re
 import subprocess
 import sys
 import tomllib
@@ -51,6 +52,7 @@ import coherent_lightcuts
 from coherent_lightcuts import SceneError, _core, color, load_scene, render, tolerances
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
+from coherent_lightcuts.scene import RenderSettings
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 from core_tiles import LUMINANCE, make_tile, run_tile
@@ -472,6 +474,26 @@ def test_render_settings_outside_the_cores_range_are_value_errors(cornell):
         with pytest.raises(ValueError, match=rf"^{name} must be "):
             render(cornell, "coherent", **{"workers": 1, "width": 4, "height": 3, name: value})
     render(cornell, "lightcuts", max_cut=2**31 - 1, width=4, height=3, workers=1, seed=2**70)  # the largest: fine
+
+
+@pytest.mark.parametrize("name, value", [("error", -1), ("block", 16.0), ("max_cut", 0), ("min_block", 2**31),
+                                         ("seed", -1), ("indirect_vpls", -5), ("indirect_vpls", 2.5),
+                                         ("min_distance", float("nan"))])
+def test_a_scenes_bad_render_settings_are_value_errors_as_keywords_are(cornell, name, value):
+    """render() checks the settings it uses, not only its keywords: a bad RenderSettings used
+    to fail in a tile (a RenderError, for block=16.0 wrapping pybind11's signature dump)."""
+    scene = dataclasses.replace(cornell, render=RenderSettings(**{name: value}))
+    with pytest.raises(ValueError, match=rf"^{name} must be .*, got {re.escape(repr(value))}$"):
+        render(scene, "coherent", width=4, height=3, workers=1)
+    if name == "block":  # a keyword overrides the scene's value, and is the one named when bad itself
+        render(scene, "coherent", width=4, height=3, workers=1, block=8)
+        with pytest.raises(ValueError, match=r"^block must be .*, got 0$"):
+            render(scene, "coherent", width=4, height=3, workers=1, block=0)
+
+
+def test_a_scene_that_is_not_a_scene_is_a_type_error():
+    with pytest.raises(TypeError, match=r"^scene must be a Scene \(from load_scene\), got str 'cornell'$"):
+        render("cornell")
 
 
 # ----------------------------------------------------------------------------- 10^6 VPLs

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import reprlib
 import time
 import uuid
 from concurrent.futures import Executor
@@ -22,7 +23,7 @@ from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings, floor_fraction as cuts_floor_fraction
 from .gather import GatherPoints, camera_hits
 from .result import RenderResult
-from .scene import CORE_INT_MAX, METHODS, RenderSettings, Scene
+from .scene import CORE_INT_MAX, MAX_VPLS, METHODS, RenderSettings, Scene
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -67,6 +68,8 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     (pixels): Coherent Lightcuts' initial block side and the narrowest block a split makes;
     a narrower one's points go to per-pixel Lightcuts (``RenderSettings``).
     """
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a Scene (from load_scene), got {type(scene).__name__} {reprlib.repr(scene)}")
     method = method or scene.render.method
     _check_arguments(method, executor, error=error, max_cut=max_cut, block=block, min_block=min_block, seed=seed,
                      width=width, height=height, workers=workers, floor_fraction=floor_fraction,
@@ -74,6 +77,8 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     settings = _resolve(scene.render, method=method, error=error, max_cut=max_cut, block=block,
                         min_block=min_block, seed=seed,
                         min_distance=None if min_distance is None else float(min_distance))
+    # The keywords passed the check above: what fails here came from the scene's [render].
+    _check_settings(**{name: value for name, value in vars(settings).items() if name != "method"})
     scene = scene.with_resolution(width, height)
     vpls = scene.vpls(seed=settings.seed)
 
@@ -262,7 +267,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
 
 def _check_settings(**values) -> None:
     rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
-             "min_block": (1, CORE_INT_MAX, True),
+             "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
              "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
              "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
              "verify": (0, None, True), "min_distance": (0, None, False)}
