@@ -899,3 +899,13 @@ def test_the_scenes_box_holds_every_vertex_and_point_light(tmp_path):
     every = np.concatenate([scene.geometry.vertices, [p.position for p in scene.point_lights]])
     assert scene.bounds.tobytes() == np.stack([every.min(axis=0), every.max(axis=0)]).tobytes()
     assert scene.bounds[0, 1] == -3 and scene.bounds[1, 2] == 1
+
+
+@pytest.mark.parametrize("width, height, culprit", [(-5, 3, "width"), (16.5, 12, "width"), (0, 3, "width"),
+                                                    (16, True, "height"), (None, np.float64(12), "height")])
+def test_bad_resolutions_are_value_errors_naming_the_side(width, height, culprit):
+    scene = load_scene("cornell")
+    with pytest.raises(ValueError, match=rf"^{culprit} must be an integer >= 1, got "):
+        scene.with_resolution(width, height)
+    kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera
+    assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 480)

@@ -254,8 +254,13 @@ class Scene:
         return tolerances.RAY_OFFSET_RELATIVE * self.diagonal
 
     def with_resolution(self, width: int | None = None, height: int | None = None) -> Scene:
-        """The same scene seen at another resolution; it shares what renders derived."""
-        cam = replace(self.camera, width=width or self.camera.width, height=height or self.camera.height)
+        """The same scene seen at another resolution (None: the camera's); it shares what
+        renders derived."""
+        from .render import _check_settings  # render's rules, as render(width=, height=) checks them
+
+        _check_settings(width=width, height=height)
+        cam = replace(self.camera, width=self.camera.width if width is None else width,
+                      height=self.camera.height if height is None else height)
         other = replace(self, camera=cam)
         other._derived = self._derived
         return other
