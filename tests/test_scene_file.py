@@ -909,3 +909,17 @@ def test_bad_resolutions_are_value_errors_naming_the_side(width, height, culprit
         scene.with_resolution(width, height)
     kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera
     assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 480)
+
+
+@pytest.mark.parametrize("method", ["vpls", "light_trees"])
+@pytest.mark.parametrize("options, message", [
+    ({"seed": -1}, r"^seed must be an integer >= 0, got -1$"),
+    ({"seed": "a"}, r"^seed must be an integer >= 0, got 'a'$"),
+    ({"seed": 1.0}, r"^seed must be an integer >= 0, got 1.0$"),
+    ({"indirect_vpls": -5}, r"^indirect_vpls must be an integer in \[0, 1073741824\], got -5$"),
+    ({"indirect_vpls": 2.5}, r"^indirect_vpls must be an integer in \[0, 1073741824\], got 2.5$"),
+])
+def test_bad_vpl_seeds_and_counts_are_value_errors_as_in_render(method, options, message):
+    scene = load_scene("cornell")
+    with pytest.raises(ValueError, match=message):
+        getattr(scene, method)(**options)

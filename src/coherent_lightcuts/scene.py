@@ -296,8 +296,13 @@ class Scene:
         return self._derived.get("trees", key, lambda: build_light_trees(self.vpls(*key), seed=key[0]))
 
     def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
-        return (self.render.seed if seed is None else seed,
-                self.render.indirect_vpls if indirect_vpls is None else indirect_vpls)
+        """(seed, indirect VPLs): those given, else the scene's [render]; checked as render() checks them."""
+        from .render import _check_settings
+
+        key = (self.render.seed if seed is None else seed,
+               self.render.indirect_vpls if indirect_vpls is None else indirect_vpls)
+        _check_settings(seed=key[0], indirect_vpls=key[1])
+        return key
 
     def to_toml(self, path: str | Path | None = None) -> str:
         """The scene in this project's TOML format (``scenes/README.md``): it loads to the
