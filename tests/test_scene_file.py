@@ -137,6 +137,12 @@ def test_scene_path_that_is_a_folder(tmp_path):
     assert str(folder) in str(info.value)
 
 
+@pytest.mark.parametrize("scene", [5, None, ["cornell"]])
+def test_a_scene_that_is_not_a_name_or_path_is_a_type_error(scene):
+    with pytest.raises(TypeError, match=rf"^scene must be a file name, a path or a built-in scene name, got {type(scene).__name__}"):
+        load_scene(scene)
+
+
 # ----------------------------------------------------------------------------- unknown keys
 @pytest.mark.parametrize("parts, where", [
     ({"top": "bogus = 1"}, "scene.bogus"),

@@ -9,6 +9,8 @@ Files a scene refers to (meshes, environment maps) are read by ``assets``.
 from __future__ import annotations
 
 import functools
+import os
+import reprlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -347,6 +349,9 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: boo
     (Mitsuba's ``-D``); ``area_vpls`` VPLs for all area lights together (default 1000),
     ``envmap_vpls`` for each environment map (default 4000).
     """
+    if not isinstance(scene, (str, os.PathLike)):
+        raise TypeError(f"scene must be a file name, a path or a built-in scene name, got {type(scene).__name__} "
+                        f"{reprlib.repr(scene)}")
     path = Path(scene)
     if not path.suffix and not path.exists():
         candidate = builtin_scenes_dir() / f"{scene}.toml"
