@@ -556,6 +556,10 @@ def test_options_are_checked():
         mitsuba_xml.read_mitsuba_scene(Path("x.xml"), area_vpls=0)
     with pytest.raises(ValueError, match="only apply to Mitsuba"):
         load_scene("cornell", defines={"a": "1"})
+    for name in ("area_vpls", "envmap_vpls"):  # 0 is a count (bad), not "not given": as 10 is, it is refused
+        with pytest.raises(ValueError, match=rf"^{name} only apply to Mitsuba"):
+            load_scene("cornell", **{name: 0})
+    load_scene("cornell", defines={})  # defines nothing
 
 
 # ----------------------------------------------------------------------------- against Mitsuba itself

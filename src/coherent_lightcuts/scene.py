@@ -366,7 +366,9 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: boo
 
         return read_mitsuba_scene(path, find_data_dir(data_dir), cache=cache, defines=defines,
                                   area_vpls=area_vpls, envmap_vpls=envmap_vpls)
-    given = [k for k, v in (("defines", defines), ("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls)) if v]
+    # A count of 0 is given (and refused, as 10 is), not absent; an empty defines sets nothing.
+    given = [k for k, v in (("defines", defines or None), ("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls))
+             if v is not None]
     if given:
         raise ValueError(f"{', '.join(given)} only apply to Mitsuba scenes (.xml); {path} states its own")
     from .toml_scene import read_toml_scene
