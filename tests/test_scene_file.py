@@ -169,6 +169,13 @@ def test_unknown_key_in_a_fallback(tmp_path, monkeypatch):
     scene_error(tmp_path, scene_text(meshes=meshes), "meshes[0].fallback.junk", "unknown key")
 
 
+def test_unknown_key_in_a_fallback_whose_file_is_found(tmp_path):
+    (tmp_path / "m.ply").write_text(ascii_ply(QUAD_V, QUAD_F))
+    meshes = mesh_file("m.ply", 'material = "white"\nfallback = { shape = "quad", bogus = 1, '
+                       "corners = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]] }")
+    scene_error(tmp_path, scene_text(meshes=meshes), "meshes[0].fallback.bogus", "unknown key")
+
+
 def test_several_unknown_keys_are_all_named(tmp_path):
     scene_error(tmp_path, scene_text(camera=CAMERA + "zoom = 2\nfocus = 1\n"), "camera.focus", "also: zoom")
 

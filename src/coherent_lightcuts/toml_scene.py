@@ -263,15 +263,16 @@ class _SceneBuilder:
         if t.has("file") == t.has("shape"):
             raise t.error(None, "needs exactly one of `file` or `shape`")
         fallback = t.table("fallback")
+        if fallback is not None:  # built and checked even when unused: its keys are rejected at load
+            spare = self._primitive(fallback)
+            fallback.finish()
         if t.has("file"):
             file = self._resolve(t, t.get("file"))
             member = t.get("member")
             if file is None:  # data directory missing
                 if fallback is None:
                     raise self._missing_data(t, t.raw["file"])
-                result = self._primitive(fallback)
-                fallback.finish()
-                return result
+                return spare
             try:
                 return load_mesh_file(file, member, self.cache)
             except AssetError as e:
