@@ -579,6 +579,13 @@ def test_bad_material(tmp_path, materials, culprit):
     scene_error(tmp_path, scene_text(materials=materials), culprit)
 
 
+def test_a_bad_spectrum_names_its_key_once(tmp_path):
+    materials = "[materials.grey]\nspecular = { wavelengths_nm = [400, 500], values = [0.5] }\n"
+    message = scene_error(tmp_path, scene_text(materials=materials, meshes=MESH.replace("white", "grey")),
+                          "materials.grey.specular: wavelengths_nm")
+    assert message.count("materials.grey.specular") == 1, message
+
+
 def test_camera_look_at_equals_position(tmp_path):
     scene_error(tmp_path, scene_text(camera=CAMERA.replace("look_at = [0, 0, 0]", "look_at = [0, 0, 3]")),
                 "camera.look_at", "position")

@@ -146,8 +146,8 @@ class _Table:
             convert = color.emission_to_rgb if emission else color.reflectance_to_rgb
             try:
                 rgb = convert(wl, vals, f"{self.where}.{key}")
-            except ValueError as e:
-                raise self.error(key, str(e)) from None
+            except ValueError as e:  # the message starts with the key (the name given)
+                raise SceneError(f"{self.file}: {e}") from None
             rgb = np.maximum(rgb, 0.0)  # out-of-gamut spectra: clip negative lobes
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             rgb = np.full(3, float(value))
