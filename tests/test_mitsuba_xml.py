@@ -506,6 +506,7 @@ BAD = [
      'id="squashed"', "must be a rotation"),
     ('<emitter type="constant" id="mirrored"><transform name="to_world"><scale x="-1"/></transform></emitter>',
      'id="mirrored"', "must be a rotation"),
+    ('<emitter type="constant" id="dark"><rgb name="radiance" value="0"/></emitter>', 'value="0"', "black"),
 ]
 
 
@@ -560,6 +561,15 @@ def test_options_are_checked():
         with pytest.raises(ValueError, match=rf"^{name} only apply to Mitsuba"):
             load_scene("cornell", **{name: 0})
     load_scene("cornell", defines={})  # defines nothing
+
+
+def test_an_envmap_scaled_to_black_is_an_error(tmp_path):
+    from coherent_lightcuts import film
+
+    film.write_exr(tmp_path / "sky.exr", np.full((4, 8, 3), 0.5, np.float32))
+    body = '<emitter type="envmap"><string name="filename" value="sky.exr"/><float name="scale" value="0"/></emitter>'
+    with pytest.raises(SceneError, match=r'scene.xml:\d+: <float name="scale">: scale must be > 0.0, got 0.0'):
+        load(tmp_path, body)
 
 
 # ----------------------------------------------------------------------------- against Mitsuba itself

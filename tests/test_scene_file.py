@@ -505,6 +505,7 @@ def test_envmap_with_negative_radiance(tmp_path):
     ('layout = "z-up"', "lights[0].layout"),
     ("scale = -1", "lights[0].scale"),
     ("scale = inf", "lights[0].scale"),
+    ("scale = 0", "lights[0].scale"),  # a black map: no VPL could be placed
     ("vpls = 0", "lights[0].vpls"),
     ("rotate_deg = [0, 90]", "lights[0].rotate_deg"),
     ("rotation = [[2, 0, 0], [0, 2, 0], [0, 0, 2]]", "lights[0].rotation"),  # not orthonormal
@@ -515,6 +516,11 @@ def test_bad_envmap_key(tmp_path, extra, culprit):
 
     film.write_exr(tmp_path / "sky.exr", np.full((4, 8, 3), 0.5, np.float32))
     scene_error(tmp_path, scene_text(lights=_envmap("sky.exr", extra)), culprit)
+
+
+def test_black_uniform_envmap(tmp_path):
+    light = '[[lights]]\ntype = "envmap"\nradiance = 0\n'
+    scene_error(tmp_path, scene_text(lights=light), "lights[0].radiance", "black")
 
 
 def test_is_rotation_takes_rotations_within_the_tolerance_only():

@@ -1112,13 +1112,16 @@ class _Builder:
         rotation = rot @ np.diag([-1.0, 1.0, -1.0])
         if obj.type == "constant":
             radiance = self._colour(obj, "radiance", 1.0, "emission")
+            if not np.any(radiance > 0):  # envmap_vpls would refuse it at render time
+                raise obj.props["radiance"].element.error(f"radiance must be > 0 in some channel (a black "
+                                                          f"environment lights nothing), got {radiance.tolist()}")
             self.out.sources["envmap"].append({"radiance": radiance.tolist(), "layout": "y-up",
                                                "rotation": rotation.tolist()})
             return constant_environment(radiance, rotation, "y-up", self.envmap_vpls)
         if "bitmap" in obj.props:
             raise obj.props["bitmap"].element.error("a bitmap object is not supported (give filename)")
         file = self._file(obj)
-        scale = self._number(obj, "scale", 1.0, lo=0.0)
+        scale = self._number(obj, "scale", 1.0, lo=0.0, open_lo=True)  # 0: a black map, lighting nothing
         try:
             image = read_radiance_image(file)
         except AssetError as e:

@@ -457,11 +457,17 @@ class _SceneBuilder:
         if not t.has("radiance") and not t.has("file"):
             raise t.error("file", "is required (or `radiance`, for a uniform environment)")
         if t.has("radiance"):
-            return constant_environment(t.colour("radiance", emission=True), rotation, layout, vpls)
+            radiance = t.colour("radiance", emission=True)
+            if not np.any(radiance > 0):  # envmap_vpls would refuse it at render time
+                raise t.error("radiance", f"must be > 0 in some channel (a black environment lights nothing), "
+                              f"got {radiance.tolist()}")
+            return constant_environment(radiance, rotation, layout, vpls)
         file = self._resolve(t, t.get("file", required=True))
         if file is None:
             raise self._missing_data(t, t.raw["file"])
         scale = t.number("scale", 1.0, lo=0.0, hi=tolerances.FLOAT32_MAX)
+        if scale == 0:  # a black map: envmap_vpls would refuse it at render time
+            raise t.error("scale", f"must be > 0 (a black environment lights nothing), got {scale!r}")
         with np.errstate(over="ignore"):  # caught as non-finite below
             try:
                 image = read_radiance_image(file) * np.float32(scale)
