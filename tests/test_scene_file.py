@@ -306,6 +306,14 @@ def test_data_path_with_a_missing_data_dir_from_the_environment(tmp_path, monkey
                 "--data-dir", data_module.ENV_VAR)
 
 
+def test_data_path_with_a_data_dir_that_is_a_file(tmp_path):
+    not_a_folder = tmp_path / "data.txt"
+    not_a_folder.write_text("")
+    message = scene_error(tmp_path, scene_text(meshes=mesh_file("data:meshes/nope.ply", 'material = "white"')),
+                          "meshes[0].file", str(not_a_folder), "is not a directory", data_dir=not_a_folder)
+    assert "does not exist" not in message
+
+
 def test_data_path_with_no_data_directory_at_all(tmp_path, monkeypatch):
     monkeypatch.delenv(data_module.ENV_VAR, raising=False)
     monkeypatch.chdir(tmp_path)

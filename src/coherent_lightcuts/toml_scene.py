@@ -320,7 +320,8 @@ class _SceneBuilder:
             file = (self.path.parent / name).resolve()
         if not file.exists():
             if name.startswith("data:") and not self.data.is_dir():
-                raise t.error("file", f"{name!r} not found: the data directory {self.data} does not exist "
+                state = "is not a directory" if self.data.exists() else "does not exist"
+                raise t.error("file", f"{name!r} not found: the data directory {self.data} {state} "
                               f"(check --data-dir or ${ENV_VAR})")
             where = "the data directory " + str(self.data) if name.startswith("data:") else str(self.path.parent)
             raise t.error("file", f"{name!r} not found (looked for {file}, in {where})")
