@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -96,6 +97,13 @@ def test_indirect_light_in_a_closed_room_sums_the_geometric_series(tmp_path, kin
     # would be Φρ/(π(1 − qρ)) (red −44%); with Φ kept (no weight), Φρ/(π(1 − q)) (green +200%).
     for wrong in (flux * RHO / (np.pi * (1 - 0.8 * RHO)), flux * RHO / (np.pi * (1 - 0.8))):
         assert np.max(np.abs(wrong / expected - 1)) > 10 * sigma
+
+
+def test_a_scene_that_deposits_no_indirect_vpls_is_named_with_the_count(tmp_path):
+    scene = scene_file(tmp_path, ROOM.replace(f"diffuse = {RHO.tolist()}", "diffuse = 0") + LIGHTS["omni"][0])
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(scene.path))}: indirect_vpls = 4: particle tracing "
+                                         "deposits no indirect VPLs"):
+        scene.vpls(indirect_vpls=4)
 
 
 HALF, HEIGHT = 1.0, 0.9  # floor [-1, 1]², emitter 0.9 m above it

@@ -108,7 +108,8 @@ def indirect_vpls(scene, direct: VPLSet, count: int, rng: np.random.Generator,
         started += batch
         total = sum(len(p) for p in found_path)
         if started > 1000 * count and total == 0:
-            raise ValueError("particle tracing deposits no indirect VPLs: every surface is black or missed")
+            raise ValueError(f"{scene.path or scene.name}: indirect_vpls = {count}: particle tracing deposits no "
+                             "indirect VPLs: every surface is black or missed")
     path = np.concatenate(found_path)
     order = np.lexsort((np.concatenate(found_bounce), path))[:count]
     paths_used = int(path[order[-1]]) + 1
