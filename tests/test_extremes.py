@@ -1069,7 +1069,7 @@ def test_fuzz_the_scene_parser(tmp_path, doc):
             scene = load_scene(path)
         except SceneError:
             return
-        if sum(scene.info()["vpls"].values()) <= 10**4:
+        if sum(scene.info()["vpls"][k] for k in ("omni", "oriented", "directional")) <= 10**4:
             assert len(scene.vpls()) > 0
 
 

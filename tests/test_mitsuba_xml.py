@@ -16,6 +16,7 @@ import pytest
 
 from coherent_lightcuts import SceneError, SceneWarning, color, data, load_scene, render
 from coherent_lightcuts import mitsuba_xml
+from coherent_lightcuts.scene import MAX_VPLS
 
 CBOX = "cornell-box/mitsuba-cbox"
 
@@ -562,6 +563,26 @@ def test_options_are_checked():
             load_scene("cornell", **{name: 0})
     load_scene("cornell", defines={})  # defines nothing
 
+
+
+def test_indirect_vpls_of_a_mitsuba_scene_are_asked_for_at_load(tmp_path):
+    # Mitsuba's integrator is not read: the integrator warning names the option that adds
+    # indirect light, which becomes the scene's render.indirect_vpls and its VPLs.
+    body = '<integrator type="path"/>' + RECT.replace("<bsdf", '<transform name="to_world"><scale value="3"/>'
+                                                       '</transform><bsdf')
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        direct = load_scene(write(tmp_path, xml(body + SENSOR + LIGHT)))
+    (message,) = [str(w.message) for w in caught if "integrator" in str(w.message)]
+    assert "load_scene(..., indirect_vpls=N)" in message and "--indirect-vpls" in message
+    assert direct.render.indirect_vpls == 0 and direct.vpls().counts()["indirect"] == 0
+    lit = load(tmp_path, body, indirect_vpls=50)
+    assert lit.render.indirect_vpls == 50 and lit.vpls().counts()["indirect"] > 0
+    for bad in (-1, 2.5, True, MAX_VPLS + 1):
+        with pytest.raises(ValueError, match=r"^indirect_vpls must be an integer in \[0, "):
+            mitsuba_xml.read_mitsuba_scene(Path("x.xml"), indirect_vpls=bad)
+    with pytest.raises(ValueError, match=r"^indirect_vpls only apply to Mitsuba"):
+        load_scene("cornell", indirect_vpls=10)
 
 def test_an_envmap_scaled_to_black_is_an_error(tmp_path):
     from coherent_lightcuts import film

@@ -957,3 +957,11 @@ def test_bad_vpl_seeds_and_counts_are_value_errors_as_in_render(method, options,
     scene = load_scene("cornell")
     with pytest.raises(ValueError, match=message):
         getattr(scene, method)(**options)
+
+
+def test_info_counts_the_vpls_the_scene_generates(tmp_path):
+    # info() (before generation) and VPLSet.counts() (after) under the same keys and meaning:
+    # the indirect VPLs are oriented ones, counted in both.
+    scene = load_scene(write(tmp_path, scene_text(lights=LIGHT + AREA_LIGHT, render="[render]\nindirect_vpls = 40")))
+    assert scene.info()["vpls"] == scene.vpls().counts() == {"omni": 1, "oriented": 56, "directional": 0,
+                                                             "indirect": 40}

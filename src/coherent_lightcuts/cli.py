@@ -87,6 +87,8 @@ def _scene_options(p: argparse.ArgumentParser) -> None:
                    help="Mitsuba scenes: set the parameter $NAME (overrides its <default>); repeatable")
     p.add_argument("--area-vpls", type=int, help="Mitsuba scenes: VPLs of all area lights together (default 1000)")
     p.add_argument("--envmap-vpls", type=int, help="Mitsuba scenes: VPLs of each environment map (default 4000)")
+    p.add_argument("--indirect-vpls", type=int,
+                   help="Mitsuba scenes: indirect VPLs by particle tracing (default 0: direct light only)")
 
 
 def _load(args):
@@ -99,7 +101,7 @@ def _load(args):
             raise ValueError(f"-D {item}: expected NAME=VALUE")
         defines[name] = value
     return load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache, defines=defines or None,
-                      area_vpls=args.area_vpls, envmap_vpls=args.envmap_vpls)
+                      area_vpls=args.area_vpls, envmap_vpls=args.envmap_vpls, indirect_vpls=args.indirect_vpls)
 
 
 def _render_options(p: argparse.ArgumentParser, method: bool) -> None:

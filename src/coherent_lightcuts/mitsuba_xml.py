@@ -88,12 +88,15 @@ IOR = {"vacuum": 1.0, "helium": 1.000036, "hydrogen": 1.000132, "air": 1.000277,
 
 
 def read_mitsuba_scene(path: Path, data: Path | None = None, *, cache: bool = True, defines: dict | None = None,
-                       area_vpls: int | None = None, envmap_vpls: int | None = None) -> Scene:
+                       area_vpls: int | None = None, envmap_vpls: int | None = None,
+                       indirect_vpls: int | None = None) -> Scene:
     """The scene of the Mitsuba 3 XML file ``path``.
 
     defines : {name: value} strings, as Mitsuba's ``-D name=value``; they override ``<default>``
     area_vpls : VPLs of all area lights together (default 1000), shared in proportion to power
     envmap_vpls : VPLs of each environment map (default 4000)
+    indirect_vpls : indirect VPLs by particle tracing, the scene's ``render.indirect_vpls``
+        (default 0: direct light only; Mitsuba's integrator is not read)
     cache : read mesh files through the mesh cache (``assets.load_mesh_file``)
     ``data`` is only recorded: Mitsuba resolves files relative to the scene file.
     """
@@ -101,6 +104,9 @@ def read_mitsuba_scene(path: Path, data: Path | None = None, *, cache: bool = Tr
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
                                   or not 1 <= value <= MAX_VPLS):
             raise ValueError(f"{name} must be an integer in [1, {MAX_VPLS}], got {value!r}")
+    if indirect_vpls is not None and (isinstance(indirect_vpls, bool) or not isinstance(indirect_vpls, (int, np.integer))
+                                      or not 0 <= indirect_vpls <= MAX_VPLS):
+        raise ValueError(f"indirect_vpls must be an integer in [0, {MAX_VPLS}], got {indirect_vpls!r}")
     defines = {} if defines is None else dict(defines)
     for name, value in defines.items():
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_]+", name) or not isinstance(value, str):
@@ -112,7 +118,8 @@ def read_mitsuba_scene(path: Path, data: Path | None = None, *, cache: bool = Tr
     if unused:
         warnings.warn(f"{path}: unused parameters: {', '.join(f'{k}={defines[k]}' for k in unused)}",
                       SceneWarning, stacklevel=3)
-    builder = _Builder(path, root, parser.resolver, data, area_vpls or AREA_VPLS, envmap_vpls or ENVMAP_VPLS, cache)
+    builder = _Builder(path, root, parser.resolver, data, area_vpls or AREA_VPLS, envmap_vpls or ENVMAP_VPLS, cache,
+                       RenderSettings(indirect_vpls=int(indirect_vpls or 0)))
     return builder.build()
 
 
@@ -658,8 +665,9 @@ def conductor_material(name: str, eta: np.ndarray, k: np.ndarray, specular: np.n
 # --------------------------------------------------------------------------- building the scene
 class _Builder:
     def __init__(self, path: Path, root: _Object, resolver: list[Path], data: Path | None, area_vpls: int,
-                 envmap_vpls: int, cache: bool):
+                 envmap_vpls: int, cache: bool, render: RenderSettings):
         self.path, self.root, self.resolver, self.data, self.cache = path, root, resolver, data, cache
+        self.render = render
         self.area_vpls, self.envmap_vpls = area_vpls, envmap_vpls
         self.out = SceneParts(path)
         self.materials: dict[int, int] = {}  # id(bsdf object) -> material index
@@ -692,7 +700,7 @@ class _Builder:
                     self._warn(obj, "ignored: no BSDF uses it")
             elif obj.tag == "integrator":
                 self._warn(obj, "ignored: this renderer sums the VPLs of the scene's emitters (direct light; "
-                                "indirect light with render(..., indirect_vpls=N))")
+                                "indirect light with load_scene(..., indirect_vpls=N) or --indirect-vpls N)")
             elif obj.tag in ("sampler", "rfilter", "film"):
                 self._warn(obj, "ignored outside a <sensor>")
             else:
@@ -710,7 +718,7 @@ class _Builder:
         return Scene(name=self.path.stem, path=self.path, camera=camera, materials=self.out.materials,
                      geometry=self.out.geometry(), point_lights=self.lights["point"], area_lights=area_lights,
                      directional_lights=self.lights["directional"], envmaps=self.lights["envmap"],
-                     render=RenderSettings(), data_dir=self.data, sources=self.out.sources)
+                     render=self.render, data_dir=self.data, sources=self.out.sources)
 
     def _warn(self, obj: _Object, message: str, key=None) -> None:
         """One warning per kind of thing ignored, per scene."""

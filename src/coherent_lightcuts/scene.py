@@ -315,7 +315,8 @@ class Scene:
         return scene_to_toml(self, None if path is None else Path(path))
 
     def info(self) -> dict:
-        """Polygons, VPLs per kind (before generation: the requested counts) and materials."""
+        """Polygons, VPLs per kind (before generation: the requested counts, with the keys of
+        ``VPLSet.counts()``: ``oriented`` includes the ``indirect`` ones) and materials."""
         envmap_vpls = sum(e.vpls for e in self.envmaps)
         return {
             "name": self.name,
@@ -323,9 +324,9 @@ class Scene:
             "resolution": [self.camera.width, self.camera.height],
             "vpls": {
                 "omni": len(self.point_lights),
-                "oriented": sum(a.vpls for a in self.area_lights),
+                "oriented": sum(a.vpls for a in self.area_lights) + self.render.indirect_vpls,
                 "directional": len(self.directional_lights) + envmap_vpls,
-                "indirect (oriented)": self.render.indirect_vpls,
+                "indirect": self.render.indirect_vpls,
             },
             "materials": {
                 m.name: {"diffuse": m.diffuse.round(4).tolist(), "specular": m.specular.round(4).tolist(),
@@ -339,7 +340,7 @@ class Scene:
 # --------------------------------------------------------------------------- loading
 def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: bool = True, *,
                defines: dict[str, str] | None = None, area_vpls: int | None = None,
-               envmap_vpls: int | None = None) -> Scene:
+               envmap_vpls: int | None = None, indirect_vpls: int | None = None) -> Scene:
     """Load a scene file, or a built-in scene by name (``cornell``, ``conference``, ...).
 
     A ``.xml`` file is a Mitsuba 3 scene (``mitsuba_xml``), anything else this project's
@@ -347,7 +348,8 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: boo
     (``mesh_cache``) and read them from it when unchanged; False parses every file.
     Mitsuba scenes only: ``defines`` {name: value} override their ``<default>`` parameters
     (Mitsuba's ``-D``); ``area_vpls`` VPLs for all area lights together (default 1000),
-    ``envmap_vpls`` for each environment map (default 4000).
+    ``envmap_vpls`` for each environment map (default 4000), ``indirect_vpls`` by particle
+    tracing (default 0; a TOML scene states its own in ``[render]``).
     """
     if not isinstance(scene, (str, os.PathLike)):
         raise TypeError(f"scene must be a file name, a path or a built-in scene name, got {type(scene).__name__} "
@@ -365,10 +367,10 @@ def load_scene(scene: str | Path, data_dir: str | Path | None = None, cache: boo
         from .mitsuba_xml import read_mitsuba_scene
 
         return read_mitsuba_scene(path, find_data_dir(data_dir), cache=cache, defines=defines,
-                                  area_vpls=area_vpls, envmap_vpls=envmap_vpls)
+                                  area_vpls=area_vpls, envmap_vpls=envmap_vpls, indirect_vpls=indirect_vpls)
     # A count of 0 is given (and refused, as 10 is), not absent; an empty defines sets nothing.
-    given = [k for k, v in (("defines", defines or None), ("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls))
-             if v is not None]
+    given = [k for k, v in (("defines", defines or None), ("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls),
+                            ("indirect_vpls", indirect_vpls)) if v is not None]
     if given:
         raise ValueError(f"{', '.join(given)} only apply to Mitsuba scenes (.xml); {path} states its own")
     from .toml_scene import read_toml_scene
