@@ -7,7 +7,7 @@ Relative error per pixel is |L_lc − L_brute| / L_brute in luminance, over the 
 pixels with L_brute > 0; a mean above 5·a fails the run before anything is reported.
 Results go to OUT/lightcuts.{md,csv} (``--out``, default benchmarks/results).
 
-    python benchmarks/lightcuts.py                       # 640x480, all scenes
+    python benchmarks/lightcuts.py                       # 640x480, the six scenes of SCENES
     python benchmarks/lightcuts.py cornell-direct --width 160 --height 120
     python benchmarks/lightcuts.py --quick --out /tmp/lc   # a tiny run: 64x48, cornell-direct and shirley6
 """
@@ -78,7 +78,7 @@ def measure(name: str, width: int, height: int, stride: int, workers: int) -> di
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenes", nargs="*", help="default: every built-in scene (--quick: cornell-direct shirley6)")
+    p.add_argument("scenes", nargs="*", help=f"default: {' '.join(SCENES)} (--quick: cornell-direct shirley6)")
     p.add_argument("--width", type=int, help="default 640 (--quick: 64)")
     p.add_argument("--height", type=int, help="default 480 (--quick: 48)")
     p.add_argument("--stride", type=int, help="brute force on every stride-th pixel (default 8, --quick: 4)")

@@ -11,7 +11,7 @@ scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its nex
 (they must agree within the threshold on 99% of the pixels).
 
     python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
-    python benchmarks/paper_tables.py --repeat 3         # each time the fastest of 3 (a single run's ratio: ±5%)
+    python benchmarks/paper_tables.py --repeat 3         # each time the fastest of 3 (a single run's ratio: up to ±0.07)
     python benchmarks/paper_tables.py cornell-direct --width 320 --height 240
     python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell-direct and shirley6
 

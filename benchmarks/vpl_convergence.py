@@ -14,7 +14,8 @@ image of another seed (their difference, /√2, estimates the error of one such 
 comparison, the same run renders Lightcuts at 2% with the scene's own 1000 VPLs against
 brute force over those VPLs (``lightcuts`` row): where the VPL error at N = 1000 is larger
 than that, the VPLs, not the cut, limit the image's accuracy. The resolution is small so
-that 10⁵ VPLs stay affordable (64x48: about 10⁹ shadow rays less the unlit pairs).
+that 10⁵ VPLs stay affordable (64x48: 3.1·10⁸ point-VPL pairs, of which the lit ones,
+1.5·10⁸, cost a shadow ray each).
 
     python benchmarks/vpl_convergence.py                     # 64x48, N up to 1e5
     python benchmarks/vpl_convergence.py --quick             # 32x24, N up to 1e4
