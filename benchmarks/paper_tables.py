@@ -10,7 +10,7 @@ the same run. Each render gets a freshly loaded scene, so each pays for its own 
 scene, camera rays, light trees and L_a pre-pass (a scene keeps them for its next render). Before reporting, both images are checked against each other
 (they must agree within the threshold on 99% of the pixels).
 
-    python benchmarks/paper_tables.py                    # all seven variants (~7 min on a quiet 2-core machine)
+    python benchmarks/paper_tables.py                    # all seven variants (~2 min a pass; --repeat 3 took 6 min here)
     python benchmarks/paper_tables.py --repeat 3         # each time the fastest of 3 (a single run's ratio: up to ±0.07)
     python benchmarks/paper_tables.py cornell-direct --width 320 --height 240
     python benchmarks/paper_tables.py --quick --out /tmp/tables   # a tiny run: 64x48, cornell-direct and shirley6
