@@ -347,6 +347,10 @@ def test_bad_vpls():
                 build(vpls, [0, 1])
     with pytest.raises(TypeError, match="VPLSet"):
         build_light_trees({"position": np.zeros((1, 3))})
+    with pytest.raises(ValueError, match=r"vpls\.kind: 1 VPLs of no known kind \(first: VPL 1, kind 7"):
+        build_light_trees(VPLSet.make([OMNI, 7], np.zeros((2, 3)), intensity=np.ones((2, 3))))  # not dropped
+    with pytest.raises(TypeError, match=r"VPLSet\.kind: expected a NumPy array, got list \(VPLSet\.make"):
+        VPLSet([0], np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
     vpls = VPLSet.make(OMNI, np.zeros((2, 3)), intensity=np.ones((2, 3)))
     with pytest.raises(ValueError, match="neighbours"):
         build_tree(vpls, [0, 1], neighbours=0)

@@ -324,6 +324,11 @@ def default_scale(vpls: VPLSet, index) -> float:
 def _check_vpls(vpls) -> None:
     if not isinstance(vpls, VPLSet):
         raise TypeError(f"vpls: expected a VPLSet, got {type(vpls).__name__}")
+    unknown = ~np.isin(vpls.kind, list(KIND_NAMES))  # no tree would hold them: their light lost
+    if unknown.any():
+        i = int(np.argmax(unknown))
+        raise ValueError(f"vpls.kind: {int(unknown.sum())} VPLs of no known kind (first: VPL {i}, kind "
+                         f"{int(vpls.kind[i])}; kinds are {', '.join(f'{k} {n}' for k, n in KIND_NAMES.items())})")
     for name in ("position", "intensity"):
         a = getattr(vpls, name)
         bad = ~np.isfinite(a).all(axis=1)

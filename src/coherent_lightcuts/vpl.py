@@ -45,6 +45,10 @@ class VPLSet:
     indirect: int = 0
 
     def __post_init__(self):
+        for name in ("kind", "position", "normal", "intensity"):
+            if not isinstance(getattr(self, name), np.ndarray):
+                raise TypeError(f"VPLSet.{name}: expected a NumPy array, got {type(getattr(self, name)).__name__} "
+                                "(VPLSet.make converts)")
         n = len(self.kind)
         for name, shape in (("position", (n, 3)), ("normal", (n, 3)), ("intensity", (n, 3))):
             a = getattr(self, name)
