@@ -207,8 +207,9 @@ def test_the_core_build_is_picked_by_its_environment_variable(value, message):
     if message is None:
         assert run.returncode == 0, run.stderr
         assert run.stdout.strip().splitlines()[-1] == value
-    else:
+    else:  # a setting to change: no advice to reinstall
         assert run.returncode != 0 and message in run.stderr, run.stderr
+        assert "CoreChoiceError" in run.stderr and "pip install" not in run.stderr, run.stderr
 
 
 def test_a_package_without_the_x86_64_v3_build_loads_the_baseline(portable_package):

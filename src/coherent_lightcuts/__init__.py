@@ -9,8 +9,12 @@
 
 from __future__ import annotations
 
+from .errors import CoreChoiceError
+
 try:
     from . import _core  # noqa: F401  (the compiled module: fail early and clearly)
+except CoreChoiceError:  # its message says which setting to change
+    raise
 except ImportError as e:  # pragma: no cover - depends on the installation
     raise ImportError(
         f"coherent_lightcuts._core (the C++ module) is missing or failed to load ({e}): install the "

@@ -14,6 +14,7 @@ import sys
 from importlib import import_module
 
 from . import _cpu
+from .errors import CoreChoiceError
 
 BUILDS = {"baseline": "_core_baseline", "x86-64-v3": "_core_v3"}
 ENV = "COHERENT_LIGHTCUTS_CORE"
@@ -23,9 +24,9 @@ def _build() -> tuple[str, bool]:
     """The build to load, and whether the environment asked for it."""
     wanted = os.environ.get(ENV, "").strip()
     if wanted and wanted not in BUILDS:
-        raise ImportError(f"{ENV}={wanted!r}: expected one of {', '.join(BUILDS)} (or unset: the best this CPU runs)")
+        raise CoreChoiceError(f"{ENV}={wanted!r}: expected one of {', '.join(BUILDS)} (or unset: the best this CPU runs)")
     if wanted == "x86-64-v3" and not _cpu.x86_64_v3():
-        raise ImportError(f"{ENV}=x86-64-v3, but this CPU does not run x86-64-v3 code (AVX2, FMA, BMI2)")
+        raise CoreChoiceError(f"{ENV}=x86-64-v3, but this CPU does not run x86-64-v3 code (AVX2, FMA, BMI2)")
     if wanted:
         return wanted, True
     return ("x86-64-v3" if _cpu.x86_64_v3() else "baseline"), False

@@ -10,6 +10,11 @@ class SceneWarning(UserWarning):
     integrator or sampler, say); the message names it, its file and its line."""
 
 
+class CoreChoiceError(ImportError):
+    """``COHERENT_LIGHTCUTS_CORE`` names a build of the core this CPU cannot run or that does
+    not exist: a setting to change, not an installation to repair."""
+
+
 class RenderError(RuntimeError):
     """A render could not complete: a tile failed (the message names it and the cause)."""
 
