@@ -351,6 +351,7 @@ BAD_CASES = {
     "no command": ([], ["command"]),
     "unknown command": (["draw", GOOD], ["draw"]),
     "info: bad scene": (["info", "bad.toml"], ["bad.toml", "camera.zoom"]),
+    "maps: bad scene": (["maps", "bad.toml", "--out", "maps"], ["bad.toml", "camera.zoom"]),  # and no folder
     "info: missing scene": (["info", "nope.toml"], ["nope.toml"]),
 }
 

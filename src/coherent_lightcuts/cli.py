@@ -132,8 +132,8 @@ def _maps(args) -> None:
 
     _check_workers(args)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     scene = _load(args)
+    out.mkdir(parents=True, exist_ok=True)  # after the scene (a bad one leaves no folder), before the render
     with _executor(args) as executor:
         result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
                         min_block=args.min_block, seed=args.seed, width=args.width, height=args.height,
