@@ -318,7 +318,7 @@ BAD_CASES = {
     "malformed TOML": (["render", "broken.toml", "--out", OUT], ["broken.toml", "TOML"]),
     "missing scene file": (["render", "nope.toml", "--out", OUT], ["nope.toml", "not found"]),
     "missing built-in": (["render", "no-such-scene", "--out", OUT], ["no-such-scene", "built-in"]),
-    "corrupt mesh": (["render", "corrupt_mesh.toml", "--out", OUT], ["corrupt_mesh.toml", "m.ply"]),
+    "corrupt mesh": (["render", "corrupt_mesh.toml", "--out", OUT], ["corrupt_mesh.toml", "m.ply", "as PLY (corrupt"]),
     "corrupt envmap": (["render", "corrupt_envmap.toml", "--out", OUT], ["corrupt_envmap.toml", "sky.hdr"]),
     "missing data dir": (["render", "data_path.toml", "--out", OUT, "--data-dir", "no-such-dir"],
                          ["data_path.toml", "data:m.ply", "no-such-dir"]),

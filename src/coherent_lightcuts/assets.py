@@ -81,8 +81,11 @@ def _parse_mesh_file(file: Path, member: str | None):
             faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     except SceneError:
         raise
-    except Exception as e:  # trimesh raises many types for corrupt files
-        raise AssetError("file", f"could not read {file}{':' + member if member else ''}: {type(e).__name__}: {e}") from None
+    except Exception as e:  # trimesh raises many types for corrupt files, few of them saying so
+        suffixes = [s for s in Path(member or file.name).suffixes if s.lower() != ".gz"]
+        kind = suffixes[-1].lstrip(".").upper() if suffixes else "mesh"
+        raise AssetError("file", f"could not read {file}{':' + member if member else ''} as {kind} (corrupt, or not "
+                                 f"{kind}? trimesh: {type(e).__name__}: {e})") from None
     if len(faces) == 0:
         raise AssetError("file", f"{file} has no triangles")
     if faces.min() < 0 or faces.max() >= len(vertices):
