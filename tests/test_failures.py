@@ -83,6 +83,13 @@ def _env() -> dict:
     return env
 
 
+def _interruptible() -> None:
+    """In the child, before Python starts: SIGINT as by default. A job started in the
+    background by a shell without job control (a CI script's `cmd &`) inherits SIGINT
+    ignored, and Python then installs no KeyboardInterrupt: the scenarios would render on."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _kill_group(proc: subprocess.Popen) -> None:
     """Kill what is left of the scenario's process group (the CLI and its workers)."""
     try:
@@ -128,7 +135,8 @@ def test_interrupted_cli_render_leaves_existing_outputs_intact(tmp_path, slow_sc
         [sys.executable, "-m", "coherent_lightcuts.cli", "render", str(slow_scene), "--method", "brute",
          "--out", str(tmp_path / "out.exr"), "--png", str(tmp_path / "out.png"),
          "--stats", str(tmp_path / "stats.json"), "--workers", str(workers)],
-        cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+        preexec_fn=_interruptible)
     try:
         seen = _wait_for(proc, b"tile", TIMEOUT)  # the progress bar: the render has started
         if to_group:
@@ -183,7 +191,7 @@ print(json.dumps({"outcome": outcome, "seconds": time.monotonic() - sent[0] if s
 
 def test_ctrl_c_stops_a_threaded_render_within_a_wave(slow_scene):
     proc = subprocess.run([sys.executable, "-c", INTERRUPTED_SCRIPT, str(slow_scene)], capture_output=True, text=True,
-                          env=_env(), timeout=TIMEOUT)
+                          env=_env(), timeout=TIMEOUT, preexec_fn=_interruptible)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["outcome"] == "interrupted", report
