@@ -100,13 +100,11 @@ def read_mitsuba_scene(path: Path, data: Path | None = None, *, cache: bool = Tr
     cache : read mesh files through the mesh cache (``assets.load_mesh_file``)
     ``data`` is only recorded: Mitsuba resolves files relative to the scene file.
     """
-    for name, value in (("area_vpls", area_vpls), ("envmap_vpls", envmap_vpls)):
+    for name, value, lo in (("area_vpls", area_vpls, 1), ("envmap_vpls", envmap_vpls, 1),
+                            ("indirect_vpls", indirect_vpls, 0)):  # (0 indirect: direct light only)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
-                                  or not 1 <= value <= MAX_VPLS):
-            raise ValueError(f"{name} must be an integer in [1, {MAX_VPLS}], got {value!r}")
-    if indirect_vpls is not None and (isinstance(indirect_vpls, bool) or not isinstance(indirect_vpls, (int, np.integer))
-                                      or not 0 <= indirect_vpls <= MAX_VPLS):
-        raise ValueError(f"indirect_vpls must be an integer in [0, {MAX_VPLS}], got {indirect_vpls!r}")
+                                  or not lo <= value <= MAX_VPLS):
+            raise ValueError(f"{name} must be an integer in [{lo}, {MAX_VPLS}], got {value!r}")
     defines = {} if defines is None else dict(defines)
     for name, value in defines.items():
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_]+", name) or not isinstance(value, str):
