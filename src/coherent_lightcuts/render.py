@@ -8,7 +8,6 @@ light trees, gather points, adaptation luminance) is kept on the scene for its n
 
 from __future__ import annotations
 
-import math
 import os
 import reprlib
 import time
@@ -23,7 +22,7 @@ from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings, floor_fraction as cuts_floor_fraction
 from .gather import GatherPoints, camera_hits
 from .result import RenderResult
-from .scene import CORE_INT_MAX, MAX_VPLS, METHODS, RenderSettings, Scene
+from .scene import METHODS, RenderSettings, Scene, check_render_settings
 from .visibility import Tracer
 from .vpl import VPLSet
 
@@ -78,7 +77,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
                         min_block=min_block, seed=seed,
                         min_distance=None if min_distance is None else float(min_distance))
     # The keywords passed the check above: what fails here came from the scene's [render].
-    _check_settings(**{name: value for name, value in vars(settings).items() if name != "method"})
+    check_render_settings(**{name: value for name, value in vars(settings).items() if name != "method"})
     scene = scene.with_resolution(width, height)
     vpls = scene.vpls(seed=settings.seed)
 
@@ -105,7 +104,7 @@ def _check_arguments(method: str, executor, **settings) -> None:
     """Bad arguments as a ValueError naming the argument, before any work."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    _check_settings(**settings)
+    check_render_settings(**settings)
     if settings["verify"] and method == "brute":
         raise ValueError("verify: brute force is the reference itself; verify a lightcuts or coherent render")
     _check_executor(executor, settings["workers"])
@@ -263,36 +262,6 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "executor": counters["executor"],
         **({"cluster": counters["cluster"]} if "cluster" in counters else {}),
     }
-
-
-def _check_settings(**values) -> None:
-    rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
-             "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
-             "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
-             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
-             "verify": (0, None, True), "min_distance": (0, None, False)}
-    for name, value in values.items():
-        if value is None:
-            continue
-        lo, hi, integer = rules[name]
-        # Integer settings must be integers (16.0 would reach the core, which takes int32, as a
-        # TypeError); bools are not numbers here.
-        types = (int, np.integer) if integer else (int, float, np.integer, np.floating)
-        ok = isinstance(value, types) and not isinstance(value, bool)
-        ok = ok and (integer or _finite(value)) and value >= lo and (hi is None or value <= hi)
-        if not ok:
-            kind = "an integer" if integer else "a finite number"
-            limit = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-            raise ValueError(f"{name} must be {kind} {limit}, got {value!r}")
-
-
-def _finite(value) -> bool:
-    """Is ``value`` a finite float? (An int too large for a float is not: np.isfinite raised
-    TypeError on it and math.isfinite OverflowError.)"""
-    try:
-        return math.isfinite(value)
-    except OverflowError:
-        return False
 
 
 def _maps(cam, points: GatherPoints, per_point: dict) -> dict:

@@ -9,6 +9,7 @@ Files a scene refers to (meshes, environment maps) are read by ``assets``.
 from __future__ import annotations
 
 import functools
+import math
 import os
 import reprlib
 from dataclasses import dataclass, field, replace
@@ -186,6 +187,40 @@ class RenderSettings:
     min_distance: float = 0.0
 
 
+def check_render_settings(**values) -> None:
+    """Render settings (``RenderSettings``' fields) and ``render()``'s other numbers, each given
+    by name, as a ValueError naming the first that is wrong; None is unset. The one set of
+    rules for a scene's ``[render]`` table, ``render()``'s keywords and the scene's own
+    ``with_resolution``, ``vpls`` and ``light_trees``."""
+    rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
+             "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
+             "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
+             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
+             "verify": (0, None, True), "min_distance": (0, None, False)}
+    for name, value in values.items():
+        if value is None:
+            continue
+        lo, hi, integer = rules[name]
+        # Integer settings must be integers (16.0 would reach the core, which takes int32, as a
+        # TypeError); bools are not numbers here.
+        types = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+        ok = isinstance(value, types) and not isinstance(value, bool)
+        ok = ok and (integer or _finite(value)) and value >= lo and (hi is None or value <= hi)
+        if not ok:
+            kind = "an integer" if integer else "a finite number"
+            limit = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise ValueError(f"{name} must be {kind} {limit}, got {value!r}")
+
+
+def _finite(value) -> bool:
+    """Is ``value`` a finite float? (An int too large for a float is not: np.isfinite raised
+    TypeError on it and math.isfinite OverflowError.)"""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 @dataclass
 class Geometry:
     """All triangles of the scene, emitters included, with per-face attributes."""
@@ -258,9 +293,7 @@ class Scene:
     def with_resolution(self, width: int | None = None, height: int | None = None) -> Scene:
         """The same scene seen at another resolution (None: the camera's); it shares what
         renders derived."""
-        from .render import _check_settings  # render's rules, as render(width=, height=) checks them
-
-        _check_settings(width=width, height=height)
+        check_render_settings(width=width, height=height)
         cam = replace(self.camera, width=self.camera.width if width is None else width,
                       height=self.camera.height if height is None else height)
         other = replace(self, camera=cam)
@@ -299,11 +332,9 @@ class Scene:
 
     def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
         """(seed, indirect VPLs): those given, else the scene's [render]; checked as render() checks them."""
-        from .render import _check_settings
-
         key = (self.render.seed if seed is None else seed,
                self.render.indirect_vpls if indirect_vpls is None else indirect_vpls)
-        _check_settings(seed=key[0], indirect_vpls=key[1])
+        check_render_settings(seed=key[0], indirect_vpls=key[1])
         return key
 
     def to_toml(self, path: str | Path | None = None) -> str:
