@@ -493,7 +493,9 @@ _NO_DASK = pytest.mark.skipif(importlib.util.find_spec("distributed") is None,
                                           ("tradeoff", "tradeoff.py"), ("scaling", "scaling.py"),
                                           ("convergence", "vpl_convergence.py"), ("peer", "peer.py"),
                                           pytest.param("distributed", "distributed.py", marks=_NO_DASK),
-                                          ("floor", "floor.py"), ("overhead", "overhead.py")])
+                                          ("floor", "floor.py"), ("overhead", "overhead.py"),
+                                          ("cubemaps", "cubemaps.py"), ("ray-order", "ray_order.py"),
+                                          ("examples", "readme_examples.py")])
 def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch, tmp_path):
     import runpy
 

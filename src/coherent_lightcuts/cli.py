@@ -22,7 +22,7 @@ PROG = "coherent-lightcuts"
 BENCHMARKS = {"table1": "paper_tables.py", "table2": "paper_tables.py", "tradeoff": "tradeoff.py",
               "scaling": "scaling.py", "convergence": "vpl_convergence.py", "peer": "peer.py",
               "distributed": "distributed.py", "floor": "floor.py", "overhead": "overhead.py",
-              "cubemaps": "cubemaps.py", "ray-order": "ray_order.py"}
+              "cubemaps": "cubemaps.py", "ray-order": "ray_order.py", "examples": "readme_examples.py"}
 #: Scripts that plot (matplotlib: the ``notebooks`` extra).
 PLOTTING = {"tradeoff.py", "scaling.py", "vpl_convergence.py", "peer.py"}
 
