@@ -219,6 +219,67 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_status_2(client, tmp_path
     assert "'127.0.0.1' is not a Dask scheduler address: missing port number" in capsys.readouterr().err
 
 
+def _within(seconds: float, f, *args):
+    """f(*args)'s value or the exception it raised, failing the test if it has not returned
+    within ``seconds`` (a hang must fail, not stall the suite; the thread is left behind)."""
+    out = []
+
+    def call():
+        try:
+            out.append(f(*args))
+        except BaseException as e:  # noqa: BLE001 - handed to the test
+            out.append(e)
+
+    thread = threading.Thread(target=call, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert out, f"{getattr(f, '__qualname__', f)} did not return within {seconds} s"
+    return out[0]
+
+
+@pytest.mark.parametrize("reply", [None, b"SSH-2.0-OpenSSH_9.6\r\n" + bytes(range(256)) * 64],
+                         ids=["silent", "another-protocol"])
+def test_a_server_that_is_not_a_scheduler_is_one_line_within_the_timeout(reply, tmp_path, capsys):
+    """A port that accepts and never answers, or answers in another protocol (whose first
+    bytes Dask reads as a frame length of exabytes), fails like an unreachable one."""
+    pytest.importorskip("distributed")
+    import dask
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+        accepted = []
+
+        def answer():
+            while True:
+                try:
+                    conn, _ = server.accept()
+                except OSError:
+                    return  # closed at the end of the test
+                accepted.append(conn)
+                if reply:
+                    conn.sendall(reply)
+
+        threading.Thread(target=answer, daemon=True).start()
+        try:
+            with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+                raised = _within(10, cluster.connect, address)
+                status = _within(10, cli.main, ["render", "cornell", "--width", "8", "--height", "6",
+                                                "--scheduler", address, "--out", str(tmp_path / "out.exr"),
+                                                "--quiet"])
+        finally:
+            server.close()
+            for conn in accepted:
+                conn.close()
+    assert isinstance(raised, RenderError), repr(raised)
+    message = str(raised)
+    assert address in message and ("within 1 s" in message or "is not a Dask scheduler" in message), message
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1 and address in err, err
+    assert not (tmp_path / "out.exr").exists()
+
+
 def test_the_command_line_renders_on_the_cluster(two_workers, tmp_path, capsys):
     from coherent_lightcuts import film
 

@@ -23,7 +23,8 @@ measures both).
 
 Faults: a worker that dies has its tiles rerun elsewhere by the scheduler (and the tiles
 whose results it held); a scene part lost with the last worker that held it is scattered
-again. Tiles are deterministic, so the image is the same. A scheduler that cannot be reached,
+again. Tiles are deterministic, so the image is the same. A scheduler that cannot be reached
+(a port with nothing on it, or with a server that never answers or speaks another protocol),
 or one without workers, fails within Dask's connect timeout
 (``distributed.comm.timeouts.connect``, default 30 s; e.g. the environment variable
 ``DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=120s``). Ctrl-C (or any failure) cancels the
@@ -77,13 +78,18 @@ def connect(address: str, timeout: float | None = None):
         await comm.close()
 
     try:
-        asyncio.run(probe())
-        return distributed.Client(address, timeout=timeout, set_as_default=False)
+        # The whole exchange within the timeout: Dask's own bounds the connection, not the
+        # handshake's reply, which a server that accepts and never answers would make wait forever.
+        asyncio.run(asyncio.wait_for(probe(), timeout))
     except ValueError as e:
         raise RenderError(f"{address!r} is not a Dask scheduler address: {_one_line(e)}") from e
     except (OSError, TimeoutError) as e:
         raise RenderError(f"no Dask scheduler answered at {address} within {timeout:g} s (start one with "
                           f"`dask scheduler`; wait longer with DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=60s)") from e
+    except Exception as e:  # noqa: BLE001 - something else answered: its bytes are no Dask message
+        raise RenderError(f"what answered at {address} is not a Dask scheduler ({type(e).__name__}: "
+                          f"{_one_line(e)}); check the address and port") from e
+    return distributed.Client(address, timeout=timeout, set_as_default=False)
 
 
 # ----------------------------------------------------------------------------- the workers' side
