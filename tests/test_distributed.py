@@ -182,16 +182,39 @@ def test_ctrl_c_cancels_the_render_on_the_cluster_and_stops_its_running_tiles(tw
     assert any(flags.values()) and all(all(f) for f in flags.values()), flags
 
 
-def test_a_scheduler_without_workers_is_one_clear_error(client):
+def _no_set_up(monkeypatch):
+    """A render that gets as far as its set-up (BVH, trees, L_a) fails the test: the
+    executor's checks come first."""
+    render_module = sys.modules["coherent_lightcuts.render"]  # (the package's `render` is the function)
+
+    def set_up(*args, **kwargs):
+        raise AssertionError("the render's set-up ran before the executor was checked")
+
+    monkeypatch.setattr(render_module, "_prepare", set_up)
+
+
+def test_a_scheduler_without_workers_is_one_clear_error_before_any_work(client, monkeypatch):
     import dask
     import distributed
 
+    _no_set_up(monkeypatch)
     with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as empty, \
             distributed.Client(empty, set_as_default=False) as c, \
             dask.config.set({"distributed.comm.timeouts.connect": "1s"}), \
             pytest.raises(RenderError, match=r"^the Dask scheduler at \S+ has no workers after 1 s \(start some "
                                              r"with `dask worker \S+`"):
         render(load_scene("cornell"), method="brute", width=8, height=6, executor=c)
+
+
+def test_a_closed_client_is_a_value_error_naming_executor_before_any_work(client, monkeypatch):
+    import distributed
+
+    _no_set_up(monkeypatch)
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=":0") as local:
+        closed = distributed.Client(local, set_as_default=False)
+        closed.close()
+        with pytest.raises(ValueError, match=r"^executor: the Dask client is closed; pass an open one"):
+            render(load_scene("cornell"), method="brute", width=8, height=6, executor=closed)
 
 
 def _unused_address() -> str:

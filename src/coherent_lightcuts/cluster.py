@@ -392,11 +392,21 @@ def _shipped(client) -> OrderedDict:
     return _SHIPPED.setdefault(client.id, OrderedDict())
 
 
-def _check_workers(client) -> None:
-    """At least one worker within the connect timeout, each running this package's code."""
-    distributed = _import_distributed()
+def check_client(client) -> None:
+    """Before a render's set-up: the client is open and synchronous, and its scheduler has a
+    worker running this package's code (else the BVH, trees and L_a would be built in vain)."""
     if client.asynchronous:
         raise ValueError("executor: render() waits for its tiles; pass a Client made with asynchronous=False")
+    if client.status != "running":
+        raise ValueError(f"executor: the Dask client is {client.status}; pass an open one "
+                         f"(cluster.connect(address) or distributed.Client)")
+    _check_workers(client)
+
+
+def _check_workers(client) -> None:
+    """At least one worker within the connect timeout, each running this package's code
+    (asked again as a render's tiles go out: workers come and go)."""
+    distributed = _import_distributed()
     timeout = _connect_timeout()
     try:
         client.wait_for_workers(1, timeout=timeout)

@@ -207,6 +207,10 @@ def _check_executor(executor, workers) -> None:
         raise ValueError(f"executor must be a concurrent.futures.Executor (with submit), got {type(executor).__name__}")
     if workers is not None:
         raise ValueError("pass workers or executor, not both: the executor decides how many workers run tiles")
+    if tiles.is_dask_client(executor):
+        from . import cluster
+
+        cluster.check_client(executor)
 
 
 def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpls, tracer, floor_fraction,
