@@ -180,6 +180,22 @@ def test_include_ref_and_alias(tmp_path):
     assert scene.polygons == 2 + 12
 
 
+def test_an_included_file_may_hold_one_object_as_its_root(tmp_path):
+    """As in Mitsuba, every file's root carries a version: an <emitter> or <bsdf> file is
+    included as that object; a non-scene root without a type is refused, naming it."""
+    write(tmp_path, '<emitter version="3.0.0" type="point"><point name="position" x="0" y="0" z="-2"/>'
+                    '<rgb name="intensity" value="3"/></emitter>', "light.xml")
+    write(tmp_path, '<bsdf version="3.0.0" type="diffuse" id="paint"><rgb name="reflectance" value="0.5"/></bsdf>',
+          "paint.xml")
+    scene = load(tmp_path, SENSOR + '<include filename="light.xml"/><include filename="paint.xml"/>'
+                 '<shape type="rectangle"><ref id="paint"/></shape>')
+    assert [p.intensity.tolist() for p in scene.point_lights][0] == [3.0] * 3  # (then load()'s own light)
+    assert [(m.name, m.diffuse.tolist()) for m in scene.materials] == [("paint", [0.5] * 3)]
+    write(tmp_path, '<emitter version="3.0.0"/>', "untyped.xml")
+    with pytest.raises(SceneError, match=r"untyped\.xml:1.*type"):
+        load(tmp_path, SENSOR + RECT + '<include filename="untyped.xml"/>')
+
+
 def test_old_files_get_mitsubas_upgrade(tmp_path):
     text = xml("""
     <sensor type="perspective">

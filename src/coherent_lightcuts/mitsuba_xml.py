@@ -217,7 +217,7 @@ class _Parser:
             return None
         if root.tag not in _OBJECT_TAGS:
             raise root.error("the root element must be an object such as <scene>")
-        obj = self._object(root, version, is_root=parent is None)
+        obj = self._object(root, version, is_root=True)  # an included file's root too, as in Mitsuba
         self._children(root, obj, version, depth)
         return obj
 
@@ -296,8 +296,9 @@ class _Parser:
             raise el.error("unknown element")
 
     def _object(self, el: _Element, version, is_root: bool = False) -> _Object:
-        if is_root:
-            _check_attributes(el, required={"version"}, optional={"type", "id", "name"})
+        if is_root:  # a file's root: its version, and a type unless it is the <scene>
+            required = {"version"} if el.tag == "scene" else {"version", "type"}
+            _check_attributes(el, required=required, optional={"type", "id", "name"})
         else:
             _check_attributes(el, required={"type"}, optional={"id", "name"})
         obj = _Object(el.tag, el.attrs.get("type", el.tag), el.attrs.get("id"), el, version)
