@@ -467,6 +467,51 @@ def test_maps_writes_the_coherent_region_maps_and_table2(tmp_path, scene_file):
     assert "optimal 16" in (out / "table2.md").read_text()
 
 
+def test_maps_pngs_hold_the_maps_display_values(tmp_path, scene_file, capsys):
+    """fig3_share as grey levels (share 0.5 is 128: no sRGB encoding on top), fig1's region
+    colours as they are, cut_size scaled to its largest cut (said on the output)."""
+    from coherent_lightcuts.coherence import region_colours
+
+    out = tmp_path / "maps"
+    assert cli.main(["maps", str(scene_file), "--width", "16", "--height", "12", "--workers", "1",
+                     "--out", str(out), "--quiet"]) == 0
+    expected = render(load_scene(scene_file), width=16, height=12, workers=1, optimal=True)
+    share = expected.maps["fig3_share"].astype(np.float64)
+    assert np.array_equal(film.read_png(out / "fig3_share.png")[..., 0], np.round(share * 255))
+    colours = region_colours(expected.maps["fig1_regions"]).astype(np.float64)
+    assert np.array_equal(film.read_png(out / "fig1_regions.png"), np.round(colours * 255))
+    cut = expected.maps["cut_size"]
+    assert np.array_equal(film.read_png(out / "cut_size.png")[..., 0], np.round(cut / cut.max() * 255))
+    assert f"white: a cut of {cut.max()}" in capsys.readouterr().out
+
+
+def test_an_unwritable_output_folder_is_named_before_the_render(tmp_path, scene_file, monkeypatch, capsys):
+    """The temporary file beside the output cannot be made (a read-only folder; root ignores
+    the mode bits, so the refusal is simulated): the error names the user's file, and comes
+    before the scene is rendered."""
+    import errno
+
+    from coherent_lightcuts import atomic
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_open = os.open
+
+    def refuse(path, *args, **kwargs):
+        if os.path.dirname(os.fspath(path)) == str(locked):
+            raise PermissionError(errno.EACCES, "Permission denied", os.fspath(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(atomic.os, "open", refuse)
+    monkeypatch.setattr(cli, "_load", lambda args: pytest.fail("the scene loaded before the output was checked"))
+    for command in (["render", str(scene_file), "--out", str(locked / "out.exr")],
+                    ["render", str(scene_file), "--out", str(tmp_path / "ok.exr"), "--png", str(locked / "p.png")]):
+        assert cli.main([*command, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "cannot write " + str(locked) in err and "Permission denied" in err and "/." not in err, err
+    assert not any(locked.iterdir()) and not (tmp_path / "ok.exr").exists()
+
+
 # ----------------------------------------------------------------------------- bench
 def test_bench_runs_the_tradeoff_script_with_out_quick_and_script_options(tmp_path, capsys):
     import csv

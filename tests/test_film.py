@@ -18,6 +18,12 @@ def srgb_encode(x):
 
 
 
+def named(writer, stem: str) -> str:
+    """A file name the writer takes (the image writers refuse another format's suffix)."""
+    return stem + {film.write_exr: ".exr", film.write_png: ".png", film.write_display_png: ".png",
+                   film.write_stats: ".json", film.write_text: ".txt"}[writer]
+
+
 # ----------------------------------------------------------------------------- EXR
 def test_exr_round_trip_is_exact_for_float32(tmp_path):
     rng = np.random.default_rng(0)
@@ -54,7 +60,7 @@ def test_exr_overwrites_an_existing_file(tmp_path):
 @pytest.mark.parametrize("shape", [(4, 5, 4), (4, 5), (4, 5, 1), (4, 5, 3, 1), (12,)])
 @pytest.mark.parametrize("writer", [film.write_exr, film.write_png])
 def test_writers_reject_non_rgb_images(tmp_path, shape, writer):
-    path = tmp_path / "a.out"
+    path = tmp_path / named(writer, "a")
     with pytest.raises(ValueError, match=r"\(h, w, 3\)") as info:
         writer(path, np.zeros(shape, np.float32))
     assert str(shape) in str(info.value)
@@ -67,7 +73,7 @@ def test_writers_reject_non_rgb_images(tmp_path, shape, writer):
 def test_writing_into_a_missing_folder_names_it(tmp_path, writer, args):
     folder = tmp_path / "no" / "such"
     with pytest.raises(FileNotFoundError) as info:
-        writer(folder / "out.file", *args)
+        writer(folder / named(writer, "out"), *args)
     assert str(folder) in str(info.value)
     assert not (tmp_path / "no").exists()
 
@@ -76,7 +82,7 @@ def test_writing_into_a_missing_folder_names_it(tmp_path, writer, args):
 @pytest.mark.parametrize("writer", [film.write_exr, film.write_png])
 def test_writers_reject_empty_images(tmp_path, shape, writer):
     with pytest.raises(ValueError, match="pixel") as info:
-        writer(tmp_path / "a.out", np.zeros(shape, np.float32))
+        writer(tmp_path / named(writer, "a"), np.zeros(shape, np.float32))
     assert str(shape) in str(info.value)
     assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
 
@@ -85,12 +91,12 @@ def test_writers_reject_empty_images(tmp_path, shape, writer):
                                           (film.write_png, (np.zeros((2, 2, 3)),)),
                                           (film.write_stats, ({"a": 1},)), (film.write_text, ("a",))])
 def test_writing_onto_a_folder_names_it(tmp_path, writer, args):
-    folder = tmp_path / "out.file"
+    folder = tmp_path / named(writer, "out")
     folder.mkdir()
     with pytest.raises(IsADirectoryError) as info:
         writer(folder, *args)
     assert str(info.value).startswith(f"{folder} is a folder")
-    assert [p.name for p in tmp_path.iterdir()] == ["out.file"] and not any(folder.iterdir())
+    assert [p.name for p in tmp_path.iterdir()] == [folder.name] and not any(folder.iterdir())
 
 
 # ----------------------------------------------------------------------------- PNG and exposure
@@ -157,8 +163,58 @@ def test_png_with_non_finite_pixels(tmp_path):
     display = film.to_srgb(image)
     assert np.all(np.isfinite(display)) and display.min() >= 0 and display.max() <= 1
     np.testing.assert_allclose(display[1:], srgb_encode(0.18), atol=1e-4)
-    film.write_png(tmp_path / "a.png", image)
-    assert film.read_png(tmp_path / "a.png").shape == (3, 3, 3)
+
+
+@pytest.mark.parametrize("writer, name", [(film.write_png, "a.png"), (film.write_exr, "a.exr"),
+                                          (film.write_display_png, "d.png")])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_writers_refuse_non_finite_pixels_naming_them(tmp_path, writer, name, bad):
+    """A PNG would show NaN and infinity as black or white, an EXR keep an infinity: either
+    hides a defect. Nothing is written."""
+    image = np.full((3, 4, 3), 0.18, np.float32)
+    image[1, 2, 0] = image[2, 3, 1] = bad
+    with pytest.raises(ValueError, match=r"a\.png|a\.exr|d\.png") as raised:
+        writer(tmp_path / name, image)
+    assert "2 pixels are NaN or infinite" in str(raised.value) and "row 1, column 2" in str(raised.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_exr_refuses_values_beyond_float32(tmp_path):
+    image = np.full((2, 2, 3), 0.5)
+    image[0, 1, 2] = 1e39  # finite in float64, infinite in the file's float32
+    with pytest.raises(ValueError, match=r"1 pixels are NaN or infinite or beyond ±3.4e\+38"):
+        film.write_exr(tmp_path / "a.exr", image)
+    image[0, 1, 2] = float(np.finfo(np.float32).max)
+    film.write_exr(tmp_path / "a.exr", image)
+    assert film.read_exr(tmp_path / "a.exr")[0, 1, 2] == np.finfo(np.float32).max
+
+
+@pytest.mark.parametrize("writer, name", [(film.write_png, "a.jpg"), (film.write_exr, "a.png"),
+                                          (film.write_png, "a"), (film.write_exr, "a.exr.tmp"),
+                                          (film.write_display_png, "a.exr")])
+def test_writers_refuse_a_name_of_another_format(tmp_path, writer, name):
+    with pytest.raises(ValueError, match=r"this writer writes \.(png|exr) files"):
+        writer(tmp_path / name, np.full((2, 2, 3), 0.5, np.float32))
+    assert list(tmp_path.iterdir()) == []
+    writer(tmp_path / ("A.PNG" if writer is not film.write_exr else "A.EXR"), np.full((2, 2, 3), 0.5, np.float32))
+
+
+def test_display_png_writes_values_as_grey_levels_without_encoding(tmp_path):
+    """Maps already on the display's scale: 0.5 is 128, not sRGB's 188."""
+    values = np.array([[[0.0] * 3, [0.15] * 3, [0.5] * 3, [1.0] * 3, [2.0] * 3]])
+    film.write_display_png(tmp_path / "d.png", values)
+    assert film.read_png(tmp_path / "d.png")[0, :, 0].tolist() == [0, 38, 128, 255, 255]
+
+
+def test_read_exr_names_a_missing_file_and_one_without_rgb(tmp_path):
+    import OpenEXR
+
+    with pytest.raises(FileNotFoundError, match="nothere.exr"):
+        film.read_exr(tmp_path / "nothere.exr")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {"Y": np.zeros((2, 2), np.float32)}).write(str(tmp_path / "grey.exr"))
+    with pytest.raises(ValueError, match=r"grey\.exr: no RGB channels \(it has Y\)"):
+        film.read_exr(tmp_path / "grey.exr")
 
 
 def test_png_is_oriented_row_0_at_the_top(tmp_path):
@@ -184,6 +240,17 @@ def test_write_stats_converts_numpy_values(tmp_path):
                     "matrix": [[1.0, 0.0], [0.0, 1.0]], "nested": {"vpls": {"omni": 2}, "list": [0.5, 1]},
                     "plain": "brute"}
     assert type(back["int64"]) is int and type(back["bool"]) is bool
+
+
+def test_write_stats_writes_non_finite_numbers_as_null(tmp_path):
+    """JSON has no NaN or infinity: Python's json would write NaN, which strict readers refuse."""
+    film.write_stats(tmp_path / "s.json", {"a": float("nan"), "b": [np.float32(np.inf), 1.0], "c": -np.inf})
+
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    assert json.loads((tmp_path / "s.json").read_text(), parse_constant=refuse) == {"a": None, "b": [None, 1.0],
+                                                                                    "c": None}
 
 
 def test_write_stats_rejects_other_objects_and_keeps_the_old_file(tmp_path):

@@ -14,6 +14,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from .atomic import check_writable
 from .errors import RenderError, SceneError
 
 
@@ -134,18 +135,23 @@ def _maps(args) -> None:
     out = Path(args.out)
     scene = _load(args)
     out.mkdir(parents=True, exist_ok=True)  # after the scene (a bad one leaves no folder), before the render
+    check_writable(out / "image.png")
     with _executor(args) as executor:
         result = render(scene, method="coherent", error=args.error, max_cut=args.max_cut, block=args.block,
                         min_block=args.min_block, seed=args.seed, width=args.width, height=args.height,
                         workers=args.workers, executor=executor, optimal=True, progress=not args.quiet)
     film.write_png(out / "image.png", result.image)
-    film.write_png(out / "fig1_regions.png", region_colours(result.maps["fig1_regions"]), exposure=0.0)
-    film.write_png(out / "fig3_share.png", result.maps["fig3_share"][..., None].repeat(3, axis=2), exposure=0.0)
-    cut = result.maps["cut_size"].astype("float32")
-    film.write_png(out / "cut_size.png", (cut / max(float(cut.max()), 1.0))[..., None].repeat(3, axis=2), exposure=0.0)
+    # The maps as they are on the display: region colours, and grey levels for the share (0-1)
+    # and the cut (white: the largest cut).
+    film.write_display_png(out / "fig1_regions.png", region_colours(result.maps["fig1_regions"]))
+    film.write_display_png(out / "fig3_share.png", result.maps["fig3_share"][..., None].repeat(3, axis=2))
+    cut = result.maps["cut_size"].astype("float64")
+    white = max(float(cut.max()), 1.0)
+    film.write_display_png(out / "cut_size.png", (cut / white)[..., None].repeat(3, axis=2))
     film.write_stats(out / "stats.json", result.stats)
-    (out / "table2.md").write_text(table2_markdown(scene.name, result.stats) + "\n")
-    print(f"{out}: image.png fig1_regions.png fig3_share.png cut_size.png stats.json table2.md")
+    film.write_text(out / "table2.md", table2_markdown(scene.name, result.stats) + "\n")
+    print(f"{out}: image.png fig1_regions.png fig3_share.png cut_size.png (white: a cut of {white:.0f}) "
+          f"stats.json table2.md")
     print(table2_markdown(scene.name, result.stats))
 
 
@@ -192,6 +198,7 @@ def _check_outputs(args) -> None:
             raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
         if Path(path).is_dir():
             raise IsADirectoryError(f"{option} {path} is a folder, not a file")
+        check_writable(path)  # a folder we may not write in, found now rather than after the render
 
 
 def _check_workers(args) -> None:

@@ -39,19 +39,41 @@ def _rgb(image) -> np.ndarray:
     return image
 
 
-def _writable(image) -> np.ndarray:
-    """An image a file can hold: EXR and PNG have none of 0 rows or 0 columns."""
+def _writable(path, image, suffix: str) -> np.ndarray:
+    """An image of real numbers a file can hold (EXR and PNG have none of 0 rows or 0
+    columns), to a name with the writer's ``suffix``: a .jpg written as a PNG, or an EXR named
+    .png, would mislead whatever opens it."""
+    if Path(path).suffix.lower() != suffix:
+        raise ValueError(f"{path}: this writer writes {suffix} files; name the file *{suffix}")
     image = _rgb(image)
+    if not (np.issubdtype(image.dtype, np.floating) or np.issubdtype(image.dtype, np.integer)):
+        raise TypeError(f"{path}: image must hold real numbers, got dtype {image.dtype}")
     if image.size == 0:
         raise ValueError(f"image must have at least one pixel to be written, got {image.shape}")
     return image
 
 
+def _finite(path, image: np.ndarray, fits=None) -> None:
+    """No NaN, no infinity (and none beyond ``fits``, the file's largest value): a file would
+    show them as black or white, or hold an infinity the image did not have."""
+    bad = ~np.isfinite(image).all(axis=-1)
+    if fits is not None:
+        bad |= (np.abs(np.nan_to_num(image)) > fits).any(axis=-1)
+    if bad.any():
+        y, x = np.argwhere(bad)[0]
+        beyond = f" or beyond ±{fits:.3g}" if fits is not None else ""
+        raise ValueError(f"{path}: {int(bad.sum())} pixels are NaN or infinite{beyond} (the first at row {y}, "
+                         f"column {x}: {image[y, x].tolist()}); the file cannot hold them")
+
+
 def write_exr(path, image) -> None:
-    """Linear RGB radiance as a float32 EXR (ZIP compression)."""
+    """Linear RGB radiance as a float32 EXR (ZIP compression) named *.exr; every value
+    finite and within float32's range."""
     import OpenEXR
 
-    pixels = np.ascontiguousarray(_writable(image), dtype=np.float32)
+    image = _writable(path, image, ".exr")
+    _finite(path, image, float(np.finfo(np.float32).max))
+    pixels = np.ascontiguousarray(image, dtype=np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with replacing(path, ".exr") as tmp:
         OpenEXR.File(header, {"RGB": pixels}).write(tmp)
@@ -61,8 +83,13 @@ def read_exr(path) -> np.ndarray:
     """(h, w, 3) float32 from an RGB EXR."""
     import OpenEXR
 
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such file")
     with OpenEXR.File(str(path)) as f:
-        return np.asarray(f.channels()["RGB"].pixels, dtype=np.float32)
+        channels = f.channels()
+        if "RGB" not in channels:
+            raise ValueError(f"{path}: no RGB channels (it has {', '.join(sorted(channels)) or 'none'})")
+        return np.asarray(channels["RGB"].pixels, dtype=np.float32)
 
 
 def auto_exposure(image) -> float:
@@ -84,11 +111,26 @@ def to_srgb(image, exposure: float | None = None) -> np.ndarray:
 
 
 def write_png(path, image, exposure: float | None = None) -> None:
-    """An 8-bit sRGB preview of linear radiance (``exposure`` in stops, None: automatic)."""
+    """An 8-bit sRGB preview of linear radiance, named *.png (``exposure`` in stops, None:
+    automatic; every value finite)."""
+    image = _writable(path, image, ".png")
+    _finite(path, image)
+    _write_png8(path, to_srgb(image, exposure))
+
+
+def write_display_png(path, values) -> None:
+    """An 8-bit PNG of values already on the display's scale, in [0, 1] (colours for regions,
+    a map scaled to grey levels): written as they are, without exposure or sRGB encoding."""
+    values = _writable(path, values, ".png")
+    _finite(path, values)
+    _write_png8(path, np.clip(values.astype(np.float64), 0.0, 1.0))
+
+
+def _write_png8(path, display: np.ndarray) -> None:
     import OpenImageIO as oiio
 
     # Quantise here, rounding: colour.write_image truncates (1.0 would come out as 254).
-    pixels = np.round(to_srgb(_writable(image), exposure) * 255).astype(np.uint8)
+    pixels = np.round(display * 255).astype(np.uint8)
     h, w = pixels.shape[:2]
     with replacing(path, ".png") as tmp:
         out = oiio.ImageOutput.create(tmp)
@@ -118,16 +160,27 @@ def read_png(path) -> np.ndarray:
 
 
 def write_stats(path, stats: dict) -> None:
-    """Statistics as indented JSON (NumPy scalars and arrays converted)."""
-    def plain(v):
-        if isinstance(v, np.generic):
-            return v.item()
-        if isinstance(v, np.ndarray):
-            return v.tolist()
-        raise TypeError(f"cannot write {type(v).__name__} to JSON")
-
+    """Statistics as indented JSON (NumPy scalars and arrays converted; NaN and infinities,
+    which JSON has not, as null)."""
     with replacing(path, ".json") as tmp:
-        Path(tmp).write_text(json.dumps(stats, indent=2, sort_keys=True, default=plain) + "\n")
+        Path(tmp).write_text(json.dumps(_json_ready(stats), indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _json_ready(v):
+    """``v`` with NumPy values as Python's and non-finite floats as None."""
+    if isinstance(v, dict):
+        return {k: _json_ready(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_ready(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _json_ready(v.tolist())
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if v is None or isinstance(v, (str, bool, int, float)):
+        return v
+    raise TypeError(f"cannot write {type(v).__name__} to JSON")
 
 
 def write_text(path, text: str) -> None:
