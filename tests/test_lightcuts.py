@@ -79,7 +79,23 @@ def test_max_cut_is_respected():
     scene = load_scene("cornell-direct")
     lc = render(scene, method="lightcuts", max_cut=5, width=16, height=12, workers=1)
     assert lc.maps["cut_size"].max() <= 5
-    assert lc.stats["max_cut_pixels"] == int(np.sum(lc.maps["cut_size"] >= 5))
+    capped = (lc.maps["cut_size"] >= 5) & (lc.maps["largest_error"] > lc.maps["threshold"])
+    assert lc.stats["max_cut_pixels"] == int(np.sum(capped)) > 0
+
+
+def test_a_cut_of_every_vpl_is_exact_and_not_counted_as_capped():
+    """At a = 0 and no floor every cut refines to single VPLs: with max_cut the VPL count the
+    cuts that reach it hold every VPL, exact (brute force's image), which the cap did not stop
+    short; one cluster less, the cap stops them."""
+    scene = load_scene("cornell-direct")
+    n = len(scene.vpls())
+    exact = dict(method="lightcuts", error=0.0, floor_fraction=0.0, width=8, height=6, workers=1)
+    full = render(scene, max_cut=n, **exact)
+    brute = render(scene, method="brute", width=8, height=6, workers=1)
+    np.testing.assert_allclose(full.image, brute.image, rtol=1e-5, atol=1e-12)
+    assert np.sum(full.maps["cut_size"] >= n) > 0 and full.stats["max_cut_pixels"] == 0
+    short = render(scene, max_cut=n - 1, **exact)
+    assert short.stats["max_cut_pixels"] == np.sum(short.maps["cut_size"] >= n - 1) > 0
 
 
 def test_lightcuts_is_deterministic_and_independent_of_workers():

@@ -258,7 +258,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "shadow_rays": counters["shadow_rays"],
         "shadow_rays_per_s_per_core": counters["shadow_rays"] / max(counters["time_trace_s"], 1e-12),
         "bound_evals": counters["bound_evals"],
-        "max_cut_pixels": int(np.sum(cut_size >= max_cut)) if method != "brute" else 0,
+        "max_cut_pixels": _capped(per_point, max_cut) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
         "tile_side": counters["tile_side"],
         "task_side": counters["task_side"],
@@ -266,6 +266,16 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "executor": counters["executor"],
         **({"cluster": counters["cluster"]} if "cluster" in counters else {}),
     }
+
+
+def _capped(per_point: dict, max_cut: int) -> int:
+    """Pixels whose refinement the max_cut cap stopped with a cluster's error bound still above
+    their threshold (a cut of max_cut clusters that meets the criterion, every VPL alone say,
+    was not stopped by the cap)."""
+    cut = per_point.get("cut_size", np.zeros(0))
+    if not len(cut):
+        return 0
+    return int(np.sum((cut >= max_cut) & (per_point["largest_error"] > per_point["threshold"])))
 
 
 def _maps(cam, points: GatherPoints, per_point: dict) -> dict:
