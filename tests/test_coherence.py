@@ -248,3 +248,14 @@ def test_block_1_through_the_block_engine_is_lightcuts(pipe, lightcuts_cuts):
     assert cuts.counters["blocks_refined"] > 0  # the block engine ran
     np.testing.assert_array_equal(cuts.per_point["cut_size"], lightcuts_cuts.per_point["cut_size"])
     assert cuts.radiance.tobytes() == lightcuts_cuts.radiance.tobytes()
+
+
+def test_table2_markdown_says_when_min_block_makes_no_block_of_a_column():
+    """With min_block 4 no 2x2 block is made: the "detected 2" column repeats "detected 4",
+    which the table must say; with min_block 2 it says nothing."""
+    from coherent_lightcuts.coherence import table2_markdown
+
+    stats = {"table2_optimal": {16: 0.5, 8: 0.6, 4: 0.7, 2: 0.8}, "table2_detected": {16: 0.4, 8: 0.5, 4: 0.58, 2: 0.58}}
+    assert "min_block" not in table2_markdown("s", {**stats, "min_block": 2})
+    note = table2_markdown("s", {**stats, "min_block": 4}).splitlines()[-1]
+    assert "min_block 4" in note and "detected 2 is" in note

@@ -69,4 +69,10 @@ def table2_markdown(name: str, stats: dict) -> str:
     head = "| scene | " + " | ".join(f"optimal {s}" for s in sides) + " | " + " | ".join(f"detected {s}" for s in sides) + " |"
     rule = "|---" * (1 + 2 * len(sides)) + "|"
     row = f"| {name} | " + " | ".join(cell(optimal, s) for s in sides) + " | " + " | ".join(cell(detected, s) for s in sides) + " |"
-    return "\n".join([head, rule, row])
+    lines = [head, rule, row]
+    narrowest = stats.get("min_block", 1)
+    below = [s for s in sides if s < narrowest]
+    if detected and below:  # no such block was made: those columns repeat the narrowest made
+        lines.append(f"\n(min_block {narrowest}: no block narrower than {narrowest} pixels is made, so detected "
+                     f"{', '.join(map(str, below))} is the share built in blocks of {narrowest} or more.)")
+    return "\n".join(lines)
