@@ -50,3 +50,22 @@ def test_notebook_runs(name, monkeypatch):
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     assert any("image/png" in o.get("data", {}) for o in outputs), f"{name} showed no figure"
+
+
+@pytest.mark.filterwarnings("ignore:Jupyter is migrating its paths:DeprecationWarning")
+def test_coherent_regions_runs_with_its_parameters_edited(monkeypatch):
+    """Its first cell holds the parameters to change (notebooks/README.md): values that none
+    of the widgets' choices had (an error of 3%, blocks of 12) must run too."""
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("CLC_NOTEBOOK_SMALL", "1")
+    nb = nbformat.read(NOTEBOOKS / "coherent_regions.ipynb", as_version=4)
+    source = nb.cells[1].source
+    for old, new in (("ERROR = 0.02 ", "ERROR = 0.03 "), ("BLOCK = 16 ", "BLOCK = 12 ")):
+        assert old in source, f"the parameters cell no longer sets {old.strip()}"
+        source = source.replace(old, new)
+    nb.cells[1].source = source
+    client = NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
+                            resources={"metadata": {"path": str(NOTEBOOKS)}})
+    client.execute()
+    assert not [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
