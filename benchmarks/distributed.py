@@ -251,7 +251,7 @@ not per tile.
 tiles {b1['tiles'] / mb:.1f} MB (gather points and settings), results {b1['results'] / mb:.1f} MB; second render: \
 scene {b2['scene'] / mb:.1f} MB, tiles {b2['tiles'] / mb:.1f} MB, results {b2['results'] / mb:.1f} MB. \
 Loopback traffic of the machine during each: {lo}.
-- Shipping the scene took {r['time_ship_s']['cluster, first']:.2f} s (scatter to both workers and the tasks' \
+- Shipping the scene took {r['time_ship_s']['cluster, first']:.2f} s (sent to both workers, and the tasks' \
 submission); a worker loading it from its file instead (scene, VPLs, trees; mesh cache warm) takes \
 {r['load_on_worker_instead_s']:.2f} s, so the scene is shipped.
 - Workers used: {r['workers_used']['cluster, first']} and {r['workers_used']['cluster']}."""

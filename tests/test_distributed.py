@@ -84,6 +84,28 @@ def test_a_cluster_render_is_the_local_render_and_ships_the_scene_once(two_worke
     assert all(token in tracers[w] for w in info["workers_used"]), (token, tracers)
 
 
+def test_the_scene_stays_on_every_worker_between_renders(two_workers):
+    """Dask's active memory manager drops all but one copy of data that no task waits for: a
+    scene part scattered into Dask's memory was, between two renders, and each later render
+    copied it from worker to worker. The workers hold it outside Dask's memory: after a cycle
+    of the manager a render needs no transfer between workers, and ships nothing."""
+    scene = load_scene("shirley6")
+    settings = dict(method="lightcuts", width=256, height=192)  # 12 tasks: both workers take some
+    first = render(scene, executor=two_workers, **settings)
+    two_workers.amm.run_once()
+    time.sleep(0.5)  # (its drops are asynchronous)
+
+    def transfers(dask_worker):
+        return len(dask_worker.transfer_incoming_log)
+
+    before = two_workers.run(transfers)
+    again = render(scene, executor=two_workers, **settings)
+    assert two_workers.run(transfers) == before
+    assert len(again.stats["cluster"]["workers_used"]) == 2
+    assert again.stats["cluster"]["bytes_shipped"]["scene"] == 0
+    assert again.image.tobytes() == first.image.tobytes()
+
+
 def test_brute_force_on_the_cluster_is_the_local_brute_force(two_workers):
     scene = load_scene("shirley6")
     local = render(scene, method="brute", width=64, height=48, workers=2)

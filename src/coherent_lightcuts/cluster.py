@@ -6,9 +6,12 @@ workers are other processes, perhaps other machines), so it has this dispatch of
 
 What goes over the network for one render (measured: ``stats["cluster"]``):
 
-- the scene's triangles (vertices, faces: 24 B per triangle and 12 B per vertex), scattered
-  to every worker once per loaded scene and client, and kept there for its next renders
-  while this process holds them (the ``KEPT`` most recent);
+- the scene's triangles (vertices, faces: 24 B per triangle and 12 B per vertex), pushed
+  to every worker once per loaded scene and client (``Client.run``) and kept in each worker
+  process, outside Dask's memory, for the scene's next renders (the ``KEPT`` most recent):
+  Dask's active memory manager keeps one copy of data no task waits for, so scattered
+  parts were copied from worker to worker by every later render. A worker that joins (or
+  restarts) later gets them when its first tile finds them missing (``PartMissing``);
 - the VPLs and light trees, likewise once per scene and seed (keyed by their content);
 - per tile, its ``tiles.TileTask`` (the tile's gather points, about 60 B per pixel) and the
   render's settings (method, materials, cut settings: under 1 KB); back, the tile's radiance
@@ -22,8 +25,8 @@ every worker load it and build the VPLs and trees again (``benchmarks/distribute
 measures both).
 
 Faults: a worker that dies has its tiles rerun elsewhere by the scheduler (and the tiles
-whose results it held); a scene part lost with the last worker that held it is scattered
-again. Tiles are deterministic, so the image is the same. A scheduler that cannot be reached
+whose results it held); its replacement gets the scene parts with its first tile. Tiles
+are deterministic, so the image is the same. A scheduler that cannot be reached
 (a port with nothing on it, or with a server that never answers or speaks another protocol),
 or one without workers, fails within Dask's connect timeout
 (``distributed.comm.timeouts.connect``, default 30 s; e.g. the environment variable
@@ -139,6 +142,58 @@ class _Lights(_Part):
     trees: list
 
 
+#: Scene parts this worker process holds, by key, as clients pushed them (``_hold``): kept
+#: outside Dask's memory, whose active memory manager drops all but one copy of data that no
+#: task waits for (its ReduceReplicas policy), so that each later render would copy the scene
+#: from worker to worker. The most recent ``_HELD_KEPT`` of each kind (clients drop theirs as
+#: they forget them; this bounds what a client that died leaves behind).
+_HELD: OrderedDict[str, object] = OrderedDict()
+_HELD_LOCK = threading.Lock()
+_HELD_KEPT = 8
+
+
+class PartMissing(Exception):
+    """A tile's worker does not hold a scene part: it joined, or restarted, after the part was
+    pushed (or evicted it). The client pushes it there and submits the tile again."""
+
+    def __init__(self, key: str, worker: str):
+        super().__init__(key, worker)
+        self.key, self.worker = key, worker
+
+    def __str__(self) -> str:
+        return f"worker {self.worker} does not hold the scene part {self.key}"
+
+
+def _kind(key: str) -> str:
+    return key.split("-")[2]  # coherent-lightcuts-KIND-...
+
+
+def _hold(key: str, value) -> None:
+    """Run on a worker (``Client.run``): keep a scene part."""
+    with _HELD_LOCK:
+        _HELD[key] = value
+        _HELD.move_to_end(key)
+        same = [k for k in _HELD if _kind(k) == _kind(key)]
+        for old in same[:-_HELD_KEPT]:
+            del _HELD[old]
+
+
+def _drop(key: str) -> None:
+    """Run on a worker: forget a scene part its client no longer keeps."""
+    with _HELD_LOCK:
+        _HELD.pop(key, None)
+
+
+def _held(key: str):
+    from distributed import get_worker
+
+    with _HELD_LOCK:
+        if key in _HELD:
+            _HELD.move_to_end(key)
+            return _HELD[key]
+    raise PartMissing(key, get_worker().address)
+
+
 #: Stop flags of the renders whose tiles this worker process ran, by render id (the most
 #: recent ``_STOPS_KEPT``): set by ``_stop`` through ``Client.run``.
 _STOPS: OrderedDict[str, threading.Event] = OrderedDict()
@@ -159,16 +214,18 @@ def _stop(render_id: str) -> None:
     _stop_flag(render_id).set()
 
 
-def _tile(geometry: _Geometry, lights: _Lights, settings: dict, task: tiles.TileTask, render_id: str,
+def _tile(geometry_key: str, lights_key: str, settings: dict, task: tiles.TileTask, render_id: str,
           code: str):
-    """The task a worker runs: one tile, with the scene parts it holds. Returns the tile's
-    result (``tiles.render_tile``) and the worker's address. ``code``: the client's
-    ``fingerprint()`` (a worker that joined after the check runs the same code, or fails)."""
+    """The task a worker runs: one tile, with the scene parts it holds (by key; ``PartMissing``
+    if it has not got one). Returns the tile's result (``tiles.render_tile``) and the worker's
+    address. ``code``: the client's ``fingerprint()`` (a worker that joined after the check
+    runs the same code, or fails)."""
     from distributed import get_worker
 
     if code != fingerprint():
         raise RuntimeError(f"this worker runs coherent_lightcuts {fingerprint()}, the client {code}: "
                            f"install the same wheel on every machine")
+    geometry, lights = _held(geometry_key), _held(lights_key)
     shared = tiles.SharedRender(**_aligned(settings), vertices=geometry.vertices, faces=geometry.faces,
                                 token=geometry.token, vpls=lights.vpls, trees=lights.trees,
                                 stop=_stop_flag(render_id))
@@ -211,8 +268,8 @@ def _prepare_worker() -> str:
 
 
 # ----------------------------------------------------------------------------- the client's side
-#: How often the scene parts may be shipped again within one render (each time the last
-#: worker holding one died) before the render gives up.
+#: How often one worker may be found without a scene part within one render (each time it
+#: gets the part and its tile again) before the render gives up.
 _RESHIPS = 3
 
 
@@ -239,7 +296,9 @@ class _Dispatch:
         self.settings = {f.name: getattr(shared, f.name) for f in fields(shared)
                          if f.name not in _GEOMETRY + _LIGHTS + _LOCAL}
         self.code = fingerprint()
-        self.futures: dict = {}  # future -> (tile, the scene-part futures it reads)
+        self.futures: dict = {}  # future -> tile
+        self.attempts: dict[int, int] = {}  # tile index -> submissions after the first
+        self.missing: dict[str, int] = {}  # worker -> tiles it ran without a scene part
         self.workers_used: set[str] = set()
         self.time_check = self.time_submit = self.time_fetch = 0.0
         self.tiles = self.bytes_tiles = self.bytes_results = self.resubmitted = 0
@@ -269,25 +328,31 @@ class _Dispatch:
         t0 = time.perf_counter()
         task = tile.task(self.points)
         used = (self.parts.geometry, self.parts.lights)
+        attempt = self.attempts.get(tile.index, 0)
         future = self.client.submit(_tile, *used, self.settings, task, self.render_id, self.code, pure=False,
-                                    key=f"{KEY_PREFIX}-{self.render_id}-{tile.index}-{self.parts.version}")
-        self.futures[future] = tile, used
+                                    key=f"{KEY_PREFIX}-{self.render_id}-{tile.index}-{attempt}")
+        self.futures[future] = tile
         self.bytes_tiles += _pickled_size((self.settings, task))
         self.time_submit += time.perf_counter() - t0
         return future
 
     def result(self, future, pending):
         """The tile's result; None if it was submitted again (its scene part was lost)."""
-        tile, used = self.futures.pop(future)
+        tile = self.futures.pop(future)
         t0 = time.perf_counter()
         try:
             result, worker = future.result()
+        except PartMissing as e:
+            self.missing[e.worker] = self.missing.get(e.worker, 0) + 1
+            if self.missing[e.worker] > _RESHIPS:
+                raise RenderError(f"{tile.describe()}: Dask worker {e.worker} still does not hold the scene after "
+                                  f"it was sent {_RESHIPS} times") from e
+            self.parts.push([e.worker], lost=True)
+            self.attempts[tile.index] = self.attempts.get(tile.index, 0) + 1
+            pending.add(self.submit(tile))
+            self.resubmitted += 1
+            return None
         except Exception as e:  # noqa: BLE001 - a failed tile fails the render, naming the tile
-            if any(p.status != "finished" for p in used) and self.parts.version < _RESHIPS:
-                self.parts.ship_lost()  # a scene part died with the last worker holding it
-                pending.add(self.submit(tile))
-                self.resubmitted += 1
-                return None
             raise RenderError(f"{tile.describe()} failed on the Dask cluster: {type(e).__name__}: "
                               f"{_one_line(e)}") from e
         finally:
@@ -330,66 +395,62 @@ def _cancel(client, futures: list, render_id: str) -> None:
 
 
 class _Parts:
-    """The futures of the scene parts that tiles of this render read, scattered to every
-    worker unless this process already holds them on this cluster."""
+    """The keys of the scene parts that tiles of this render read, pushed to every worker that
+    this process has not pushed them to (``_hold``, through ``Client.run``: one copy a worker,
+    straight from here)."""
 
     def __init__(self, client, shared: tiles.SharedRender):
-        self._client = client
-        self._values = {
-            "geometry": (shared.token, _Geometry(*(getattr(shared, n) for n in _GEOMETRY))),
-            "lights": (None, _Lights(*(getattr(shared, n) for n in _LIGHTS))),
-        }
-        self.time_s, self.bytes, self.reused = 0.0, 0, {}
-        self.version = 0  # how often parts were shipped again in this render
-        self._futures = {kind: self._get(kind) for kind in self._values}
-
-    @property
-    def geometry(self):
-        return self._futures["geometry"]
-
-    @property
-    def lights(self):
-        return self._futures["lights"]
-
-    def ship_lost(self) -> None:
-        """Scatter again the parts whose every replica was lost (their workers died)."""
-        if any(f.status != "finished" for f in self._futures.values()):
-            self.version += 1
-        for kind, future in self._futures.items():
-            if future.status != "finished":
-                _shipped(self._client).pop(future.key, None)
-                self._futures[kind] = self._get(kind)
-
-    def _get(self, kind: str):
         from dask.base import tokenize
 
-        t0 = time.perf_counter()
-        name, value = self._values[kind]
-        key = f"coherent-lightcuts-{kind}-{name or tokenize(value)}" + (f"-{self.version}" if self.version else "")
-        kept = _shipped(self._client)
-        future = kept.get(key)
-        self.reused[kind] = future is not None and future.status == "finished"
-        if self.reused[kind]:
+        self._client = client
+        self._values = {
+            f"coherent-lightcuts-geometry-{shared.token}": _Geometry(*(getattr(shared, n) for n in _GEOMETRY)),
+        }
+        lights = _Lights(*(getattr(shared, n) for n in _LIGHTS))
+        self._values[f"coherent-lightcuts-lights-{tokenize(lights)}"] = lights
+        self.geometry, self.lights = self._values
+        self.time_s, self.bytes = 0.0, 0
+        self.reused = {"geometry": True, "lights": True}
+        workers = set(client.scheduler_info(n_workers=-1)["workers"])
+        kept = _pushed(client)
+        for holders in kept.values():
+            holders &= workers  # (a worker that left comes back under another address)
+        for key in self._values:
+            kept.setdefault(key, set())
             kept.move_to_end(key)
-        else:
-            future = self._client.scatter({key: value}, broadcast=True, hash=False)[key]
-            kept[key] = future
-            same_kind = [k for k in kept if k.startswith(f"coherent-lightcuts-{kind}-")]
-            for old in same_kind[:-KEPT]:
-                kept.pop(old).release()
-            self.bytes += _pickled_size(value) * len(self._client.scheduler_info(n_workers=-1)["workers"])
+            same = [k for k in kept if _kind(k) == _kind(key)]
+            for old in same[:-KEPT]:  # this process forgets it: so do the workers
+                holders = kept.pop(old)
+                if holders:
+                    client.run(_drop, old, workers=sorted(holders), on_error="ignore")
+        self.push(sorted(workers))
+
+    def push(self, workers: list[str], lost: bool = False) -> None:
+        """Each part to those of ``workers`` that have not got it from this process (``lost``:
+        they said they had not)."""
+        t0 = time.perf_counter()
+        kept = _pushed(self._client)
+        for key, value in self._values.items():
+            if lost:
+                kept[key].difference_update(workers)
+            missing = sorted(set(workers) - kept[key])
+            if not missing:
+                continue
+            self.reused[_kind(key)] = False
+            answers = self._client.run(_hold, key, value, workers=missing, on_error="return")
+            done = [w for w, answer in answers.items() if not isinstance(answer, BaseException)]
+            kept[key].update(done)  # (a worker that failed to take it says so with its first tile)
+            self.bytes += _pickled_size(value) * len(done)
         self.time_s += time.perf_counter() - t0
-        return future
 
 
-#: Scene parts on each cluster, by client id: key -> future (holding it keeps it there).
-_SHIPPED: dict[str, OrderedDict] = {}
+#: Scene parts this process pushed to each cluster, by client id: key -> the workers that
+#: took it (the ``KEPT`` most recent of each kind).
+_PUSHED: dict[str, OrderedDict] = {}
 
 
-def _shipped(client) -> OrderedDict:
-    for other in [c for c, kept in _SHIPPED.items() if any(f.client.status == "closed" for f in kept.values())]:
-        del _SHIPPED[other]  # a closed client's futures are void
-    return _SHIPPED.setdefault(client.id, OrderedDict())
+def _pushed(client) -> OrderedDict:
+    return _PUSHED.setdefault(client.id, OrderedDict())
 
 
 def check_client(client) -> None:
