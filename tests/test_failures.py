@@ -319,7 +319,20 @@ def test_executor_and_workers_are_exclusive():
     with ThreadPoolExecutor(2) as pool, pytest.raises(ValueError, match="workers or executor"):
         render(scene, method="brute", width=8, height=6, workers=2, executor=pool)
     with pytest.raises(ValueError, match="executor must be a concurrent.futures.Executor"):
-        render(scene, method="brute", width=8, height=6, executor="threads")
+        render(scene, method="brute", width=8, height=6, executor=object())
+    with pytest.raises(ValueError, match=r"got the string 'tcp://10.0.0.5:8786': for a scheduler's address, pass "
+                                         r"cluster.connect\('tcp://10.0.0.5:8786'\)"):
+        render(scene, method="brute", width=8, height=6, executor="tcp://10.0.0.5:8786")
+
+
+def test_save_checks_the_exposure_it_is_given(tmp_path):
+    from coherent_lightcuts import load_scene, render
+
+    result = render(load_scene("cornell-direct"), method="brute", width=4, height=3, workers=1)
+    for path in (tmp_path / "a.png", tmp_path / "a.exr"):
+        with pytest.raises(TypeError, match="exposure must be a number of stops"):
+            result.save(path, exposure="x")
+    assert list(tmp_path.iterdir()) == []
 
 
 # ----------------------------------------------------------------------------- plain scripts

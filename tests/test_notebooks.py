@@ -69,3 +69,16 @@ def test_coherent_regions_runs_with_its_parameters_edited(monkeypatch):
                             resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()
     assert not [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+
+
+@pytest.mark.filterwarnings("ignore:Jupyter is migrating its paths:DeprecationWarning")
+def test_speed_vs_accuracy_runs_from_another_folder_of_the_checkout(monkeypatch):
+    """It reads benchmarks/, found as the command line's `bench` finds it (beside the package,
+    or in the kernel's folder or above it), not as the folder above the kernel's: papermill,
+    say, starts the kernel where it is called (here the checkout's root)."""
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("CLC_NOTEBOOK_SMALL", "1")
+    nb = nbformat.read(NOTEBOOKS / "speed_vs_accuracy.ipynb", as_version=4)
+    NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
+                   resources={"metadata": {"path": str(NOTEBOOKS.parent)}}).execute()

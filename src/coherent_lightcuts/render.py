@@ -203,6 +203,9 @@ def _camera_key(cam) -> tuple:
 def _check_executor(executor, workers) -> None:
     if executor is None:
         return
+    if isinstance(executor, str):
+        raise ValueError(f"executor must be a concurrent.futures.Executor or a Dask Client, got the string "
+                         f"{executor!r}: for a scheduler's address, pass cluster.connect({executor!r})")
     if not callable(getattr(executor, "submit", None)):
         raise ValueError(f"executor must be a concurrent.futures.Executor (with submit), got {type(executor).__name__}")
     if workers is not None:

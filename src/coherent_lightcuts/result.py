@@ -50,6 +50,8 @@ class RenderResult:
         8-bit sRGB preview (``exposure`` in stops; None: automatic), ``.json`` the statistics."""
         from . import film
 
+        if exposure is not None:
+            film.check_exposure(exposure)
         suffix = Path(path).suffix.lower()
         if suffix == ".exr":
             film.write_exr(path, self.image)
