@@ -402,13 +402,12 @@ class _Parts:
     def __init__(self, client, shared: tiles.SharedRender):
         from dask.base import tokenize
 
+        t0 = time.perf_counter()
         self._client = client
-        self._values = {
-            f"coherent-lightcuts-geometry-{shared.token}": _Geometry(*(getattr(shared, n) for n in _GEOMETRY)),
-        }
         lights = _Lights(*(getattr(shared, n) for n in _LIGHTS))
-        self._values[f"coherent-lightcuts-lights-{tokenize(lights)}"] = lights
-        self.geometry, self.lights = self._values
+        self.geometry = f"coherent-lightcuts-geometry-{shared.token}"
+        self.lights = f"coherent-lightcuts-lights-{tokenize(lights)}"  # (by content: VPLs and trees of a seed)
+        self._values = {self.geometry: _Geometry(*(getattr(shared, n) for n in _GEOMETRY)), self.lights: lights}
         self.time_s, self.bytes = 0.0, 0
         self.reused = {"geometry": True, "lights": True}
         workers = set(client.scheduler_info(n_workers=-1)["workers"])
@@ -423,6 +422,7 @@ class _Parts:
                 holders = kept.pop(old)
                 if holders:
                     client.run(_drop, old, workers=sorted(holders), on_error="ignore")
+        self.time_s += time.perf_counter() - t0
         self.push(sorted(workers))
 
     def push(self, workers: list[str], lost: bool = False) -> None:
@@ -431,15 +431,16 @@ class _Parts:
         t0 = time.perf_counter()
         kept = _pushed(self._client)
         for key, value in self._values.items():
+            holders = kept.setdefault(key, set())  # (another render of this process may have dropped it)
             if lost:
-                kept[key].difference_update(workers)
-            missing = sorted(set(workers) - kept[key])
+                holders.difference_update(workers)
+            missing = sorted(set(workers) - holders)
             if not missing:
                 continue
             self.reused[_kind(key)] = False
             answers = self._client.run(_hold, key, value, workers=missing, on_error="return")
             done = [w for w, answer in answers.items() if not isinstance(answer, BaseException)]
-            kept[key].update(done)  # (a worker that failed to take it says so with its first tile)
+            holders.update(done)  # (a worker that failed to take it says so with its first tile)
             self.bytes += _pickled_size(value) * len(done)
         self.time_s += time.perf_counter() - t0
 
