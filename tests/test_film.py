@@ -36,6 +36,22 @@ def test_exr_round_trip_is_exact_for_float32(tmp_path):
     np.testing.assert_array_equal(back, image)
 
 
+def test_exr_header_says_its_rgb_is_linear_rec709_and_who_wrote_it(tmp_path):
+    """Against colour-science's Rec. 709 (the package's working space, color.py): a colour
+    managed reader takes the file's primaries and white from the header."""
+    import colour
+    import OpenEXR
+
+    film.write_exr(tmp_path / "a.exr", np.full((2, 2, 3), 0.5, np.float32))
+    with OpenEXR.File(str(tmp_path / "a.exr")) as f:
+        header = dict(f.header())
+    space = colour.RGB_COLOURSPACES["ITU-R BT.709"]
+    expected = np.concatenate([space.primaries.reshape(-1), space.whitepoint]).astype(np.float32)
+    assert "chromaticities" in header, sorted(header)
+    np.testing.assert_array_equal(np.asarray(header["chromaticities"], np.float32), expected)
+    assert header["software"].startswith("coherent_lightcuts ")
+
+
 def test_exr_of_float64_stores_its_float32_rounding(tmp_path):
     image = np.random.default_rng(1).random((3, 4, 3))
     film.write_exr(tmp_path / "a.exr", image)

@@ -38,6 +38,12 @@ def _colour():
 _LUMINANCE_WEIGHTS = (0.2126390058715103, 0.7151686787677559, 0.07219231536073371)
 
 
+#: CIE (x, y) of linear Rec. 709's red, green and blue primaries and of its D65 white, as
+#: colour-science's ``RGB_COLOURSPACES["ITU-R BT.709"]`` gives them (tests/test_color.py
+#: checks): what an EXR's ``chromaticities`` says its RGB is.
+REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+
+
 def luminance_weights() -> np.ndarray:
     """(3,) float64: Y = weights · RGB for linear Rec. 709."""
     return np.array(_LUMINANCE_WEIGHTS, dtype=np.float64)

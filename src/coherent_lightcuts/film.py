@@ -68,13 +68,17 @@ def _finite(path, image: np.ndarray, fits=None) -> None:
 
 def write_exr(path, image) -> None:
     """Linear RGB radiance as a float32 EXR (ZIP compression) named *.exr; every value
-    finite and within float32's range."""
+    finite and within float32's range. Its header says the RGB is linear Rec. 709 (the
+    ``chromaticities`` of its primaries and D65 white) and which software wrote it."""
     import OpenEXR
+
+    from . import __version__
 
     image = _writable(path, image, ".exr")
     _finite(path, image, float(np.finfo(np.float32).max))
     pixels = np.ascontiguousarray(image, dtype=np.float32)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              "chromaticities": color.REC709_CHROMATICITIES, "software": f"coherent_lightcuts {__version__}"}
     with replacing(path, ".exr") as tmp:
         OpenEXR.File(header, {"RGB": pixels}).write(tmp)
 
