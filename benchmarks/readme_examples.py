@@ -98,6 +98,12 @@ def _pct(x) -> str:
     return "–" if x is None else f"{100 * x:.2f}%"
 
 
+def _interval(ci) -> str:
+    """A 95% interval; an open upper end (too few pixels for that order statistic) as ≥ lo."""
+    lo, hi = ci
+    return f"≥ {_pct(lo)}" if hi is None else f"{_pct(lo)}–{_pct(hi)}"
+
+
 def markdown(c: dict, v: dict, load: str) -> str:
     r, i = v["report"], v["image"]
     return "\n".join([
@@ -111,10 +117,10 @@ def markdown(c: dict, v: dict, load: str) -> str:
         f"the report of {r['pixels']} pixels against the whole image ({i['pixels']:,} gather points, from a "
         f"brute-force image); the report took {v['report_share_of_render']:.1%} of the render's time.", "",
         "| figure | report | its 95% interval | whole image |", "|---|---|---|---|",
-        f"| mean e | {_pct(r['mean'])} | {_pct(r['mean_ci'][0])}–{_pct(r['mean_ci'][1])} | {_pct(i['mean'])} |",
-        f"| p99 e | {_pct(r['p99'])} | {_pct(r['p99_ci'][0])}–{_pct(r['p99_ci'][1])} | {_pct(i['p99'])} |",
-        f"| pixels over a | {_pct(r['over_error'])} | {_pct(r['over_error_ci'][0])}–{_pct(r['over_error_ci'][1])} | "
-        f"{_pct(i['over_error'])} |", ""])
+        f"| mean e | {_pct(r['mean'])} | {_interval(r['mean_ci'])} | {_pct(i['mean'])} |",
+        f"| p99 e | {_pct(r['p99'])} | {_interval(r['p99_ci'])} | {_pct(i['p99'])} |",
+        f"| pixels over a | {_pct(r['over_error'])} | {_interval(r['over_error_ci'])} | {_pct(i['over_error'])} |",
+        ""])
 
 
 def main(argv: list[str] | None = None) -> None:
