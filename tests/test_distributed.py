@@ -106,6 +106,23 @@ def test_the_scene_stays_on_every_worker_between_renders(two_workers):
     assert again.image.tobytes() == first.image.tobytes()
 
 
+def test_a_client_gone_leaves_no_record_of_what_it_pushed():
+    """What a client pushed is recorded by its id while it lives (so that its next render
+    pushes nothing); once it is gone, so is the record."""
+    import gc
+
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=":0") as local:
+        c = distributed.Client(local, set_as_default=False)
+        render(load_scene("cornell-direct"), method="brute", width=8, height=6, executor=c)
+        key = c.id
+        assert cluster._PUSHED[key]
+        c.close()
+        del c
+        gc.collect()
+        assert key not in cluster._PUSHED
+
+
 def test_brute_force_on_the_cluster_is_the_local_brute_force(two_workers):
     scene = load_scene("shirley6")
     local = render(scene, method="brute", width=64, height=48, workers=2)

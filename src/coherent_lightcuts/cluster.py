@@ -43,6 +43,7 @@ import pickle
 import threading
 import time
 import uuid
+import weakref
 from collections import OrderedDict
 import dataclasses
 from dataclasses import dataclass, fields
@@ -451,7 +452,10 @@ _PUSHED: dict[str, OrderedDict] = {}
 
 
 def _pushed(client) -> OrderedDict:
-    return _PUSHED.setdefault(client.id, OrderedDict())
+    if client.id not in _PUSHED:
+        _PUSHED[client.id] = OrderedDict()
+        weakref.finalize(client, _PUSHED.pop, client.id, None)  # (a new client pushes anew)
+    return _PUSHED[client.id]
 
 
 def check_client(client) -> None:
