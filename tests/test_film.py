@@ -209,7 +209,7 @@ def test_exr_refuses_values_beyond_float32(tmp_path):
                                           (film.write_png, "a"), (film.write_exr, "a.exr.tmp"),
                                           (film.write_display_png, "a.exr")])
 def test_writers_refuse_a_name_of_another_format(tmp_path, writer, name):
-    with pytest.raises(ValueError, match=r"this writer writes \.(png|exr) files"):
+    with pytest.raises(ValueError, match=r"this file is an (OpenEXR|8-bit sRGB PNG).*; name it \*\.(png|exr)$"):
         writer(tmp_path / name, np.full((2, 2, 3), 0.5, np.float32))
     assert list(tmp_path.iterdir()) == []
     writer(tmp_path / ("A.PNG" if writer is not film.write_exr else "A.EXR"), np.full((2, 2, 3), 0.5, np.float32))
@@ -357,3 +357,10 @@ def test_writing_never_changes_the_umask(tmp_path, monkeypatch):
     film.write_png(tmp_path / "a.png", image)
     film.write_stats(tmp_path / "a.json", {"x": 1})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]
+
+
+def test_stats_are_written_to_a_json_name_only(tmp_path):
+    with pytest.raises(ValueError, match=r"s.txt: this file is JSON statistics; name it \*\.json"):
+        film.write_stats(tmp_path / "s.txt", {"x": 1})
+    assert list(tmp_path.iterdir()) == []
+    film.write_stats(tmp_path / "S.JSON", {"x": 1})

@@ -181,8 +181,10 @@ def _render(args) -> None:
 
 
 def _check_outputs(args) -> None:
-    """render's output files: each its own, with its suffix, in a folder that exists (checked
+    """render's output files: each its own, named for its format, and writable (checked
     before a long render)."""
+    from . import film
+
     outputs = [(option, path, suffix) for option, path, suffix in
                (("--out", args.out, ".exr"), ("--png", args.png, ".png"), ("--stats", args.stats, ".json"))
                if path is not None]
@@ -192,13 +194,11 @@ def _check_outputs(args) -> None:
         if other != option:
             raise ValueError(f"{other} and {option} both name {path}: each output needs its own file")
     for option, path, suffix in outputs:
-        if not path.lower().endswith(suffix):
-            raise ValueError(f"{option} must name a {suffix} file, got {path!r}")
-        if not Path(path).parent.is_dir():
-            raise FileNotFoundError(f"{option} {path}: the folder {Path(path).parent} does not exist")
-        if Path(path).is_dir():
-            raise IsADirectoryError(f"{option} {path} is a folder, not a file")
-        check_writable(path)  # a folder we may not write in, found now rather than after the render
+        film.check_suffix(path, suffix, option)
+        try:
+            check_writable(path)  # a missing or read-only folder, found now rather than after the render
+        except OSError as e:  # its message names the path; the option leads it
+            raise type(e)(f"{option} {e.strerror or e}") from None
 
 
 def _check_workers(args) -> None:

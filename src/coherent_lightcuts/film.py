@@ -22,6 +22,11 @@ from .atomic import replacing
 #: still finite in float64, so no exposure in range overflows.
 MAX_STOPS = 300
 
+#: What a file of each output suffix holds. Each writer takes only its own suffix: a .jpg
+#: written as a PNG, or an EXR named .png, would mislead whatever opens it.
+FORMATS = {".exr": "an OpenEXR image of the radiance (float32)", ".png": "an 8-bit sRGB PNG preview",
+           ".json": "JSON statistics"}
+
 
 def check_exposure(exposure, name: str = "exposure") -> float:
     """``exposure`` in stops as a float, or an error naming ``name`` (an option, say)."""
@@ -39,12 +44,18 @@ def _rgb(image) -> np.ndarray:
     return image
 
 
+def check_suffix(path, suffix: str, name: str | None = None) -> None:
+    """``path`` ends in ``suffix`` (any case; one of FORMATS), or a ValueError that ``name``
+    (the option that gave the path, say) leads."""
+    if Path(path).suffix.lower() != suffix:
+        lead = f"{name} " if name else ""
+        raise ValueError(f"{lead}{path}: this file is {FORMATS[suffix]}; name it *{suffix}")
+
+
 def _writable(path, image, suffix: str) -> np.ndarray:
     """An image of real numbers a file can hold (EXR and PNG have none of 0 rows or 0
-    columns), to a name with the writer's ``suffix``: a .jpg written as a PNG, or an EXR named
-    .png, would mislead whatever opens it."""
-    if Path(path).suffix.lower() != suffix:
-        raise ValueError(f"{path}: this writer writes {suffix} files; name the file *{suffix}")
+    columns), to a name with the writer's ``suffix``."""
+    check_suffix(path, suffix)
     image = _rgb(image)
     if not (np.issubdtype(image.dtype, np.floating) or np.issubdtype(image.dtype, np.integer)):
         raise TypeError(f"{path}: image must hold real numbers, got dtype {image.dtype}")
@@ -165,7 +176,8 @@ def read_png(path) -> np.ndarray:
 
 def write_stats(path, stats: dict) -> None:
     """Statistics as indented JSON (NumPy scalars and arrays converted; NaN and infinities,
-    which JSON has not, as null)."""
+    which JSON has not, as null), named *.json."""
+    check_suffix(path, ".json")
     with replacing(path, ".json") as tmp:
         Path(tmp).write_text(json.dumps(_json_ready(stats), indent=2, sort_keys=True, allow_nan=False) + "\n")
 

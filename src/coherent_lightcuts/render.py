@@ -261,7 +261,7 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
         "shadow_rays": counters["shadow_rays"],
         "shadow_rays_per_s_per_core": counters["shadow_rays"] / max(counters["time_trace_s"], 1e-12),
         "bound_evals": counters["bound_evals"],
-        "max_cut_pixels": _capped(per_point, max_cut) if method != "brute" else 0,
+        "max_cut_pixels": _capped(cut_size, per_point, max_cut) if method != "brute" else 0,
         "tile_memory_bytes_max": counters["memory_bytes"],
         "tile_side": counters["tile_side"],
         "task_side": counters["task_side"],
@@ -271,11 +271,10 @@ def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut
     }
 
 
-def _capped(per_point: dict, max_cut: int) -> int:
+def _capped(cut: np.ndarray, per_point: dict, max_cut: int) -> int:
     """Pixels whose refinement the max_cut cap stopped with a cluster's error bound still above
     their threshold (a cut of max_cut clusters that meets the criterion, every VPL alone say,
-    was not stopped by the cap)."""
-    cut = per_point.get("cut_size", np.zeros(0))
+    was not stopped by the cap). ``cut``: the points' cut sizes."""
     if not len(cut):
         return 0
     return int(np.sum((cut >= max_cut) & (per_point["largest_error"] > per_point["threshold"])))

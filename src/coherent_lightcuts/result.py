@@ -60,8 +60,8 @@ class RenderResult:
         elif suffix == ".json":
             film.write_stats(path, self.stats)
         else:
-            raise ValueError(f"{path}: save writes .exr (radiance), .png (preview) or .json (statistics), "
-                             f"not {suffix or 'a file without a suffix'}")
+            raise ValueError(f"{path}: save writes " + "; ".join(f"{s}: {what}" for s, what in film.FORMATS.items())
+                             + f"; not {suffix or 'a file without a suffix'}")
 
 
 def png_bytes(image: np.ndarray, exposure: float | None = None) -> bytes:
