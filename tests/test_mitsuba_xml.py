@@ -371,6 +371,27 @@ def test_diffuse_defaults_and_spectra(tmp_path):
     np.testing.assert_array_equal(albedo[2], [0.4] * 3)  # a uniform spectrum is grey off emitters
 
 
+def test_spectrum_files_are_found_beside_the_scene_and_in_path_folders(tmp_path):
+    """A ``<spectrum filename>`` is resolved as Mitsuba's file resolver does: beside the file
+    that names it, then in the ``<path>`` folders (comments and blank lines skipped)."""
+    (tmp_path / "spectra").mkdir()
+    (tmp_path / "here.spd").write_text("# wavelength value\n400 0.2\n\n700 0.8  # red end\n")
+    (tmp_path / "spectra" / "there.spd").write_text("400 0.6\n700 0.1\n")
+
+    def albedo(name, path=""):
+        body = f'{path}<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" filename="{name}"/></bsdf></shape>'
+        return load(tmp_path, body).materials[0].diffuse
+
+    np.testing.assert_allclose(albedo("here.spd"), color.reflectance_to_rgb([400, 700], [0.2, 0.8]), rtol=1e-12)
+    np.testing.assert_allclose(albedo("there.spd", '<path value="spectra"/>'),
+                               color.reflectance_to_rgb([400, 700], [0.6, 0.1]), rtol=1e-12)
+    with pytest.raises(SceneError, match=rf'spectrum file "there.spd" not found \(looked in {re.escape(str(tmp_path))}\)'):
+        albedo("there.spd")  # without the <path>
+    (tmp_path / "bad.spd").write_text("400 0.2\n500\n")
+    with pytest.raises(SceneError, match="bad.spd line 2: expected a wavelength and a value"):
+        albedo("bad.spd")
+
+
 def test_uniform_emission_spectrum_is_mitsubas_xyz_white(tmp_path):
     """On an emitter Mitsuba's RGB variants turn a uniform spectrum v into v·xyz_to_srgb(1, 1, 1)."""
     body = '<emitter type="point"><spectrum name="intensity" value="2"/></emitter>'

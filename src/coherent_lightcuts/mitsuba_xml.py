@@ -255,7 +255,7 @@ class _Parser:
         elif tag in _VALUE_TAGS:
             if el.children:
                 raise el.children[0].error(f"may not appear inside <{tag}>")
-            self._set(parent, name, _Value(tag, _parse_value(el), el))
+            self._set(parent, name, _Value(tag, _parse_value(el, self.resolver), el))
         elif tag == "transform":
             _check_attributes(el, required={"name"})
             for op in el.children:
@@ -404,14 +404,16 @@ def _numbers(el: _Element, text: str, what: str) -> list[float]:
     return values
 
 
-def _parse_value(el: _Element):
+def _parse_value(el: _Element, resolver: list[Path]):
+    """A value element; a spectrum's ``filename`` is looked up as an include's is (beside the
+    file that names it, then in the ``<path>`` folders of ``resolver``)."""
     tag = el.tag
     if tag == "spectrum":
         _check_attributes(el, required={"name"}, optional={"value", "filename"})
         if ("value" in el.attrs) == ("filename" in el.attrs):
             raise el.error('needs exactly one of "value" and "filename"')
         if "filename" in el.attrs:
-            return _spectrum_file(el)
+            return _spectrum_file(el, resolver)
         return _spectrum(el, el.attrs["value"])
     if tag in ("point", "vector"):
         return _vector3(el, {"name"}, default=0.0, required_xyz=True)
@@ -487,9 +489,12 @@ def _spectrum(el: _Element, text: str) -> _Spectrum:
     return _spectrum_checked(el, wl, values)
 
 
-def _spectrum_file(el: _Element) -> _Spectrum:
-    file = Path(el.attrs["filename"])
-    file = file if file.is_absolute() else el.file.resolve().parent / file
+def _spectrum_file(el: _Element, resolver: list[Path]) -> _Spectrum:
+    folders = [el.file.resolve().parent, *resolver]
+    file = _resolve(el.attrs["filename"], folders)
+    if file is None:
+        raise el.error(f'spectrum file "{el.attrs["filename"]}" not found (looked in '
+                       f"{', '.join(map(str, dict.fromkeys(folders)))})")
     try:
         lines = file.read_text(encoding="utf-8").splitlines()
     except OSError as e:
