@@ -466,8 +466,10 @@ def test_a_single_vpl(tmp_path, method, light):
 
 
 def test_render_settings_outside_the_cores_range_are_value_errors(cornell):
-    """The core takes max_cut and block as int32 and every integer setting as an integer."""
+    """The core takes max_cut, block and the image's sides as int32 and every integer setting as
+    an integer (a width of 10**12 was a NumPy MemoryError naming no setting)."""
     for name, value in [("max_cut", 2**31), ("block", 2**31), ("block", 2**40), ("max_cut", 100.0),
+                        ("width", 10**12), ("height", 2**31),
                         ("block", 16.0), ("width", 16.0), ("seed", 1.0), ("workers", 1.0), ("error", 2**2000),
                         ("min_distance", -1.0), ("min_distance", float("inf")), ("min_block", 0),
                         ("min_block", 2**31), ("min_block", 4.0)]:

@@ -939,7 +939,7 @@ def test_the_scenes_box_holds_every_vertex_and_point_light(tmp_path):
                                                     (16, True, "height"), (None, np.float64(12), "height")])
 def test_bad_resolutions_are_value_errors_naming_the_side(width, height, culprit):
     scene = load_scene("cornell")
-    with pytest.raises(ValueError, match=rf"^{culprit} must be an integer >= 1, got "):
+    with pytest.raises(ValueError, match=rf"^{culprit} must be an integer in \[1, 2147483647\], got "):
         scene.with_resolution(width, height)
     kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera
     assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 480)

@@ -25,7 +25,8 @@ from .shapes import row_times
 
 METHODS = ("brute", "lightcuts", "coherent")
 
-#: Largest ``max_cut`` and ``block``: the core holds cut sizes and block sides in int32.
+#: Largest ``max_cut``, ``block`` and image side: the core holds cut sizes, block sides and
+#: pixel columns and rows in int32.
 CORE_INT_MAX = 2**31 - 1
 
 #: Most VPLs a light asks for: a light tree of k VPLs has 2k - 1 nodes, indexed in int32.
@@ -194,7 +195,7 @@ def check_render_settings(**values) -> None:
     ``with_resolution``, ``vpls`` and ``light_trees``."""
     rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
              "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
-             "seed": (0, None, True), "width": (1, None, True), "height": (1, None, True),
+             "seed": (0, None, True), "width": (1, CORE_INT_MAX, True), "height": (1, CORE_INT_MAX, True),
              "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
              "verify": (0, None, True), "min_distance": (0, None, False)}
     for name, value in values.items():
