@@ -1,10 +1,10 @@
 """The figures of the README's examples, measured: the Cornell box of its first image and the
 ``verify`` report it quotes.
 
-* **cornell**: ``coherent-lightcuts render cornell`` (640x480, Coherent Lightcuts, two
-  threads): mean cut, shadow rays and the render's time (``time_total_s``: scene loading and
-  VPL generation excluded), the whole command's wall time, and the whole command at 320x240
-  (the README's set-up line). The commands' times are the fastest of ``--repeat`` runs.
+* **cornell**: ``coherent-lightcuts render cornell`` (640x480, Coherent Lightcuts, every
+  core: two on the machine of the results): mean cut, shadow rays and the render's time
+  (``time_total_s``: scene loading and VPL generation excluded), the whole command's wall
+  time, and the whole command at 320x240 (the README's set-up line). The commands' times are the fastest of ``--repeat`` runs.
 * **verify**: conference-diffuse at 320x240, a = 2%, one thread, ``verify=512``: the
   report's mean, p99 and share of pixels over a with their 95% intervals and its share of
   the render's time, against the same figures over the whole image, computed here from a
@@ -129,15 +129,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--quick", action="store_true", help="cornell at 160x120, verify on cornell-direct 64x48")
     p.add_argument("--out", type=Path, help="output folder (default: benchmarks/results; with --quick "
                    "a new temporary folder: a tiny run never replaces the committed figures)")
+    p.add_argument("--quiet", action="store_true", help="print the table only")
     args = p.parse_args(argv)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     if args.repeat < 1:
         p.error("--repeat must be >= 1")
     if args.out is None:
         args.out = Path(tempfile.mkdtemp(prefix="readme_examples-quick-")) if args.quick else RESULTS
-        print(f"writing to {args.out}")
+        say(f"writing to {args.out}")
     plan = QUICK if args.quick else FULL
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    say("cornell: the caption's render and the README's commands ...")
     c = cornell(plan["cornell"], 1 if args.quick else args.repeat)
+    say(f"verify: {plan['verify_scene']}, the report against a brute-force image ...")
     v = verify(plan["verify_scene"], plan["verify_size"], plan["verify"])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "readme_examples.json").write_text(json.dumps({"cornell": c, "verify": v, "load": load}, indent=1)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -555,6 +556,19 @@ def test_bench_runs_the_named_script_with_its_options(name, script, monkeypatch,
     assert seen["path"] == Path(__file__).resolve().parents[1] / "benchmarks" / script
     assert seen["argv"][1:] == ["--out", str(tmp_path), "--quick"] and seen["run_name"] == "__main__"
     assert sys.argv is argv  # restored
+
+
+@pytest.mark.parametrize("script", sorted(set(cli.BENCHMARKS.values())))
+def test_every_bench_script_takes_the_options_bench_passes_on(script):
+    """`bench NAME --out DIR --quick --quiet` hands its options to the script: each script
+    must take all three (readme_examples.py had no --quiet: `bench examples --quiet` failed)."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / script
+    done = subprocess.run([sys.executable, str(path), "--help"], capture_output=True, text=True, timeout=120)
+    if done.returncode != 0 and "No module named 'distributed'" in done.stderr:
+        pytest.skip("needs the distributed extra")
+    assert done.returncode == 0, done.stderr
+    for option in ("--out", "--quick", "--quiet"):
+        assert re.search(rf"(^|[\s\[]){option}\b", done.stdout), (option, done.stdout)
 
 
 def test_bench_distributed_without_dask_names_the_extra(monkeypatch, capsys):
