@@ -102,7 +102,7 @@ def test_intervals_cover_the_full_image_at_their_stated_rate(case, request, monk
     truth = {"mean": e.mean(), "p99": np.percentile(e, 99), "over_error": np.mean(e > a)}
     assert 0.01 < truth["over_error"] < 0.5  # a share the test can see
     monkeypatch.setattr(verify, "BOOTSTRAP_RESAMPLES", 999)  # the same interval, resampled less finely
-    count, draws = 400, 200  # 400: the fewest pixels for a finite upper bound on p99 at 95%
+    count, draws = 400, 200  # 400: above the 368 pixels a finite upper bound on p99 at 95% needs
     covered = dict.fromkeys(truth, 0)
     width = dict.fromkeys(truth, 0.0)
     for seed in range(draws):

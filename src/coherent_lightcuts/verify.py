@@ -117,7 +117,8 @@ def summarise(e: np.ndarray, error: float, population: int, rng: np.random.Gener
         return {**out, "mean_ci": [mean, mean], "p99_ci": [p99, p99], "over_error_ci": [over / k] * 2}
     out["mean_ci"] = _mean_interval(e, rng)
     ci = scistats.quantile_test(e, p=0.99).confidence_interval(CONFIDENCE)
-    # nan: too few pixels for that side (no order statistic is far enough out; above: < 367).
+    # nan: too few pixels for that side (no order statistic is far enough out; above: fewer
+    # than 368, as 0.99^367 > 0.025).
     out["p99_ci"] = [0.0 if np.isnan(ci.low) else float(ci.low), None if np.isnan(ci.high) else float(ci.high)]
     ci = scistats.binomtest(over, k).proportion_ci(CONFIDENCE, method="wilson")
     out["over_error_ci"] = [float(ci.low), float(ci.high)]
