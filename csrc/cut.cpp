@@ -754,17 +754,18 @@ void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, con
     }
 }
 
-void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree,
-                              std::vector<int32_t>& node) const {
-    const auto add = [&](std::size_t i, int32_t id) {
+void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node,
+                              std::vector<uint8_t>& from_block) const {
+    const auto add = [&](std::size_t i, int32_t id, bool shared) {
         point.push_back(static_cast<int32_t>(i));
         tree.push_back(forest_.tree_of(id));
         node.push_back(forest_.local(id));
+        from_block.push_back(shared);
     };
     for (std::size_t i = 0; i < state_.size(); ++i) {
         const PointState& st = state_[i];
-        for (const CutEntry& e : st.heap) add(i, e.node);
-        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(i, st.shared->clusters[k].node);
+        for (const CutEntry& e : st.heap) add(i, e.node, false);
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(i, st.shared->clusters[k].node, true);
     }
 }
 
@@ -789,6 +790,13 @@ void prefetch(const void* data, std::size_t bytes) {
 #else
     (void)data, (void)bytes;
 #endif
+}
+
+// The luminance error bound at a point of a cluster it still reads from its block's shared
+// cut: under U_B, or E where that is tighter (a glossy cluster's E can be the largest of the
+// points' own bounds, below what U_B gives: the point stopped because E was within its T).
+float shared_error(const SharedCut::Cluster& c, float y_est, float y_upper) {
+    return fmin(c.error, error_key(y_est, y_upper));
 }
 
 // e += max(L^, U - L^) per channel: a cluster's error bound in RGB (paper eq. 6).
@@ -839,7 +847,7 @@ void LightcutsTile::errors(double* bound, float* largest) const {
                 const SharedCut::Cluster& c = view->clusters[j];
                 const Vec3 est = view->mgv_of(c, k) * terms[j].intensity;
                 add_error(e, est, c.upper);
-                worst = fmax(worst, error_key(luminance(est), terms[j].y_upper));
+                worst = fmax(worst, shared_error(c, luminance(est), terms[j].y_upper));
             }
             std::copy(e, e + 3, bound + 3 * i);
             largest[i] = worst;
@@ -858,7 +866,7 @@ void LightcutsTile::errors_point_by_point(double* bound, float* largest) const {
             const SharedCut::Cluster& c = st.shared->clusters[k];
             const Vec3 est = st.shared->mgv_of(c, st.member) * forest_[c.node].intensity;
             add_error(e, est, c.upper);
-            largest[i] = fmax(largest[i], error_key(luminance(est), luminance(c.upper)));
+            largest[i] = fmax(largest[i], shared_error(c, luminance(est), luminance(c.upper)));
         }
     }
 }

@@ -263,7 +263,9 @@ public:
     // Results, valid once active() == 0; each (n,) or (n, 3), written into the buffers.
     void radiance(double* out) const;             // (n, 3)
     // (n, 3) sum over the cut of max(L^, U - L^) per channel, and (n,) the luminance error
-    // of the worst cluster left.
+    // of the worst cluster left (<= T unless the cut reached max_cut). A cluster a point still
+    // reads from its block's shared cut counts with the block's U_B (RGB) and with the smaller
+    // of E and its error under U_B (luminance).
     void errors(double* bound, float* largest) const;
     // The same point by point over the tile, as errors() was before it read shared cuts view
     // by view: its reference, for the tests.
@@ -277,8 +279,11 @@ public:
     // its own set of refinements (equal cuts, equal hashes; hash (n,)).
     void common_refinements(const int32_t* px, const int32_t* py, const std::vector<int32_t>& sides,
                             int32_t* out, uint64_t* hash) const;
-    // The clusters left on every cut that are not leaves: (point, tree, node) triples.
-    void remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node) const;
+    // The clusters left on every cut that are not leaves: (point, tree, node) triples, and
+    // whether the point still reads the cluster from its block's shared cut (its bound there
+    // is the block's; 0: the point's own bound).
+    void remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node,
+                   std::vector<uint8_t>& from_block) const;
 
     // The error bound of a cluster at point i (per-point bounds), with its estimate mgv * I.
     CutEntry entry(std::size_t i, int32_t node, Vec3 mgv);

@@ -515,16 +515,19 @@ public:
         return out;
     }
 
-    // The clusters left on the final cuts that are not leaves, as (point, tree, node).
+    // The clusters left on the final cuts that are not leaves, as (point, tree, node), and
+    // from_block: 1 where the point's bound of it is its block's (a shared cut's).
     py::dict remaining() const {
         const Use use(*this);
         std::vector<int32_t> point, tree, node;
-        per_point(*engine_).remaining(point, tree, node);
+        std::vector<uint8_t> from_block;
+        per_point(*engine_).remaining(point, tree, node, from_block);
         const auto k = static_cast<py::ssize_t>(point.size());
         py::dict out;
         out["point"] = to_numpy(std::move(point), {k});
         out["tree"] = to_numpy(std::move(tree), {k});
         out["node"] = to_numpy(std::move(node), {k});
+        out["from_block"] = to_numpy(std::move(from_block), {k}).attr("astype")("bool");
         return out;
     }
 

@@ -235,6 +235,14 @@ def _lum(rgb: np.ndarray) -> np.ndarray:
     return rgb @ Y
 
 
+def _from_block(pipe: Pipeline, cuts: Cuts, point: np.ndarray, gid: np.ndarray) -> np.ndarray:
+    """(k,) bool: does ``point`` read cluster ``gid`` from its block (``remaining``'s from_block)?"""
+    rem = cuts.counters["remaining"]
+    nodes = int(pipe.node_offset[-1]) + len(pipe.trees[-1])
+    keys = rem["point"].astype(np.int64) * nodes + pipe.node_offset[rem["tree"]] + rem["node"]
+    return np.isin(point.astype(np.int64) * nodes + gid, keys[rem["from_block"]])
+
+
 def final_cuts(pipe: Pipeline, cuts: Cuts) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per gather point: (global node ids of its non-leaf clusters, sorted by their range,
     and the VPLs of its leaves: those below none of them). Asserts they do not overlap."""
@@ -310,17 +318,26 @@ def check_cuts(pipe: Pipeline, cuts: Cuts) -> dict:
     assert not len(low), f"point {point[low[0]]}: a twin bound {u[low[0]]} is below the truth {true[low[0]]}"
 
     # The criterion: every cluster left on an uncapped cut has error <= T(L_p), under U* (no
-    # bound can be below it) and under the per-point bound twins.
+    # bound can be below it) and under the per-point bound twins, except a cluster a point of
+    # Coherent Lightcuts still reads from its block (its bound there is the block's, which no
+    # twin recomputes; it may be below the point's own, which is then not what decided).
     threshold = s.error * np.maximum(0.0, _lum(radiance)) + s.floor
     open_ = pp["cut_size"][point] < s.max_cut
     limit = threshold[point] * (1 + rel[point]) + 1e-30
     y_est = _lum(est)
     e_star = np.maximum(y_est, _lum(u_star) - y_est)
     e_twin = np.maximum(y_est, _lum(u) - y_est)
-    for name, e in (("error", e_star), ("per-point twin error", e_twin)):
-        over = np.flatnonzero(open_ & (e > limit))
+    own = ~_from_block(pipe, cuts, point, gid)
+    assert cuts.coherent or own.all(), "a Lightcuts cut holds a cluster read from a block"
+    for name, e, which in (("error", e_star, open_), ("per-point twin error", e_twin, open_ & own)):
+        over = np.flatnonzero(which & (e > limit))
         assert not len(over), (f"{len(over)} clusters left on cuts exceed T, e.g. at point {point[over[0]]}: "
                                f"{name} {e[over[0]]:.6g} > T = {threshold[point[over[0]]]:.6g}")
+    # The map's contract: the largest error left is within T wherever the cut was not capped.
+    capped = pp["cut_size"] >= s.max_cut
+    over = np.flatnonzero(~capped & (pp["largest_error"] > threshold * (1 + rel) + 1e-30))
+    assert not len(over), (f"{len(over)} uncapped points report a largest_error above T, e.g. point {over[0]}: "
+                           f"{pp['largest_error'][over[0]]:.6g} > {threshold[over[0]]:.6g}")
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(open_ & (threshold[point] > 0), e_star / threshold[point], 0.0)
 

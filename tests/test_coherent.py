@@ -1,11 +1,13 @@
 """Coherent Lightcuts: the per-pixel Lightcuts criterion everywhere, against brute force.
 
 A block's cut is shared, but each pixel's final cut must still meet the Lightcuts
-criterion with *per-pixel* bounds: every cluster left on it has error ≤ T(L_p) unless the
-cut reached max_cut, and |L_coherent − L_brute| ≤ Σ of those per-pixel error bounds. The
-per-pixel bounds are recomputed here independently: the NumPy twins of the bounds
-(``bounds.py``), the NumPy shading twin for the representatives, and embree for their
-visibility.
+criterion: every cluster left on it has an error bound at the pixel within T(L_p) unless the
+cut reached max_cut (the pixel's own bound, or for a cluster it still reads from its block
+the block's, which bounds it at every pixel of the block), and |L_coherent − L_brute| ≤ Σ
+of those error bounds. The per-pixel bounds are recomputed here independently: the NumPy
+twins of the bounds (``bounds.py``), the NumPy shading twin for the representatives, and
+embree for their visibility; tests/oracle.py adds the least bound any method could give
+(U*, from brute force per VPL).
 """
 
 from __future__ import annotations
@@ -231,3 +233,28 @@ def test_cubemaps_only_when_asked_and_only_for_glossy_blocks():
     assert off["cubemaps_built"] == 0 and on["cubemaps_built"] > 0
     # Each cubemap counts its 216 cells; the cubemap can only tighten a block's glossy bound.
     assert on["bound_evals"] >= 216 * on["cubemaps_built"]
+
+
+#: Random scenes (tests/random_scenes.py) and the settings each is cut with: (seed, a, block,
+#: min_block). Seeds 32 and 146 are a review's: glossy blocks whose clusters their points
+#: kept under the block's bound, with the points' own bounds above T (146: a directional
+#: cluster, 10.8× T by the own bound) or the reported largest_error far above T (32: 7,052×,
+#: under U_B where E, the points' own bounds' maximum, was the one within T).
+RANDOM_CASES = [(32, 0.1, 4, 1), (146, 0.02, 16, 4)] + [(seed, a, block, min_block) for seed in range(10)
+                                                        for a, block, min_block in ((0.02, 16, 4), (0.1, 4, 1))]
+
+
+@pytest.mark.parametrize("seed, a, block, min_block", RANDOM_CASES)
+def test_random_scenes_meet_the_criterion_by_the_oracle(tmp_path, seed, a, block, min_block):
+    """Every final cut of both methods against brute force per VPL (tests/oracle.py): each
+    cluster left within T under the least bound any method could give, and under the
+    points' own bound twins wherever that bound is the one the point kept; the error bound
+    against the true error; and the reported largest_error within T on every uncapped cut."""
+    from oracle import Pipeline, check_cuts
+    from random_scenes import random_scene
+
+    path = tmp_path / f"random{seed}.toml"
+    path.write_text(random_scene(seed))
+    pipe = Pipeline.of(load_scene(path), width=32, height=24, error=a, max_cut=1000)
+    check_cuts(pipe, pipe.lightcuts())
+    check_cuts(pipe, pipe.coherent(block=block, min_block=min_block))

@@ -74,7 +74,9 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     and ``threshold`` (n,) float32 (luminance; largest_error ≤ threshold unless the cut
     reached max_cut). ``trees`` may also be their ``core_forest``. With ``return_cuts``,
     ``counters["remaining"]`` lists the clusters
-    left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32.
+    left on the final cuts that are not leaves: point (k,), tree (k,), node (k,) int32, and
+    from_block (k,) bool, where the point's bound of the cluster is its block's (Coherent
+    Lightcuts: a cluster it reads from its block's shared cut; else its own bound).
     Given the image ``width``, also per point: ``common_refinements`` (n, 4) int32, the size
     of the cut common to every pixel of its aligned square of side 16, 8, 4, 2
     (``TABLE2_SIDES``), and ``cut_hash`` (n,) uint64, equal for equal cuts. Once ``stop`` is
