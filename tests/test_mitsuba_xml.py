@@ -402,6 +402,17 @@ def test_uniform_emission_spectrum_is_mitsubas_xyz_white(tmp_path):
     np.testing.assert_allclose(scene.point_lights[0].intensity, 2 * xyz_to_rgb.sum(axis=1), rtol=5e-4)
 
 
+@pytest.mark.parametrize("bsdf", ["roughconductor", "roughplastic"])
+def test_alpha_above_1_is_the_broadest_blinn_lobe_with_a_warning(tmp_path, bsdf):
+    """e = 2/α² − 2 < 0 for α > 1: the scene loaded with a negative exponent and every render
+    of it failed in the core, naming no file (and `convert` wrote a TOML file that would not load)."""
+    body = f'<shape type="rectangle"><bsdf type="{bsdf}"><float name="alpha" value="1.2"/></bsdf></shape>'
+    with pytest.warns(SceneWarning, match=r"alpha 1\.2 > 1 is rougher than a Blinn lobe can be"):
+        scene = load_scene(write(tmp_path, xml(SENSOR + LIGHT + body)))
+    assert scene.materials[0].exponent == 0.0
+    render(scene, "lightcuts", width=4, height=3, workers=1)
+
+
 def test_conductor_and_plastic_mappings(tmp_path):
     body = """
     <shape type="rectangle"><bsdf type="roughconductor">
@@ -545,7 +556,20 @@ BAD = [
     ('<emitter type="constant" id="mirrored"><transform name="to_world"><scale x="-1"/></transform></emitter>',
      'id="mirrored"', "must be a rotation"),
     ('<emitter type="constant" id="dark"><rgb name="radiance" value="0"/></emitter>', 'value="0"', "black"),
+    ('<emitter type="point" id="huge"><integer name="intensity" value="1' + "0" * 400 + '"/></emitter>',
+     'name="intensity"', "beyond int64"),  # (was a bare OverflowError)
 ]
+
+
+def test_elements_nested_too_deep_are_a_scene_error_naming_the_line(tmp_path):
+    """600 nested elements were a RecursionError (the CLI: a traceback of 2,008 lines)."""
+    body = '<shape type="rectangle">\n' + '<bsdf type="twosided">\n' * 600 + '</bsdf>\n' * 600 + '</shape>'
+    text = xml(SENSOR + LIGHT + "\n" + body)
+    path = write(tmp_path, text)
+    # Below the <scene> and the <shape>, the 63rd <bsdf> is the 65th level.
+    line = text.splitlines().index('<shape type="rectangle">') + 1 + 63
+    with pytest.raises(SceneError, match=rf"{re.escape(str(path))}:{line}: <bsdf.*nested more than 64 deep"):
+        load_scene(path)
 
 
 @pytest.mark.parametrize("body, marker, message", BAD, ids=[b[2] for b in BAD])

@@ -4,6 +4,8 @@ with the right triangles, normals and transforms (scenes/README.md is the specif
 from __future__ import annotations
 
 import gzip
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -939,7 +941,7 @@ def test_the_scenes_box_holds_every_vertex_and_point_light(tmp_path):
                                                     (16, True, "height"), (None, np.float64(12), "height")])
 def test_bad_resolutions_are_value_errors_naming_the_side(width, height, culprit):
     scene = load_scene("cornell")
-    with pytest.raises(ValueError, match=rf"^{culprit} must be an integer in \[1, 2147483647\], got "):
+    with pytest.raises(ValueError, match=rf"^{culprit} must be an integer in \[1, 65536\], got "):
         scene.with_resolution(width, height)
     kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera
     assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 480)
@@ -965,3 +967,64 @@ def test_info_counts_the_vpls_the_scene_generates(tmp_path):
     scene = load_scene(write(tmp_path, scene_text(lights=LIGHT + AREA_LIGHT, render="[render]\nindirect_vpls = 40")))
     assert scene.info()["vpls"] == scene.vpls().counts() == {"omni": 1, "oriented": 56, "directional": 0,
                                                              "indirect": 40}
+
+
+@pytest.mark.parametrize("key, line", [("Kd", "Kd 5 nan -1"), ("Ks", "Ks nan 0 0"), ("Ns", "Ns nan")])
+def test_mtl_values_that_are_not_finite_name_the_material(tmp_path, key, line):
+    """np.clip keeps NaN: a NaN Kd reached the core, whose error named no file."""
+    (tmp_path / "two.obj").write_text(OBJ)
+    (tmp_path / "two.mtl").write_text(MTL.replace({"Kd": "Kd 0.8 0.1 0.1", "Ks": "Ks 0.2 0.2 0.2",
+                                                   "Ns": "Ns 50"}[key], line, 1))
+    with pytest.raises(SceneError, match=rf"two\.obj.*MTL material 'red': {key} must be finite"):
+        load(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj")))
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "folder"])
+def test_a_mesh_file_that_is_no_regular_file_is_refused_at_once(tmp_path, kind):
+    """A pipe nobody writes to made the load hang forever, and /dev/zero read until memory ran
+    out. (The load runs in a thread: were the pipe read again, the test would open it for
+    writing, which ends the read, and fail rather than hang.)"""
+    import threading
+
+    name = {"fifo": "mesh.obj", "device": "/dev/null", "folder": "mesh.obj"}[kind]
+    if kind == "fifo":
+        os.mkfifo(tmp_path / "mesh.obj")
+    elif kind == "folder":
+        (tmp_path / "mesh.obj").mkdir()
+    raised = []
+
+    def run():
+        try:
+            load(tmp_path, scene_text(meshes=mesh_file(name, 'material = "white"')))
+        except SceneError as e:
+            raised.append(e)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(30)
+    if thread.is_alive():
+        os.close(os.open(tmp_path / "mesh.obj", os.O_WRONLY))  # the reader gets its end of file
+        thread.join()
+        pytest.fail("the load read the pipe")
+    assert raised and re.search(r"meshes\[0\]\.file.*is not a regular file", str(raised[0])), raised
+
+
+@pytest.mark.parametrize("table, key, value", [("lights", "position", "[0, 0, 1%s]"), ("lights", "intensity", "1%s"),
+                                               ("lights", "intensity", "[1%s, 1, 1]"), ("render", "error", "1%s")])
+def test_integers_beyond_every_float_are_scene_errors_naming_the_key(tmp_path, table, key, value):
+    """TOML integers have no limit: one of 400 digits gave a bare OverflowError (and the CLI a traceback)."""
+    huge = value % ("0" * 400)
+    if table == "render":
+        text = scene_text(render=f"[render]\n{key} = {huge}\n")
+    else:
+        text = scene_text(lights=f'[[lights]]\ntype = "point"\nposition = [0, 0, 1]\nintensity = 1.0\n'
+                          .replace(f"{key} = " + ("[0, 0, 1]" if key == "position" else "1.0"), f"{key} = {huge}"))
+    with pytest.raises(SceneError, match=rf"{key}.*(finite|<=)"):
+        load(tmp_path, text)
+
+
+def test_face_indices_beyond_int64_are_a_scene_error(tmp_path):
+    mesh = ('[[meshes]]\nshape = "triangles"\nvertices = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]\n'
+            f'faces = [[0, 1, 1{"0" * 30}]]\nmaterial = "white"\n')
+    with pytest.raises(SceneError, match=r"faces.*beyond int64"):
+        load(tmp_path, scene_text(meshes=mesh))

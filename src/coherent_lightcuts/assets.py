@@ -37,6 +37,7 @@ def load_mesh_file(file: Path, member: str | None = None, cache: bool = True):
     """
     from .mesh_cache import MeshCache
 
+    _check_regular(file)
     store = MeshCache() if cache else None
     key = store.key(file, member, options={}) if store else None
     hit = store.get(key) if store else None
@@ -46,6 +47,13 @@ def load_mesh_file(file: Path, member: str | None = None, cache: bool = True):
     if store:
         store.put(key, result, depends)
     return result
+
+
+def _check_regular(file: Path) -> None:
+    """A folder, a pipe or a device is no mesh or image: reading one would fail, hang (a pipe
+    nobody writes to) or never end (/dev/zero)."""
+    if not file.is_file():
+        raise AssetError("file", f"{file} is not a regular file")
 
 
 def _parse_mesh_file(file: Path, member: str | None):
@@ -73,7 +81,7 @@ def _parse_mesh_file(file: Path, member: str | None):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if kind == "obj":
-                vertices, faces, mtl = _load_obj(data, resolver, trimesh_obj)
+                vertices, faces, mtl = _load_obj(data, resolver, trimesh_obj, f"{file}{':' + member if member else ''}")
             else:
                 mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
                 vertices, faces, mtl = mesh.vertices, mesh.faces, None
@@ -96,7 +104,7 @@ def _parse_mesh_file(file: Path, member: str | None):
     return (vertices, faces, mtl), depends
 
 
-def _load_obj(data: bytes, resolver, trimesh_obj):
+def _load_obj(data: bytes, resolver, trimesh_obj, source: str):
     """OBJ through trimesh, keeping each face's MTL material with its raw float values."""
     from trimesh.geometry import triangulate_quads
 
@@ -126,7 +134,7 @@ def _load_obj(data: bytes, resolver, trimesh_obj):
         raise ValueError("no triangles")
     mtl = None
     if raw_materials and all(n in raw_materials for n in face_names):
-        table = {n: mtl_material(n, raw_materials[n]) for n in set(face_names)}
+        table = {n: mtl_material(n, raw_materials[n], source) for n in set(face_names)}
         mtl = (table, face_names)
     return np.concatenate(vertices), np.concatenate(faces), mtl
 
@@ -139,12 +147,17 @@ def _mtllibs(data: bytes) -> list[str]:
     return names
 
 
-def mtl_material(name: str, m: dict) -> Material:
-    """MTL Kd -> diffuse, Ks -> specular, Ns -> Blinn exponent (clipped to [0, 1])."""
-    kd = np.clip(np.asarray(m.get("kd", m.get("diffuse", [0.5] * 3)), dtype=np.float64)[:3], 0, 1)
-    ks = np.clip(np.asarray(m.get("ks", m.get("specular", [0.0] * 3)), dtype=np.float64)[:3], 0, 1)
+def mtl_material(name: str, m: dict, source: str = "") -> Material:
+    """MTL Kd -> diffuse, Ks -> specular (clipped to [0, 1]), Ns -> Blinn exponent (≥ 0);
+    every value finite (``source``, the OBJ, names the file in errors)."""
+    kd = np.asarray(m.get("kd", m.get("diffuse", [0.5] * 3)), dtype=np.float64)[:3]
+    ks = np.asarray(m.get("ks", m.get("specular", [0.0] * 3)), dtype=np.float64)[:3]
     ns = float(m.get("ns", 1.0) or 1.0)
-    return Material(name, kd, ks, max(ns, 0.0))
+    for key, value in (("Kd", kd), ("Ks", ks), ("Ns", ns)):
+        if not np.all(np.isfinite(value)):  # (np.clip keeps NaN)
+            raise AssetError("file", f"{source}: MTL material {name!r}: {key} must be finite, "
+                                     f"got {np.ravel(value).tolist()}")
+    return Material(name, np.clip(kd, 0, 1), np.clip(ks, 0, 1), max(ns, 0.0))
 
 
 def read_radiance_image(file: Path) -> np.ndarray:
@@ -152,6 +165,7 @@ def read_radiance_image(file: Path) -> np.ndarray:
     def fail(msg):
         return AssetError("file", msg)
 
+    _check_regular(file)
     suffix = file.suffix.lower()
     try:
         if suffix == ".exr":

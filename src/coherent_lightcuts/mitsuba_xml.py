@@ -53,7 +53,7 @@ import numpy as np
 from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .errors import SceneError, SceneWarning
-from .scene import (MAX_VPLS, AreaLight, Camera, DirectionalLight, EnvironmentMap, Material, PointLight,
+from .scene import (MAX_IMAGE_SIDE, MAX_VPLS, AreaLight, Camera, DirectionalLight, EnvironmentMap, Material, PointLight,
                     RenderSettings, Scene, SceneParts, constant_environment)
 
 #: Roughness α standing for the delta lobe of a smooth ``conductor`` or ``plastic``: a Blinn
@@ -140,6 +140,10 @@ class _Element:
         return SceneError(f"{self.file}:{self.line}: {self.describe()}: {message}")
 
 
+#: Deepest nesting of elements in a file (a scene's is a few levels: shape, bsdf, twosided...).
+MAX_NESTING = 64
+
+
 def _read_xml(file: Path) -> _Element:
     """The root element of ``file``, every element with its line number (expat)."""
     try:
@@ -152,6 +156,8 @@ def _read_xml(file: Path) -> _Element:
 
     def start(tag, attrs):
         element = _Element(tag, dict(attrs), file, parser.CurrentLineNumber)
+        if len(stack) >= MAX_NESTING:  # the reader recurses element by element
+            raise element.error(f"elements nested more than {MAX_NESTING} deep")
         (stack[-1].children if stack else roots).append(element)
         stack.append(element)
 
@@ -426,6 +432,8 @@ def _parse_value(el: _Element, resolver: list[Path]):
     if tag == "integer":
         if not re.fullmatch(r"\s*[+-]?\d+\s*", text):
             _bad(el, text, "an integer")
+        if abs(int(text)) >= 2**63:  # Mitsuba's integers are int64 (and every use converts to float)
+            raise el.error(f"integer {text.strip()} is beyond int64's range")
         return int(text)
     if tag == "boolean":
         if text.strip().lower() not in ("true", "false"):
@@ -912,8 +920,8 @@ class _Builder:
     def _film(self, obj: _Object) -> tuple[int, int]:
         if obj.type not in ("hdrfilm",):
             raise obj.error(f'film type "{obj.type}" is not supported (hdrfilm is)')
-        width = self._number(obj, "width", 768, lo=1, hi=65536, integer=True)
-        height = self._number(obj, "height", 576, lo=1, hi=65536, integer=True)
+        width = self._number(obj, "width", 768, lo=1, hi=MAX_IMAGE_SIDE, integer=True)
+        height = self._number(obj, "height", 576, lo=1, hi=MAX_IMAGE_SIDE, integer=True)
         crop = (self._number(obj, "crop_offset_x", 0, integer=True), self._number(obj, "crop_offset_y", 0, integer=True),
                 self._number(obj, "crop_width", width, integer=True),
                 self._number(obj, "crop_height", height, integer=True))
@@ -1073,6 +1081,10 @@ class _Builder:
             alpha = au
         else:
             alpha = self._number(obj, "alpha", 0.1, lo=0.0, open_lo=True)
+        if alpha > 1.0:  # e = 2/α² − 2 < 0: no Blinn lobe; exponent 0 is the broadest one
+            self._warn(obj, f"alpha {alpha:g} > 1 is rougher than a Blinn lobe can be: taken as 1 (exponent 0)",
+                       key="alpha > 1")
+            alpha = 1.0
         return max(float(alpha), SMOOTH_ALPHA)
 
     def _smooth(self, obj: _Object) -> float:

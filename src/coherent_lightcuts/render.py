@@ -17,7 +17,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from . import color, tiles
+from . import color, tiles, tolerances
 from .coherence import coherence_statistics, optimal_shares
 from .cuts import CutSettings, floor_fraction as cuts_floor_fraction
 from .gather import GatherPoints, camera_hits
@@ -79,6 +79,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     # The keywords passed the check above: what fails here came from the scene's [render].
     check_render_settings(**{name: value for name, value in vars(settings).items() if name != "method"})
     scene = scene.with_resolution(width, height)
+    scene.camera.check()
     vpls = scene.vpls(seed=settings.seed)
 
     t_start = time.perf_counter()
@@ -232,6 +233,9 @@ def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpl
             lambda: estimate_adaptation_luminance(points, materials, vpls, tracer, scene.ray_offset, seed,
                                                   min_distance=min_distance), keep=8)
     f = cuts_floor_fraction(error, floor_fraction)
+    if not f * adaptation_luminance <= tolerances.FLOAT32_MAX:  # each is within range, not so their product
+        raise ValueError(f"the threshold's floor floor_fraction × adaptation_luminance = {f:g} × "
+                         f"{adaptation_luminance:g} exceeds float32's range, which the core computes in")
     cut = CutSettings(error=error, floor=f * adaptation_luminance, max_cut=settings.max_cut,
                       ray_offset=scene.ray_offset, min_distance=min_distance)
     extra.update(error=error, max_cut=settings.max_cut, floor_fraction=f, adaptation_luminance=adaptation_luminance)

@@ -25,9 +25,11 @@ from .shapes import row_times
 
 METHODS = ("brute", "lightcuts", "coherent")
 
-#: Largest ``max_cut``, ``block`` and image side: the core holds cut sizes, block sides and
-#: pixel columns and rows in int32.
+#: Largest ``max_cut`` and ``block``: the core holds cut sizes and block sides in int32.
 CORE_INT_MAX = 2**31 - 1
+
+#: Largest image side, pixels, wherever a size is given (scene files, render(), the CLI).
+MAX_IMAGE_SIDE = 65536
 
 #: Most VPLs a light asks for: a light tree of k VPLs has 2k - 1 nodes, indexed in int32.
 MAX_VPLS = 2**30
@@ -47,6 +49,25 @@ class Camera:
     fov_deg: float
     width: int
     height: int
+
+    def check(self) -> None:
+        """A ValueError naming the field that no render can use (a scene file's loader
+        checks its camera; one made or changed in code, by ``dataclasses.replace`` say, is
+        checked here)."""
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+                    and 1 <= value <= MAX_IMAGE_SIDE):
+                raise ValueError(f"camera.{name} must be an integer in [1, {MAX_IMAGE_SIDE}], got {value!r}")
+        if not (isinstance(self.fov_deg, (int, float, np.number)) and 0 < self.fov_deg < 180):
+            raise ValueError(f"camera.fov_deg must be in (0, 180) degrees, got {self.fov_deg!r}")
+        for name in ("position", "look_at", "up"):
+            value = np.asarray(getattr(self, name))
+            if value.shape != (3,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"camera.{name} must be 3 finite numbers, got {getattr(self, name)!r}")
+        forward = np.asarray(self.look_at, np.float64) - np.asarray(self.position, np.float64)
+        if not np.linalg.norm(np.cross(forward, np.asarray(self.up, np.float64))) > 0:
+            raise ValueError("camera: look_at equals position, or up is along the view")
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         forward = self.look_at - self.position
@@ -193,11 +214,14 @@ def check_render_settings(**values) -> None:
     by name, as a ValueError naming the first that is wrong; None is unset. The one set of
     rules for a scene's ``[render]`` table, ``render()``'s keywords and the scene's own
     ``with_resolution``, ``vpls`` and ``light_trees``."""
-    rules = {"error": (0, None, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
+    # The core takes the real numbers as float32 (FLOAT32_MAX), min_distance squared, whose
+    # cap is the scene files' (MAX_COORDINATE metres).
+    f32 = tolerances.FLOAT32_MAX
+    rules = {"error": (0, f32, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
              "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
-             "seed": (0, None, True), "width": (1, CORE_INT_MAX, True), "height": (1, CORE_INT_MAX, True),
-             "workers": (1, None, True), "floor_fraction": (0, None, False), "adaptation_luminance": (0, None, False),
-             "verify": (0, None, True), "min_distance": (0, None, False)}
+             "seed": (0, None, True), "width": (1, MAX_IMAGE_SIDE, True), "height": (1, MAX_IMAGE_SIDE, True),
+             "workers": (1, None, True), "floor_fraction": (0, f32, False), "adaptation_luminance": (0, f32, False),
+             "verify": (0, None, True), "min_distance": (0, tolerances.MAX_COORDINATE, False)}
     for name, value in values.items():
         if value is None:
             continue

@@ -40,3 +40,7 @@ ROTATION = 1e-5
 
 #: Largest float32 (colours and intensities are stored as float32: beyond, they become inf).
 FLOAT32_MAX = 3.4028234663852886e38
+
+#: Largest float64: a scene file's integer beyond it (TOML's and XML's integers have no
+#: limit) is no number a float can hold.
+FLOAT64_MAX = 1.7976931348623157e308

@@ -18,8 +18,8 @@ from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .data import ENV_VAR
 from .errors import SceneError
-from .scene import (CORE_INT_MAX, MAX_VPLS, METHODS, AreaLight, Camera, DirectionalLight, EnvironmentMap,
-                    Material, PointLight, RenderSettings, Scene, SceneParts, constant_environment)
+from .scene import (CORE_INT_MAX, MAX_IMAGE_SIDE, MAX_VPLS, METHODS, AreaLight, Camera, DirectionalLight,
+                    EnvironmentMap, Material, PointLight, RenderSettings, Scene, SceneParts, constant_environment)
 
 
 def read_toml_scene(path: Path, data: Path | None, cache: bool = True) -> Scene:
@@ -94,6 +94,8 @@ class _Table:
             raise self.error(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
         if isinstance(value, float) and not np.isfinite(value):  # ints are finite (and may exceed int64)
             raise self.error(key, f"must be finite, got {value!r}")
+        if not integer and abs(value) > tolerances.FLOAT64_MAX:  # an int beyond every float
+            raise self.error(key, f"must be a finite number, got an integer of {len(str(abs(value)))} digits")
         if lo is not None and value < lo:
             raise self.error(key, f"must be >= {lo}, got {value!r}")
         if hi is not None and value > hi:
@@ -126,6 +128,8 @@ class _Table:
             raise self.error(key, f"must be a list of numbers of shape {shape}, got {value!r}")
         try:
             array = np.asarray(value, dtype=np.float64)
+        except OverflowError:  # an int beyond every float
+            raise self.error(key, "must be a list of finite numbers (an integer exceeds float64)") from None
         except (TypeError, ValueError):
             raise self.error(key, f"must be a list of numbers of shape {shape}") from None
         if array.shape != tuple(shape) and not (shape[0] == -1 and array.shape[1:] == tuple(shape[1:])):
@@ -150,6 +154,8 @@ class _Table:
                 raise SceneError(f"{self.file}: {e}") from None
             rgb = np.maximum(rgb, 0.0)  # out-of-gamut spectra: clip negative lobes
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            if abs(value) > tolerances.FLOAT64_MAX:
+                raise self.error(key, f"must be a finite number, got an integer of {len(str(abs(value)))} digits")
             rgb = np.full(3, float(value))
         else:
             rgb = self._array(key, value, (3,))
@@ -218,8 +224,8 @@ class _SceneBuilder:
             look_at=t.vector("look_at", required=True, point=True),
             up=up / np.abs(up).max() if np.any(up) else up,  # any length (its squares must not overflow)
             fov_deg=float(t.number("fov_deg", 40.0, lo=1e-3, hi=179.0)),
-            width=t.number("width", 640, integer=True, lo=1, hi=65536),
-            height=t.number("height", 480, integer=True, lo=1, hi=65536),
+            width=t.number("width", 640, integer=True, lo=1, hi=MAX_IMAGE_SIDE),
+            height=t.number("height", 480, integer=True, lo=1, hi=MAX_IMAGE_SIDE),
         )
         t.finish()
         forward = cam.look_at - cam.position
@@ -296,6 +302,8 @@ class _SceneBuilder:
             if (not isinstance(faces, list) or not all(isinstance(f, list) and len(f) == 3 for f in faces)
                     or not all(isinstance(i, int) and not isinstance(i, bool) for f in faces for i in f)):
                 raise t.error("faces", "must be a list of [i, j, k] vertex indices (integers)")
+            if any(abs(i) >= 2**63 for f in faces for i in f):
+                raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), got an index beyond int64")
             faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
             if len(faces) == 0 or faces.min() < 0 or faces.max() >= len(vertices):
                 raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), at least one face")
