@@ -274,6 +274,7 @@ public:
     void threshold(float* out) const;             // (n,) T at the final estimate
     // Record every point's refined clusters (for Fig. 1 and Table II, optimal).
     void track_refinements() { track_ = true; }
+    bool tracking() const { return track_; }
     // For aligned squares of each side in `sides`: per point, the size of the cut formed by
     // the refinements common to every point of its square (out (n, sides)), and a hash of
     // its own set of refinements (equal cuts, equal hashes; hash (n,)).

@@ -96,6 +96,13 @@ void check_values(const float* p, std::size_t rows, std::size_t width, const std
                                         (non_negative ? ": must be finite and >= 0" : ": must be finite"));
 }
 
+// Pixel coordinates: a block or square of them is found by division, which for negative
+// ones would fold x = -1 onto x = 1.
+void check_pixels(const int32_t* x, const int32_t* y, py::ssize_t n) {
+    for (py::ssize_t i = 0; i < n; ++i)
+        if (x[i] < 0 || y[i] < 0) throw std::invalid_argument("pixel_x and pixel_y must be >= 0");
+}
+
 GatherPoints gather_points(const py::dict& d) {
     py::ssize_t n = -1;
     GatherPoints g{};
@@ -391,11 +398,13 @@ public:
 
     py::dict begin() {
         const Use use(*this);
+        begun_ = true;  // (again: every point restarts)
         return rays(wave("begin()", [this]() -> const ShadowRays& { return engine_->begin(); }));
     }
 
-    py::dict advance(const py::array& occluded) {
+    py::dict advance(const py::object& occluded) {
         const Use use(*this);
+        if (!begun_) throw std::invalid_argument("advance(): call begin() first");
         py::dict wrap;
         wrap["occluded"] = occluded;
         py::ssize_t n = static_cast<py::ssize_t>(last_rays_);
@@ -410,7 +419,7 @@ public:
 
     py::dict result() const {
         const Use use(*this);
-        if (engine_->active()) throw std::invalid_argument("result(): the tile still has active points");
+        finished("result()");
         const LightcutsTile& t = per_point(*engine_);
         py::array_t<double> radiance({n_, py::ssize_t(3)}), bound({n_, py::ssize_t(3)});
         py::array_t<int32_t> cut(n_);
@@ -505,7 +514,7 @@ public:
     // result()'s error_bound and largest_error from LightcutsTile::errors_point_by_point (tests).
     py::dict error_maps_point_by_point() const {
         const Use use(*this);
-        if (engine_->active()) throw std::invalid_argument("the tile still has active points");
+        finished("_error_maps_point_by_point()");
         py::array_t<double> bound({n_, py::ssize_t(3)});
         py::array_t<float> largest(n_);
         per_point(*engine_).errors_point_by_point(bound.mutable_data(), largest.mutable_data());
@@ -556,12 +565,16 @@ public:
     py::dict regions(const py::array& pixel_x, const py::array& pixel_y, std::vector<int32_t> sides) const {
         const Use use(*this);
         if constexpr (std::is_same_v<Engine, LightcutsTile>) {
+            finished("regions()");
+            if (!engine_->tracking())
+                throw std::invalid_argument("regions(): the tile was made without track_refinements=True");
             py::dict px;
             px["pixel_x"] = pixel_x;
             px["pixel_y"] = pixel_y;
             py::ssize_t n = n_;
             const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
             const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
+            check_pixels(x, y, n);
             for (int32_t side : sides)
                 if (side < 1) throw std::invalid_argument("sides must be >= 1");
             const auto l = static_cast<py::ssize_t>(sides.size());
@@ -580,6 +593,7 @@ public:
     // (n, levels) cut size of each point when it left its last block of side >= level.
     py::dict built_before_split() const {
         const Use use(*this);
+        finished("built_before_split()");
         const auto& levels = engine_->levels();
         std::vector<int32_t> built = engine_->built_before_split();
         const auto l = static_cast<py::ssize_t>(levels.size());
@@ -590,6 +604,12 @@ public:
     }
 
 private:
+    // Results exist once the waves have run: begun, and no point active.
+    void finished(const char* name) const {
+        if (!begun_) throw std::invalid_argument(std::string(name) + ": call begin() and run the waves first");
+        if (engine_->active()) throw std::invalid_argument(std::string(name) + ": the tile still has active points");
+    }
+
     // Holds the tile for one call, or throws: another thread holds it, or a wave failed.
     class Use {
     public:
@@ -652,6 +672,7 @@ private:
     std::unique_ptr<Engine> engine_;
     py::ssize_t n_;
     std::size_t last_rays_ = 0;
+    bool begun_ = false;
     mutable std::atomic<bool> busy_{false};
     std::string failed_;  // the first failed wave and its error
 };
@@ -753,8 +774,7 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
     py::ssize_t n = static_cast<py::ssize_t>(in.g.count);
     const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
     const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
-    for (py::ssize_t i = 0; i < n; ++i)
-        if (x[i] < 0 || y[i] < 0) throw std::invalid_argument("pixel_x and pixel_y must be >= 0");
+    check_pixels(x, y, n);
     if (block < 1) throw std::invalid_argument("block must be >= 1");
     if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
     if (min_block < 1) throw std::invalid_argument("min_block must be >= 1");

@@ -164,7 +164,7 @@ def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
     points, materials, vpls, px, py, _ = lit_floor()
     tree = hand_built_tree([0, 0], vpls)
     tile = make_tile("coherent", points, materials, vpls, [tree], px, py, error=0.0, floor=0.0)
-    answers = np.zeros(len(tile.begin()["tfar"]), bool)
+    answers = np.zeros(4, bool)
     px[1] = -1  # read again by begin()
     with pytest.raises(ValueError, match=r"pixel_x and pixel_y must be >= 0 \(point 1\)"):
         tile.begin()

@@ -469,13 +469,35 @@ def test_render_settings_outside_the_cores_range_are_value_errors(cornell):
     """The core takes max_cut, block and the image's sides as int32 and every integer setting as
     an integer (a width of 10**12 was a NumPy MemoryError naming no setting)."""
     for name, value in [("max_cut", 2**31), ("block", 2**31), ("block", 2**40), ("max_cut", 100.0),
-                        ("width", 10**12), ("height", 2**31),
+                        ("width", 10**12), ("height", 65537), ("error", 1e39), ("floor_fraction", 1e300),
+                        ("adaptation_luminance", 1e300), ("min_distance", 1e20),
                         ("block", 16.0), ("width", 16.0), ("seed", 1.0), ("workers", 1.0), ("error", 2**2000),
                         ("min_distance", -1.0), ("min_distance", float("inf")), ("min_block", 0),
                         ("min_block", 2**31), ("min_block", 4.0)]:
         with pytest.raises(ValueError, match=rf"^{name} must be "):
             render(cornell, "coherent", **{"workers": 1, "width": 4, "height": 3, name: value})
     render(cornell, "lightcuts", max_cut=2**31 - 1, width=4, height=3, workers=1, seed=2**70)  # the largest: fine
+
+
+def test_a_floor_beyond_float32_is_a_value_error_naming_its_factors(cornell):
+    """floor_fraction and L_a each within float32, their product not: the core said only
+    "floor must be finite", from inside a tile."""
+    with pytest.raises(ValueError, match=r"floor_fraction × adaptation_luminance = 1e\+20 × 1e\+20 exceeds float32"):
+        render(cornell, "lightcuts", width=4, height=3, workers=1, floor_fraction=1e20, adaptation_luminance=1e20)
+
+
+@pytest.mark.parametrize("field, value, message", [("width", 0, r"camera\.width must be an integer in \[1, 65536\]"),
+                                                   ("width", 4.5, r"camera\.width must be an integer"),
+                                                   ("fov_deg", float("nan"), r"camera\.fov_deg must be in \(0, 180\)"),
+                                                   ("fov_deg", 180.0, r"camera\.fov_deg"),
+                                                   ("position", np.array([0, np.nan, 0]), r"camera\.position must be"),
+                                                   ("up", np.array([0.0, 0, 0]), r"up is along the view")])
+def test_a_camera_changed_in_code_is_checked_by_render(cornell, field, value, message):
+    """A scene file's camera is checked as it loads; one changed by dataclasses.replace was
+    not: width 0 rendered a (h, 0, 3) image, fov NaN a black one, width 4.5 a TypeError."""
+    scene = dataclasses.replace(cornell, camera=dataclasses.replace(cornell.camera, **{field: value}))
+    with pytest.raises(ValueError, match=message):
+        render(scene, "lightcuts", workers=1)
 
 
 @pytest.mark.parametrize("name, value", [("error", -1), ("block", 16.0), ("max_cut", 0), ("min_block", 2**31),
@@ -736,13 +758,39 @@ def test_advance_with_wrong_answers_is_a_value_error_and_the_tile_goes_on(engine
                          (np.zeros(n, np.uint8), r"argument\['occluded'\]: expected bool .* got uint8"),
                          (np.zeros((n, 1), bool), r"argument\['occluded'\]: expected bool"),
                          (np.zeros(2 * n, bool)[::2], r"argument\['occluded'\] must be C-contiguous"),
-                         (np.zeros(n, bool).tolist(), r"incompatible function arguments")]:
+                         (np.zeros(n, bool).tolist(), r"argument\['occluded'\] must be a NumPy array"),
+                         (None, r"argument\['occluded'\] must be a NumPy array")]:
         with pytest.raises((ValueError, TypeError), match=message):
             tile.advance(bad)
     while tile.active:  # the rejected answers changed nothing
         rays = tile.advance(np.zeros(len(rays["tfar"]), bool))
     result = tile.result()
     np.testing.assert_array_equal(result["radiance"], expected["radiance"])
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_tile_answers_only_in_order(engine):
+    """advance(), result() and the other results before begin(), and regions() of a tile that
+    did not track its refinements, answered with zeros or the roots' counts."""
+    tile = make_tile(engine, *core_setup())
+    calls = {"advance": lambda: tile.advance(np.zeros(0, bool)), "result": tile.result}
+    if engine == "coherent":
+        calls["built_before_split"] = tile.built_before_split
+    for name, call in calls.items():
+        with pytest.raises(ValueError, match=r"call begin\(\)"):
+            call()
+            pytest.fail(name)
+    run_tile(tile)
+    if engine == "lightcuts":
+        n = len(core_setup()[0]["material"])
+        pixels = np.arange(n, dtype=np.int32)
+        with pytest.raises(ValueError, match=r"made without track_refinements=True"):
+            tile.regions(pixels, pixels, [2])
+        tracked = make_tile(engine, *core_setup(), track_refinements=True)
+        run_tile(tracked)
+        with pytest.raises(ValueError, match=r"pixel_x and pixel_y must be >= 0"):
+            tracked.regions(pixels - 1, pixels, [2])
+        assert tracked.regions(pixels, pixels, [2])["common"].shape == (n, 1)
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
