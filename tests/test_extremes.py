@@ -1172,3 +1172,43 @@ def test_directions_and_up_vectors_of_any_length(tmp_path):
         for a, b in zip(s.camera.basis(), unit.camera.basis()):
             np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15)
 
+
+
+def test_vpls_beyond_the_machines_memory_are_refused_before_they_are_made(tmp_path):
+    """A billion indirect VPLs passed every check (the limit is 2^30) and the out-of-memory
+    killer ended the process without a word. The refusal is checked in a process whose address
+    space is capped at 4 GiB, so that were the VPLs made again it fails (NumPy's MemoryError,
+    not this one) rather than bring down the machine."""
+    import resource
+    import subprocess
+    import sys
+
+    from coherent_lightcuts.data import builtin_scenes_dir
+    from coherent_lightcuts.scene import _physical_memory
+
+    count = 2**30  # 800 GiB at BYTES_PER_VPL: more than any machine this runs on
+    assert _physical_memory() < count * 800
+    path = tmp_path / "many.toml"
+    path.write_text(f'extends = "{builtin_scenes_dir() / "cornell-direct.toml"}"\n[render]\nindirect_vpls = {count}\n')
+
+    def capped():
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+    api = subprocess.run([sys.executable, "-c", f"import coherent_lightcuts as c; c.load_scene({str(path)!r}).vpls()"],
+                         capture_output=True, text=True, preexec_fn=capped, timeout=300)
+    assert api.returncode == 1 and re.search(r"MemoryError: 1,073,742,824 VPLs \(1,073,741,824 of them "
+                                             r"indirect\) need about 800 GiB", api.stderr), api.stderr
+    cli = subprocess.run([sys.executable, "-m", "coherent_lightcuts", "render", str(path), "--out",
+                          str(tmp_path / "a.exr"), "--width", "4", "--height", "3", "--quiet"],
+                         capture_output=True, text=True, preexec_fn=capped, timeout=300)
+    assert cli.returncode == 2 and cli.stderr.count("\n") == 1 and "out of memory: 1,073,742,824 VPLs" in cli.stderr, \
+        cli.stderr
+
+
+def test_an_image_beyond_the_machines_memory_is_refused_before_the_render(cornell):
+    """65536 × 65536 (each side within the limit) asked NumPy for 32 GiB of camera rays first."""
+    from coherent_lightcuts.scene import _physical_memory
+
+    assert _physical_memory() < 65536**2 * 150
+    with pytest.raises(MemoryError, match=r"65536×65536 pixels need at least 600 GiB"):
+        render(cornell, "lightcuts", width=65536, height=65536, workers=1)

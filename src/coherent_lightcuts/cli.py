@@ -328,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     except (SceneError, ValueError, FileNotFoundError, NotImplementedError, RenderError, OSError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
+    except MemoryError as e:  # too large a render or too many VPLs for this machine
+        print(f"{PROG}: error: out of memory: {e or 'ask for fewer pixels or VPLs'}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -34,6 +34,25 @@ MAX_IMAGE_SIDE = 65536
 #: Most VPLs a light asks for: a light tree of k VPLs has 2k - 1 nodes, indexed in int32.
 MAX_VPLS = 2**30
 
+#: Memory a VPL takes with its share of the light trees, bytes (measured: 880 B a VPL with
+#: 2 M indirect VPLs on the Cornell box; a little less here, so as to refuse only what
+#: cannot fit).
+BYTES_PER_VPL = 800
+
+
+#: Memory a pixel's camera ray, gather point, image and maps take at least, bytes: the ray's
+#: origin and direction (48, float64), its hit and gather point (~60), the image and the
+#: direct light (36) and the maps (~30).
+BYTES_PER_PIXEL = 150
+
+
+def _physical_memory() -> int:
+    """This machine's memory in bytes (0 where the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
 
 # --------------------------------------------------------------------------- scene parts
 @dataclass(frozen=True)
@@ -53,7 +72,7 @@ class Camera:
     def check(self) -> None:
         """A ValueError naming the field that no render can use (a scene file's loader
         checks its camera; one made or changed in code, by ``dataclasses.replace`` say, is
-        checked here)."""
+        checked here), or a MemoryError if its pixels alone would not fit this machine."""
         for name in ("width", "height"):
             value = getattr(self, name)
             if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
@@ -68,6 +87,11 @@ class Camera:
         forward = np.asarray(self.look_at, np.float64) - np.asarray(self.position, np.float64)
         if not np.linalg.norm(np.cross(forward, np.asarray(self.up, np.float64))) > 0:
             raise ValueError("camera: look_at equals position, or up is along the view")
+        pixels = self.width * self.height
+        need, have = pixels * BYTES_PER_PIXEL, _physical_memory()
+        if have and need > have:
+            raise MemoryError(f"{self.width}×{self.height} pixels need at least {need / 2**30:,.0f} GiB "
+                              f"({BYTES_PER_PIXEL} B each), more than this machine's {have / 2**30:,.0f} GiB")
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         forward = self.look_at - self.position
@@ -341,7 +365,20 @@ class Scene:
         from .vpl import generate_vpls
 
         key = self._vpl_key(seed, indirect_vpls)
+        self._check_vpl_memory(key[1])
         return self._derived.get("vpls", key, lambda: generate_vpls(self, seed=key[0], indirect_vpls=key[1]))[0]
+
+    def _check_vpl_memory(self, indirect: int) -> None:
+        """A MemoryError naming the counts when the VPLs and their trees alone would exceed
+        this machine's memory: past it the system's out-of-memory killer ends the process
+        without a word, long before NumPy could raise."""
+        count = (len(self.point_lights) + sum(a.vpls for a in self.area_lights) + len(self.directional_lights)
+                 + sum(e.vpls for e in self.envmaps) + indirect)
+        need, have = count * BYTES_PER_VPL, _physical_memory()
+        if have and need > have:
+            raise MemoryError(f"{count:,} VPLs ({indirect:,} of them indirect) need about {need / 2**30:,.0f} GiB "
+                              f"({BYTES_PER_VPL} B each, with their light trees), more than this machine's "
+                              f"{have / 2**30:,.0f} GiB: ask for fewer (vpls, indirect_vpls)")
 
     def light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> list:
         """The light trees (``light_tree.LightTree``) of ``vpls(seed, indirect_vpls)``, one per
