@@ -229,6 +229,37 @@ py::array_t<double> accumulate_visible_py(py::dict pairs, const py::array& occlu
     return radiance;
 }
 
+// What the bounds rely on, as light_tree.py builds it: each VPL in one leaf, with its own
+// intensity, inside the leaf's box; every box inside its parent's. (A VPL's position is its
+// unit direction for a directional one.) Else a bound could be below the light it bounds.
+void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name) {
+    const auto node = [&name](std::size_t k) { return name + ": node " + std::to_string(k); };
+    const auto inside = [&t](std::size_t outer, const float* lo, const float* hi) {
+        for (int c = 0; c < 3; ++c)
+            if (!(t.box_min[3 * outer + c] <= lo[c] && hi[c] <= t.box_max[3 * outer + c])) return false;
+        return true;
+    };
+    std::vector<uint8_t> seen(v.count, 0);
+    for (std::size_t k = 0; k < t.count; ++k) {
+        if (t.left[k] >= 0) {
+            for (const int32_t child : {t.left[k], t.right[k]}) {
+                const auto c = static_cast<std::size_t>(child);
+                if (!inside(k, t.box_min + 3 * c, t.box_max + 3 * c))
+                    throw std::invalid_argument(node(k) + "'s box does not hold its child " + std::to_string(child) + "'s");
+            }
+            continue;
+        }
+        const auto j = static_cast<std::size_t>(t.rep[k]);
+        const std::string vpl = "[" + std::to_string(j) + "]";
+        if (seen[j]++) throw std::invalid_argument(node(k) + ": the VPL vpls" + vpl + " is in two leaves");
+        const float* p = v.position + 3 * j;
+        if (!inside(k, p, p)) throw std::invalid_argument(node(k) + "'s box does not hold vpls['position']" + vpl);
+        for (int c = 0; c < 3; ++c)
+            if (t.intensity[3 * k + c] != v.intensity[3 * j + c])
+                throw std::invalid_argument(node(k) + "'s intensity is not vpls['intensity']" + vpl);
+    }
+}
+
 Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
     const std::string name = "trees[" + std::to_string(index) + "]";
     py::ssize_t m = -1;
@@ -294,6 +325,7 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
             throw std::invalid_argument(name + "['cone_cos'][" + std::to_string(k) + "] holds " +
                                         std::to_string(t.cone_cos[k]) + ": must be in [-1, 1]");
     }
+    check_tree_bounds(t, v, name);
     return t;
 }
 

@@ -1212,3 +1212,40 @@ def test_an_image_beyond_the_machines_memory_is_refused_before_the_render(cornel
     assert _physical_memory() < 65536**2 * 150
     with pytest.raises(MemoryError, match=r"65536×65536 pixels need at least 600 GiB"):
         render(cornell, "lightcuts", width=65536, height=65536, workers=1)
+
+
+def _tree_mutations():
+    """(name, mutate(tree, vpls), message): trees that pass the layout checks but break what
+    the bounds rely on (a review found each accepted, the VPL of the first summed twice)."""
+    def twice(t, v):  # a leaf not its parent's representative takes a VPL of another subtree
+        left, right, rep = t["left"], t["right"], t["rep"]
+        k = next(int(c) for p in range(len(left)) if left[p] >= 0 for c in (left[p], right[p])
+                 if left[c] < 0 and rep[c] != rep[p])
+        other = next(j for j in range(len(left)) if left[j] < 0 and rep[j] != rep[k])
+        rep[k] = rep[other]
+        t["box_min"][k], t["box_max"][k] = t["box_min"][other], t["box_max"][other]
+        t["intensity"][k] = t["intensity"][other]
+
+    def outside(t, v):
+        t["box_min"][0] += 100.0
+        t["box_max"][0] += 100.0
+
+    def intensity(t, v):
+        t["intensity"][0] *= 2.0
+
+    def parent(t, v):
+        t["box_max"][-1] = t["box_min"][-1]  # the root's box shrunk to its corner
+
+    return [("twice", twice, r"is in two leaves"), ("outside", outside, r"box does not hold vpls\['position'\]"),
+            ("intensity", intensity, r"intensity is not vpls\['intensity'\]"),
+            ("parent", parent, r"box does not hold its child")]
+
+
+@pytest.mark.parametrize("name, mutate, message", _tree_mutations(), ids=[m[0] for m in _tree_mutations()])
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_trees_whose_boxes_or_leaves_disagree_with_their_vpls_are_refused(engine, name, mutate, message):
+    points, materials, vpls, trees, px, py = core_setup()
+    tree = {key: np.array(a) for key, a in trees[0].items()}
+    mutate(tree, vpls)
+    with pytest.raises(ValueError, match=rf"trees\[0\]: node \d+.*{message}"):
+        make_tile(engine, points, materials, vpls, [tree, *trees[1:]], px, py)
