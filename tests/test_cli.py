@@ -354,6 +354,8 @@ BAD_CASES = {
     "info: bad scene": (["info", "bad.toml"], ["bad.toml", "camera.zoom"]),
     "maps: bad scene": (["maps", "bad.toml", "--out", "maps"], ["bad.toml", "camera.zoom"]),  # and no folder
     "info: missing scene": (["info", "nope.toml"], ["nope.toml"]),
+    "--exposure without --png": (["render", GOOD, "--out", OUT, "--exposure", "1"], ["--exposure", "--png"]),
+    "maps: --out a file": (["maps", GOOD, "--out", GOOD], ["--out", GOOD, "is a file"]),  # was "[Errno 17] File exists"
 }
 
 

@@ -1249,3 +1249,9 @@ def test_trees_whose_boxes_or_leaves_disagree_with_their_vpls_are_refused(engine
     mutate(tree, vpls)
     with pytest.raises(ValueError, match=rf"trees\[0\]: node \d+.*{message}"):
         make_tile(engine, points, materials, vpls, [tree, *trees[1:]], px, py)
+
+
+@pytest.mark.parametrize("value", ["no", 1, None])
+def test_optimal_must_be_a_bool(cornell, value):
+    with pytest.raises(TypeError, match=r"optimal must be True or False"):
+        render(cornell, "coherent", width=4, height=3, workers=1, optimal=value)

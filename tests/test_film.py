@@ -329,6 +329,9 @@ def test_render_result_shows_itself_and_saves(tmp_path):
         result.save(tmp_path / "out.tiff")
     with pytest.raises(FileNotFoundError, match="no/such"):
         result.save(tmp_path / "no" / "such" / "out.exr")
+    for name in ("out2.exr", "out2.json"):  # an exposure there was silently ignored
+        with pytest.raises(ValueError, match=r"exposure sets a \.png preview's"):
+            result.save(tmp_path / name, exposure=2)
 
 
 def test_render_result_summary_names_indirect_vpls_and_brute_force():

@@ -251,3 +251,11 @@ def test_constant_environment_in_toml(tmp_path):
     env = scene.envmaps[0]
     np.testing.assert_array_equal(env.lookup(np.array([[0.3, -0.2, 0.9]])), [[1, 2, 3]])
     assert env.vpls == 8
+
+
+def test_to_toml_writes_a_toml_name_only(tmp_path):
+    """load_scene reads by the suffix: TOML in x.xml would be parsed as Mitsuba."""
+    scene = load_scene("cornell-direct")
+    with pytest.raises(ValueError, match=r"x\.xml: to_toml writes a \.toml file"):
+        scene.to_toml(tmp_path / "x.xml")
+    assert list(tmp_path.iterdir()) == []

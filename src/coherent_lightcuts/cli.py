@@ -133,6 +133,8 @@ def _maps(args) -> None:
 
     _check_workers(args)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file: maps writes a folder of files")
     scene = _load(args)
     out.mkdir(parents=True, exist_ok=True)  # after the scene (a bad one leaves no folder), before the render
     check_writable(out / "image.png")
@@ -162,6 +164,8 @@ def _render(args) -> None:
     _check_workers(args)
     if args.exposure is not None:
         film.check_exposure(args.exposure, "--exposure")
+        if args.png is None:
+            raise ValueError("--exposure sets the PNG preview's exposure: it needs --png (the EXR is linear)")
     _check_outputs(args)
     scene = _load(args)
     with _executor(args) as executor:

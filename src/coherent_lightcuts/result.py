@@ -50,9 +50,11 @@ class RenderResult:
         8-bit sRGB preview (``exposure`` in stops; None: automatic), ``.json`` the statistics."""
         from . import film
 
+        suffix = Path(path).suffix.lower()
         if exposure is not None:
             film.check_exposure(exposure)
-        suffix = Path(path).suffix.lower()
+            if suffix != ".png":
+                raise ValueError(f"{path}: exposure sets a .png preview's; an {suffix or 'unnamed'} file takes none")
         if suffix == ".exr":
             film.write_exr(path, self.image)
         elif suffix == ".png":

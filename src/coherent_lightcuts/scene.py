@@ -405,6 +405,8 @@ class Scene:
         file names relative to that file's folder, else absolute); returned either way."""
         from .toml_scene import scene_to_toml
 
+        if path is not None and Path(path).suffix.lower() != ".toml":  # load_scene reads by the suffix
+            raise ValueError(f"{path}: to_toml writes a .toml file; name it *.toml")
         return scene_to_toml(self, None if path is None else Path(path))
 
     def info(self) -> dict:
