@@ -1,7 +1,9 @@
 // The only file that includes pybind11: argument checks, conversions and GIL release.
 // Every array is checked for dtype, shape and C-contiguity (and copied if unaligned), and the
-// values the bounds rely on (finite, ordered, in range); bad input raises ValueError
-// (std::invalid_argument) naming the argument, expected and actual.
+// values the renderer's entry points (the tiles, brute force) rely on (finite, ordered, in
+// range, trees that hold their VPLs); bad input raises ValueError (std::invalid_argument)
+// naming the argument, expected and actual. The tests' hooks of single bounds
+// (bound_terms, box_cos_bound) check shapes only: they evaluate whatever they are given.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>

@@ -39,7 +39,6 @@ MAX_VPLS = 2**30
 #: cannot fit).
 BYTES_PER_VPL = 800
 
-
 #: Memory a pixel's camera ray, gather point, image and maps take at least, bytes: the ray's
 #: origin and direction (48, float64), its hit and gather point (~60), the image and the
 #: direct light (36) and the maps (~30).
@@ -238,8 +237,8 @@ def check_render_settings(**values) -> None:
     by name, as a ValueError naming the first that is wrong; None is unset. The one set of
     rules for a scene's ``[render]`` table, ``render()``'s keywords and the scene's own
     ``with_resolution``, ``vpls`` and ``light_trees``."""
-    # The core takes the real numbers as float32 (FLOAT32_MAX), min_distance squared, whose
-    # cap is the scene files' (MAX_COORDINATE metres).
+    # Real numbers reach the core as float32 (at most FLOAT32_MAX); min_distance, squared
+    # there, is capped as the scene files cap it (MAX_COORDINATE metres).
     f32 = tolerances.FLOAT32_MAX
     rules = {"error": (0, f32, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
              "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
