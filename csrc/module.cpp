@@ -3,7 +3,8 @@
 // values the renderer's entry points (the tiles, brute force) rely on (finite, ordered, in
 // range, trees that hold their VPLs); bad input raises ValueError (std::invalid_argument)
 // naming the argument, expected and actual. The tests' hooks of single bounds
-// (bound_terms, box_cos_bound) check shapes only: they evaluate whatever they are given.
+// (bound_terms, box_cos_bound) check the points and materials, not the clusters or boxes:
+// they evaluate whatever bounds they are given.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -231,23 +232,43 @@ py::array_t<double> accumulate_visible_py(py::dict pairs, const py::array& occlu
     return radiance;
 }
 
-// What the bounds rely on, as light_tree.py builds it: each VPL in one leaf, with its own
-// intensity, inside the leaf's box; every box inside its parent's. (A VPL's position is its
-// unit direction for a directional one.) Else a bound could be below the light it bounds.
-void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name) {
+// Slack of the cone checks, radians. A stored cone's cosine is rounded down to float32, which
+// near 1 widens a small cone by up to 3.5e-4 rad: a child's may stick out of its parent's by
+// that much and still be the builder's (light_tree.py). The check is for trees made wrong.
+constexpr double kConeSlack = 1e-3;
+
+// Does the cone (axis a, cos ca) hold the cone (b, cb)? The angle between the axes (atan2 of
+// the cross and dot products: exact for near-parallel axes of any length) plus b's half-angle
+// is at most a's. A leaf's cone (cos 1) is its VPL's normal; cos -1 holds everything.
+bool cone_holds(const float* a, float ca, const float* b, float cb) {
+    if (ca <= -1.f) return true;
+    const double ax = a[0], ay = a[1], az = a[2], bx = b[0], by = b[1], bz = b[2];
+    const double cx = ay * bz - az * by, cy = az * bx - ax * bz, cz = ax * by - ay * bx;
+    const double d = std::atan2(std::sqrt(cx * cx + cy * cy + cz * cz), ax * bx + ay * by + az * bz);
+    return d + std::acos(std::clamp(double(cb), -1.0, 1.0)) <= std::acos(std::clamp(double(ca), -1.0, 1.0)) + kConeSlack;
+}
+
+// What the bounds rely on, as light_tree.py builds it: each VPL in one leaf of one tree
+// (`seen` is shared by a forest's trees), with its own intensity, inside the leaf's box and,
+// for an oriented VPL, with its normal in the leaf's cone; every box and cone inside its
+// parent's. (A VPL's position is its unit direction for a directional one.) Else a bound
+// could be below the light it bounds.
+void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name, std::vector<uint8_t>& seen) {
     const auto node = [&name](std::size_t k) { return name + ": node " + std::to_string(k); };
     const auto inside = [&t](std::size_t outer, const float* lo, const float* hi) {
         for (int c = 0; c < 3; ++c)
             if (!(t.box_min[3 * outer + c] <= lo[c] && hi[c] <= t.box_max[3 * outer + c])) return false;
         return true;
     };
-    std::vector<uint8_t> seen(v.count, 0);
+    const bool oriented = t.kind == kOriented;
     for (std::size_t k = 0; k < t.count; ++k) {
         if (t.left[k] >= 0) {
             for (const int32_t child : {t.left[k], t.right[k]}) {
                 const auto c = static_cast<std::size_t>(child);
                 if (!inside(k, t.box_min + 3 * c, t.box_max + 3 * c))
                     throw std::invalid_argument(node(k) + "'s box does not hold its child " + std::to_string(child) + "'s");
+                if (oriented && !cone_holds(t.cone_axis + 3 * k, t.cone_cos[k], t.cone_axis + 3 * c, t.cone_cos[c]))
+                    throw std::invalid_argument(node(k) + "'s cone does not hold its child " + std::to_string(child) + "'s");
             }
             continue;
         }
@@ -259,10 +280,12 @@ void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name) {
         for (int c = 0; c < 3; ++c)
             if (t.intensity[3 * k + c] != v.intensity[3 * j + c])
                 throw std::invalid_argument(node(k) + "'s intensity is not vpls['intensity']" + vpl);
+        if (oriented && !cone_holds(t.cone_axis + 3 * k, t.cone_cos[k], v.normal + 3 * j, 1.f))
+            throw std::invalid_argument(node(k) + "'s cone does not hold vpls['normal']" + vpl);
     }
 }
 
-Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
+Tree tree(const py::dict& d, std::size_t index, const VPLs& v, std::vector<uint8_t>& seen) {
     const std::string name = "trees[" + std::to_string(index) + "]";
     py::ssize_t m = -1;
     Tree t{};
@@ -327,7 +350,7 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v) {
             throw std::invalid_argument(name + "['cone_cos'][" + std::to_string(k) + "] holds " +
                                         std::to_string(t.cone_cos[k]) + ": must be in [-1, 1]");
     }
-    check_tree_bounds(t, v, name);
+    check_tree_bounds(t, v, name, seen);
     return t;
 }
 
@@ -562,6 +585,7 @@ public:
     // from_block: 1 where the point's bound of it is its block's (a shared cut's).
     py::dict remaining() const {
         const Use use(*this);
+        finished("remaining()");
         std::vector<int32_t> point, tree, node;
         std::vector<uint8_t> from_block;
         per_point(*engine_).remaining(point, tree, node, from_block);
@@ -714,13 +738,14 @@ private:
 // The trees, read from `kept` (filled with a copy of each tree's dict, see own()).
 std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept) {
     std::vector<Tree> ts;
+    std::vector<uint8_t> seen(v.count, 0);  // each VPL in one leaf of one tree
     for (std::size_t k = 0; k < trees.size(); ++k) {
         py::object item = trees[k];
         if (!py::isinstance<py::dict>(item))
             throw std::invalid_argument("trees[" + std::to_string(k) + "] must be a dict of arrays, got " +
                                         py::str(py::type::of(item).attr("__name__")).cast<std::string>());
         kept.append(own(item.cast<py::dict>()));
-        ts.push_back(tree(kept[k].cast<py::dict>(), k, v));
+        ts.push_back(tree(kept[k].cast<py::dict>(), k, v, seen));
     }
     if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
     return ts;

@@ -1186,8 +1186,9 @@ def test_vpls_beyond_the_machines_memory_are_refused_before_they_are_made(tmp_pa
     from coherent_lightcuts.data import builtin_scenes_dir
     from coherent_lightcuts.scene import _physical_memory
 
-    count = 2**30  # 800 GiB at BYTES_PER_VPL: more than any machine this runs on
-    assert _physical_memory() < count * 800
+    count = 2**30  # 800 GiB at BYTES_PER_VPL
+    if not 0 < _physical_memory() < count * 800:
+        pytest.skip("this machine's memory is unknown or holds 800 GiB")
     path = tmp_path / "many.toml"
     path.write_text(f'extends = "{builtin_scenes_dir() / "cornell-direct.toml"}"\n[render]\nindirect_vpls = {count}\n')
 
@@ -1205,13 +1206,25 @@ def test_vpls_beyond_the_machines_memory_are_refused_before_they_are_made(tmp_pa
         cli.stderr
 
 
-def test_an_image_beyond_the_machines_memory_is_refused_before_the_render(cornell):
-    """65536 × 65536 (each side within the limit) asked NumPy for 32 GiB of camera rays first."""
+def test_an_image_beyond_the_machines_memory_is_refused_before_the_render():
+    """65536 × 65536 (each side within the limit) asked NumPy for 32 GiB of camera rays first.
+    In a process capped at 4 GiB, as the VPLs' test above."""
+    import resource
+    import subprocess
+    import sys
+
     from coherent_lightcuts.scene import _physical_memory
 
-    assert _physical_memory() < 65536**2 * 150
-    with pytest.raises(MemoryError, match=r"65536×65536 pixels need at least 600 GiB"):
-        render(cornell, "lightcuts", width=65536, height=65536, workers=1)
+    if not 0 < _physical_memory() < 65536**2 * 150:
+        pytest.skip("this machine's memory is unknown or holds 600 GiB")
+
+    def capped():
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+    code = ("import numpy as np, coherent_lightcuts as c\n"
+            "c.render(c.load_scene('cornell-direct'), 'lightcuts', width=np.int16(30000), height=65536, workers=1)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=capped, timeout=300)
+    assert done.returncode == 1 and "MemoryError: 30000×65536 pixels need at least" in done.stderr, done.stderr
 
 
 def _tree_mutations():
@@ -1236,22 +1249,42 @@ def _tree_mutations():
     def parent(t, v):
         t["box_max"][-1] = t["box_min"][-1]  # the root's box shrunk to its corner
 
-    return [("twice", twice, r"is in two leaves"), ("outside", outside, r"box does not hold vpls\['position'\]"),
-            ("intensity", intensity, r"intensity is not vpls\['intensity'\]"),
-            ("parent", parent, r"box does not hold its child")]
+    def cones(t, v):  # every internal cone along +z, of half-angle 0: the normals point down
+        internal = t["left"] >= 0
+        t["cone_axis"][internal] = [0, 0, 1]
+        t["cone_cos"][internal] = 1.0
+
+    def leaf_cone(t, v):
+        t["cone_axis"][0] = [1, 0, 0]
+
+    return [(0, "twice", twice, r"is in two leaves"), (0, "outside", outside, r"box does not hold vpls\['position'\]"),
+            (0, "intensity", intensity, r"intensity is not vpls\['intensity'\]"),
+            (0, "parent", parent, r"box does not hold its child"),
+            (1, "cones", cones, r"cone does not hold its child"),
+            (1, "leaf cone", leaf_cone, r"cone does not hold vpls\['normal'\]")]
 
 
-@pytest.mark.parametrize("name, mutate, message", _tree_mutations(), ids=[m[0] for m in _tree_mutations()])
+@pytest.mark.parametrize("index, name, mutate, message", _tree_mutations(), ids=[m[1] for m in _tree_mutations()])
 @pytest.mark.parametrize("engine", CUT_METHODS)
-def test_trees_whose_boxes_or_leaves_disagree_with_their_vpls_are_refused(engine, name, mutate, message):
+def test_trees_whose_boxes_or_leaves_disagree_with_their_vpls_are_refused(engine, index, name, mutate, message):
     points, materials, vpls, trees, px, py = core_setup()
-    tree = {key: np.array(a) for key, a in trees[0].items()}
+    assert trees[1]["cone_cos"].min() > -1  # trees[1]: the oriented VPLs'
+    tree = {key: np.array(a) for key, a in trees[index].items()}
     mutate(tree, vpls)
-    with pytest.raises(ValueError, match=rf"trees\[0\]: node \d+.*{message}"):
-        make_tile(engine, points, materials, vpls, [tree, *trees[1:]], px, py)
+    trees[index] = tree
+    with pytest.raises(ValueError, match=rf"trees\[{index}\]: node \d+.*{message}"):
+        make_tile(engine, points, materials, vpls, trees, px, py)
 
 
-@pytest.mark.parametrize("value", ["no", 1, None])
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_vpl_in_two_trees_is_refused(engine):
+    """Each tree's leaves were checked alone: a tree given twice summed its VPLs twice."""
+    points, materials, vpls, trees, px, py = core_setup()
+    with pytest.raises(ValueError, match=r"trees\[3\]: node \d+: the VPL vpls\[\d+\] is in two leaves"):
+        make_tile(engine, points, materials, vpls, [*trees, trees[0]], px, py)
+
+
+@pytest.mark.parametrize("value", ["no", 1, 0.0])
 def test_optimal_must_be_a_bool(cornell, value):
     with pytest.raises(TypeError, match=r"optimal must be True or False"):
         render(cornell, "coherent", width=4, height=3, workers=1, optimal=value)

@@ -568,7 +568,7 @@ def test_elements_nested_too_deep_are_a_scene_error_naming_the_line(tmp_path):
     path = write(tmp_path, text)
     # Below the <scene> and the <shape>, the 63rd <bsdf> is the 65th level.
     line = text.splitlines().index('<shape type="rectangle">') + 1 + 63
-    with pytest.raises(SceneError, match=rf"{re.escape(str(path))}:{line}: <bsdf.*nested more than 64 deep"):
+    with pytest.raises(SceneError, match=rf"{re.escape(str(path))}:{line}: <bsdf.*nested more than 64 deep \(counting"):
         load_scene(path)
 
 
@@ -593,6 +593,17 @@ def test_bad_input_names_the_element_its_id_and_line(tmp_path, body, marker, mes
     ids = re.findall(r'id="([^"]+)"', text.splitlines()[line - 1])
     for name in ids:
         assert f'id="{name}"' in text_of
+
+
+def test_nesting_counts_through_includes(tmp_path):
+    """12 files each 60 levels deep, each including the next, were a RecursionError."""
+    for k in range(12):
+        inner = f'<include filename="part{k + 1}.xml"/>\n' if k < 11 else ""
+        body = '<bsdf type="twosided">\n' * 10 + inner + '</bsdf>\n' * 10
+        write(tmp_path, f'<scene version="3.0.0">\n{body}</scene>\n', f"part{k}.xml")
+    path = write(tmp_path, xml(SENSOR + LIGHT + RECT + '\n<include filename="part0.xml"/>'))
+    with pytest.raises(SceneError, match=r"part\d+\.xml:\d+: <bsdf.*nested more than 64 deep \(counting"):
+        load_scene(path)
 
 
 def test_not_well_formed_xml_names_the_line(tmp_path):

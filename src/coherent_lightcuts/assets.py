@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
-from .scene import Material
+from .scene import MAX_EXPONENT, Material
 
 
 class AssetError(SceneError):
@@ -157,6 +157,8 @@ def mtl_material(name: str, m: dict, source: str = "") -> Material:
         if not np.all(np.isfinite(value)):  # (np.clip keeps NaN)
             raise AssetError("file", f"{source}: MTL material {name!r}: {key} must be finite, "
                                      f"got {np.ravel(value).tolist()}")
+    if ns > MAX_EXPONENT:
+        raise AssetError("file", f"{source}: MTL material {name!r}: Ns must be <= {MAX_EXPONENT:g}, got {ns:g}")
     return Material(name, np.clip(kd, 0, 1), np.clip(ks, 0, 1), max(ns, 0.0))
 
 

@@ -130,6 +130,7 @@ class _Element:
     attrs: dict
     file: Path
     line: int
+    depth: int = 0  # elements above it, through the files that include its file
     children: list = field(default_factory=list)
 
     def describe(self) -> str:
@@ -140,12 +141,16 @@ class _Element:
         return SceneError(f"{self.file}:{self.line}: {self.describe()}: {message}")
 
 
-#: Deepest nesting of elements in a file (a scene's is a few levels: shape, bsdf, twosided...).
+#: Deepest nesting of elements, counted through includes (a scene's is a few levels: shape,
+#: bsdf, twosided...; the reader recurses element by element).
 MAX_NESTING = 64
 
 
-def _read_xml(file: Path) -> _Element:
-    """The root element of ``file``, every element with its line number (expat)."""
+def _read_xml(file: Path, base: int = 0) -> _Element:
+    """The root element of ``file``, every element with its line number (expat); ``base``:
+    the depth of the element that includes the file."""
+    if not file.is_file():  # a pipe would hang the read, a device never end it
+        raise SceneError(f"{file}: not a regular file")
     try:
         data = file.read_bytes()
     except OSError as e:
@@ -155,9 +160,9 @@ def _read_xml(file: Path) -> _Element:
     roots: list[_Element] = []
 
     def start(tag, attrs):
-        element = _Element(tag, dict(attrs), file, parser.CurrentLineNumber)
-        if len(stack) >= MAX_NESTING:  # the reader recurses element by element
-            raise element.error(f"elements nested more than {MAX_NESTING} deep")
+        element = _Element(tag, dict(attrs), file, parser.CurrentLineNumber, base + len(stack))
+        if element.depth >= MAX_NESTING:
+            raise element.error(f"elements nested more than {MAX_NESTING} deep (counting through includes)")
         (stack[-1].children if stack else roots).append(element)
         stack.append(element)
 
@@ -211,9 +216,10 @@ class _Parser:
         self.refs: list[tuple[_Object, str | None, _Value]] = []
         self.resolver = [main.resolve().parent]  # folders searched for relative file names
 
-    def parse_file(self, file: Path, depth: int, parent: _Object | None = None) -> _Object | None:
-        """The root object of ``file``; an included ``<scene>``'s children go to ``parent``."""
-        root = _read_xml(file)
+    def parse_file(self, file: Path, depth: int, parent: _Object | None = None, base: int = 0) -> _Object | None:
+        """The root object of ``file``; an included ``<scene>``'s children go to ``parent``
+        (``base``: the including element's depth)."""
+        root = _read_xml(file, base)
         if "version" not in root.attrs:
             raise root.error("the root element needs a version attribute (e.g. version=\"3.0.0\")")
         self._substitute(root)
@@ -339,7 +345,7 @@ class _Parser:
             raise el.error(f'included file "{el.attrs["filename"]}" not found (looked in '
                            f"{el.file.resolve().parent} and {', '.join(map(str, self.resolver))})")
         try:
-            obj = self.parse_file(file, depth + 1, parent)
+            obj = self.parse_file(file, depth + 1, parent, base=el.depth)
         except SceneError as e:
             raise SceneError(f"{e}\n  (included from {el.file}:{el.line})") from None
         if obj is not None:
@@ -432,8 +438,11 @@ def _parse_value(el: _Element, resolver: list[Path]):
     if tag == "integer":
         if not re.fullmatch(r"\s*[+-]?\d+\s*", text):
             _bad(el, text, "an integer")
-        if abs(int(text)) >= 2**63:  # Mitsuba's integers are int64 (and every use converts to float)
-            raise el.error(f"integer {text.strip()} is beyond int64's range")
+        digits = text.strip().lstrip("+-").lstrip("0")
+        # Mitsuba's integers are int64 (and Python refuses int() of over 4,300 digits)
+        if len(digits) > 19 or not -2**63 <= int(text) < 2**63:
+            raise el.error(f"integer {text.strip()[:24]}{'...' if len(text.strip()) > 24 else ''} "
+                           f"is beyond int64's range")
         return int(text)
     if tag == "boolean":
         if text.strip().lower() not in ("true", "false"):
@@ -503,6 +512,8 @@ def _spectrum_file(el: _Element, resolver: list[Path]) -> _Spectrum:
     if file is None:
         raise el.error(f'spectrum file "{el.attrs["filename"]}" not found (looked in '
                        f"{', '.join(map(str, dict.fromkeys(folders)))})")
+    if not file.is_file():
+        raise el.error(f"{file}: not a regular file")
     try:
         lines = file.read_text(encoding="utf-8").splitlines()
     except OSError as e:

@@ -51,19 +51,19 @@ class RenderResult:
         from . import film
 
         suffix = Path(path).suffix.lower()
+        if suffix not in film.FORMATS:
+            raise ValueError(f"{path}: save writes " + "; ".join(f"{s}: {what}" for s, what in film.FORMATS.items())
+                             + f"; not {suffix or 'a file without a suffix'}")
         if exposure is not None:
             film.check_exposure(exposure)
             if suffix != ".png":
-                raise ValueError(f"{path}: exposure sets a .png preview's; an {suffix or 'unnamed'} file takes none")
+                raise ValueError(f"{path}: exposure sets a .png preview's; an {suffix} file takes none")
         if suffix == ".exr":
             film.write_exr(path, self.image)
         elif suffix == ".png":
             film.write_png(path, self.image, exposure)
-        elif suffix == ".json":
-            film.write_stats(path, self.stats)
         else:
-            raise ValueError(f"{path}: save writes " + "; ".join(f"{s}: {what}" for s, what in film.FORMATS.items())
-                             + f"; not {suffix or 'a file without a suffix'}")
+            film.write_stats(path, self.stats)
 
 
 def png_bytes(image: np.ndarray, exposure: float | None = None) -> bytes:

@@ -28,6 +28,9 @@ METHODS = ("brute", "lightcuts", "coherent")
 #: Largest ``max_cut`` and ``block``: the core holds cut sizes and block sides in int32.
 CORE_INT_MAX = 2**31 - 1
 
+#: Largest Blinn exponent a material may have (beyond, the lobe is a mirror to float32).
+MAX_EXPONENT = 1e6
+
 #: Largest image side, pixels, wherever a size is given (scene files, render(), the CLI).
 MAX_IMAGE_SIDE = 65536
 
@@ -77,7 +80,8 @@ class Camera:
             if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                     and 1 <= value <= MAX_IMAGE_SIDE):
                 raise ValueError(f"camera.{name} must be an integer in [1, {MAX_IMAGE_SIDE}], got {value!r}")
-        if not (isinstance(self.fov_deg, (int, float, np.number)) and 0 < self.fov_deg < 180):
+        if not (isinstance(self.fov_deg, (int, float, np.number)) and not isinstance(self.fov_deg, (bool, np.bool_))
+                and 0 < self.fov_deg < 180):
             raise ValueError(f"camera.fov_deg must be in (0, 180) degrees, got {self.fov_deg!r}")
         for name in ("position", "look_at", "up"):
             value = np.asarray(getattr(self, name))
@@ -86,7 +90,7 @@ class Camera:
         forward = np.asarray(self.look_at, np.float64) - np.asarray(self.position, np.float64)
         if not np.linalg.norm(np.cross(forward, np.asarray(self.up, np.float64))) > 0:
             raise ValueError("camera: look_at equals position, or up is along the view")
-        pixels = self.width * self.height
+        pixels = int(self.width) * int(self.height)  # (NumPy integers would wrap)
         need, have = pixels * BYTES_PER_PIXEL, _physical_memory()
         if have and need > have:
             raise MemoryError(f"{self.width}×{self.height} pixels need at least {need / 2**30:,.0f} GiB "
@@ -342,8 +346,8 @@ class Scene:
         """The same scene seen at another resolution (None: the camera's); it shares what
         renders derived."""
         check_render_settings(width=width, height=height)
-        cam = replace(self.camera, width=self.camera.width if width is None else width,
-                      height=self.camera.height if height is None else height)
+        cam = replace(self.camera, width=self.camera.width if width is None else int(width),
+                      height=self.camera.height if height is None else int(height))
         other = replace(self, camera=cam)
         other._derived = self._derived
         return other

@@ -18,8 +18,9 @@ from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .data import ENV_VAR
 from .errors import SceneError
-from .scene import (CORE_INT_MAX, MAX_IMAGE_SIDE, MAX_VPLS, METHODS, AreaLight, Camera, DirectionalLight,
-                    EnvironmentMap, Material, PointLight, RenderSettings, Scene, SceneParts, constant_environment)
+from .scene import (CORE_INT_MAX, MAX_EXPONENT, MAX_IMAGE_SIDE, MAX_VPLS, METHODS, AreaLight, Camera,
+                    DirectionalLight, EnvironmentMap, Material, PointLight, RenderSettings, Scene, SceneParts,
+                    constant_environment)
 
 
 def read_toml_scene(path: Path, data: Path | None, cache: bool = True) -> Scene:
@@ -240,7 +241,7 @@ class _SceneBuilder:
             name=name,
             diffuse=t.colour("diffuse", [0.0, 0.0, 0.0], hi=1.0),
             specular=t.colour("specular", [0.0, 0.0, 0.0], hi=1.0),
-            exponent=float(t.number("exponent", 1.0, lo=0.0, hi=1e6)),
+            exponent=float(t.number("exponent", 1.0, lo=0.0, hi=MAX_EXPONENT)),
         )
         t.finish()
         return self.out.register(mat)
@@ -252,7 +253,7 @@ class _SceneBuilder:
             raise t.error("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
         s = RenderSettings(
             method=method,
-            error=float(t.number("error", d.error, lo=0.0)),
+            error=float(t.number("error", d.error, lo=0.0, hi=tolerances.FLOAT32_MAX)),
             max_cut=t.number("max_cut", d.max_cut, integer=True, lo=1, hi=CORE_INT_MAX),
             block=t.number("block", d.block, integer=True, lo=1, hi=CORE_INT_MAX),
             min_block=t.number("min_block", d.min_block, integer=True, lo=1, hi=CORE_INT_MAX),
