@@ -1028,3 +1028,10 @@ def test_face_indices_beyond_int64_are_a_scene_error(tmp_path):
             f'faces = [[0, 1, 1{"0" * 30}]]\nmaterial = "white"\n')
     with pytest.raises(SceneError, match=r"faces.*beyond int64"):
         load(tmp_path, scene_text(meshes=mesh))
+
+
+def test_an_integer_python_will_not_convert_is_a_scene_error_naming_the_file(tmp_path):
+    """tomllib refuses integers of over 4,300 digits with a bare ValueError."""
+    path = write(tmp_path, scene_text(lights=LIGHT.replace("intensity = 1.0", "intensity = 1" + "0" * 5000)))
+    with pytest.raises(SceneError, match=rf"^{re.escape(str(path))}: cannot read: .*4300 digits"):
+        load_scene(path)

@@ -37,6 +37,8 @@ def _read_tables(path: Path, extending: tuple) -> dict:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
+    except ValueError as e:  # an integer of over 4,300 digits, which Python will not convert
+        raise SceneError(f"{path}: cannot read: {e}") from None
     if "extends" not in raw:
         return raw
     name = raw.pop("extends")
@@ -95,13 +97,18 @@ class _Table:
             raise self.error(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
         if isinstance(value, float) and not np.isfinite(value):  # ints are finite (and may exceed int64)
             raise self.error(key, f"must be finite, got {value!r}")
-        if not integer and abs(value) > tolerances.FLOAT64_MAX:  # an int beyond every float
-            raise self.error(key, f"must be a finite number, got an integer of {len(str(abs(value)))} digits")
+        if not integer:
+            self._float_sized(key, value)
         if lo is not None and value < lo:
             raise self.error(key, f"must be >= {lo}, got {value!r}")
         if hi is not None and value > hi:
             raise self.error(key, f"must be <= {hi}, got {value!r}")
         return value
+
+    def _float_sized(self, key: str, value) -> None:
+        """A number a float can hold (TOML's integers have no limit)."""
+        if abs(value) > tolerances.FLOAT64_MAX:
+            raise self.error(key, f"must be a finite number, got an integer beyond float64 (about 10^{len(str(abs(value))) - 1})")
 
     def vector(self, key: str, default=None, *, required=False, shape=(3,), point=False) -> np.ndarray | None:
         """A list of numbers of ``shape``; ``point``: a position, within ±MAX_COORDINATE."""
@@ -155,8 +162,7 @@ class _Table:
                 raise SceneError(f"{self.file}: {e}") from None
             rgb = np.maximum(rgb, 0.0)  # out-of-gamut spectra: clip negative lobes
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            if abs(value) > tolerances.FLOAT64_MAX:
-                raise self.error(key, f"must be a finite number, got an integer of {len(str(abs(value)))} digits")
+            self._float_sized(key, value)
             rgb = np.full(3, float(value))
         else:
             rgb = self._array(key, value, (3,))
