@@ -558,6 +558,7 @@ BAD = [
     ('<emitter type="constant" id="dark"><rgb name="radiance" value="0"/></emitter>', 'value="0"', "black"),
     ('<emitter type="point" id="huge"><integer name="intensity" value="1' + "0" * 400 + '"/></emitter>',
      'name="intensity"', "beyond int64"),  # (was a bare OverflowError)
+
 ]
 
 
@@ -593,6 +594,15 @@ def test_bad_input_names_the_element_its_id_and_line(tmp_path, body, marker, mes
     ids = re.findall(r'id="([^"]+)"', text.splitlines()[line - 1])
     for name in ids:
         assert f'id="{name}"' in text_of
+
+
+def test_a_long_literal_is_shortened_in_its_error(tmp_path):
+    """A float of 5,001 digits (infinite as a float) was quoted whole in the one-line error."""
+    value = "1" + "0" * 5000
+    body = f'<emitter type="point"><float name="intensity" value="{value}"/></emitter>'
+    with pytest.raises(SceneError, match=r'<float name="intensity">: value: must be finite, got \'1000') as e:
+        load_scene(write(tmp_path, xml(SENSOR + body + RECT)))
+    assert len(str(e.value)) < 300, len(str(e.value))
 
 
 def test_nesting_counts_through_includes(tmp_path):

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import re
+import reprlib
 import warnings
 import xml.parsers.expat
 from dataclasses import dataclass, field
@@ -412,7 +413,7 @@ def _numbers(el: _Element, text: str, what: str) -> list[float]:
             raise el.error(f'{what}: "{t}" is not a number')
     values = [float(t) for t in tokens]
     if not all(math.isfinite(v) for v in values):
-        raise el.error(f"{what}: must be finite, got {text!r}")
+        raise el.error(f"{what}: must be finite, got {reprlib.repr(text)}")  # (a long literal, shortened)
     return values
 
 
