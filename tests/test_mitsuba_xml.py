@@ -912,3 +912,25 @@ def test_command_line_defines_and_vpls(tmp_path, capsys):
     assert "-D res: expected NAME=VALUE" in capsys.readouterr().err
     assert cli.main(["render", str(path), "--out", str(tmp_path / "a.exr"), "--quiet", "--method", "brute"]) == 0
     assert (tmp_path / "a.exr").stat().st_size > 0
+
+
+@pytest.mark.parametrize("kind", ["include", "spectrum"])
+def test_an_include_or_spectrum_file_that_is_a_pipe_is_refused(tmp_path, kind):
+    """Reading a pipe nobody writes to would hang (were it read, the test opens it for writing,
+    which ends the read, and fails)."""
+    import os
+    import threading
+
+    os.mkfifo(tmp_path / "pipe")
+    body = ('<include filename="pipe"/>' if kind == "include" else
+            '<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" filename="pipe"/></bsdf></shape>')
+    path = write(tmp_path, xml(SENSOR + LIGHT + RECT + body))
+    raised = []
+    thread = threading.Thread(target=lambda: raised.append(pytest.raises(SceneError, load_scene, path)), daemon=True)
+    thread.start()
+    thread.join(30)
+    if thread.is_alive():
+        os.close(os.open(tmp_path / "pipe", os.O_WRONLY))
+        thread.join()
+        pytest.fail("the reader read the pipe")
+    assert raised and "pipe: not a regular file" in str(raised[0].value)

@@ -150,9 +150,7 @@ MAX_NESTING = 64
 def _read_xml(file: Path, base: int = 0) -> _Element:
     """The root element of ``file``, every element with its line number (expat); ``base``:
     the depth of the element that includes the file."""
-    if not file.is_file():  # a pipe would hang the read, a device never end it
-        raise SceneError(f"{file}: not a regular file")
-    try:
+    try:  # (a regular file: load_scene and _named_file see to it)
         data = file.read_bytes()
     except OSError as e:
         raise SceneError(f"{file}: cannot read: {e.strerror or e}") from None
@@ -341,10 +339,7 @@ class _Parser:
         _check_attributes(el, required={"filename"}, optional={"name"})
         if depth + 1 >= MAX_INCLUDE_DEPTH:
             raise el.error(f"includes nest deeper than {MAX_INCLUDE_DEPTH} (an include cycle?)")
-        file = _resolve(el.attrs["filename"], [el.file.resolve().parent, *self.resolver])
-        if file is None:
-            raise el.error(f'included file "{el.attrs["filename"]}" not found (looked in '
-                           f"{el.file.resolve().parent} and {', '.join(map(str, self.resolver))})")
+        file = _named_file(el, self.resolver, "included file")
         try:
             obj = self.parse_file(file, depth + 1, parent, base=el.depth)
         except SceneError as e:
@@ -392,6 +387,19 @@ def _check_attributes(el: _Element, required=frozenset(), optional=frozenset()) 
     for key in required:
         if key not in el.attrs:
             raise el.error(f'needs the attribute "{key}"')
+
+
+def _named_file(el: _Element, resolver: list[Path], what: str) -> Path:
+    """The file of ``el``'s ``filename`` attribute (an include's, a spectrum's): beside the file
+    that names it, then in the ``<path>`` folders, as Mitsuba's file resolver looks."""
+    folders = [el.file.resolve().parent, *resolver]
+    file = _resolve(el.attrs["filename"], folders)
+    if file is None:
+        raise el.error(f'{what} "{el.attrs["filename"]}" not found (looked in '
+                       f"{', '.join(map(str, dict.fromkeys(folders)))})")
+    if not file.is_file():  # a pipe would hang the read, a device never end it
+        raise el.error(f"{file}: not a regular file")
+    return file
 
 
 def _resolve(name: str, folders: list[Path]) -> Path | None:
@@ -508,13 +516,7 @@ def _spectrum(el: _Element, text: str) -> _Spectrum:
 
 
 def _spectrum_file(el: _Element, resolver: list[Path]) -> _Spectrum:
-    folders = [el.file.resolve().parent, *resolver]
-    file = _resolve(el.attrs["filename"], folders)
-    if file is None:
-        raise el.error(f'spectrum file "{el.attrs["filename"]}" not found (looked in '
-                       f"{', '.join(map(str, dict.fromkeys(folders)))})")
-    if not file.is_file():
-        raise el.error(f"{file}: not a regular file")
+    file = _named_file(el, resolver, "spectrum file")
     try:
         lines = file.read_text(encoding="utf-8").splitlines()
     except OSError as e:

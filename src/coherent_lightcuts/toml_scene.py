@@ -309,9 +309,10 @@ class _SceneBuilder:
             if (not isinstance(faces, list) or not all(isinstance(f, list) and len(f) == 3 for f in faces)
                     or not all(isinstance(i, int) and not isinstance(i, bool) for f in faces for i in f)):
                 raise t.error("faces", "must be a list of [i, j, k] vertex indices (integers)")
-            if any(abs(i) >= 2**63 for f in faces for i in f):
-                raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), got an index beyond int64")
-            faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+            try:
+                faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+            except OverflowError:
+                raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), got an index beyond int64") from None
             if len(faces) == 0 or faces.min() < 0 or faces.max() >= len(vertices):
                 raise t.error("faces", f"must index the {len(vertices)} vertices (0-based), at least one face")
             return vertices, faces, None
