@@ -491,13 +491,40 @@ def test_a_floor_beyond_float32_is_a_value_error_naming_its_factors(cornell):
                                                    ("fov_deg", float("nan"), r"camera\.fov_deg must be in \(0, 180\)"),
                                                    ("fov_deg", 180.0, r"camera\.fov_deg"),
                                                    ("position", np.array([0, np.nan, 0]), r"camera\.position must be"),
-                                                   ("up", np.array([0.0, 0, 0]), r"up is along the view")])
+                                                   ("up", np.array([0.0, 0, 0]), r"camera\.up must not be zero or parallel")])
 def test_a_camera_changed_in_code_is_checked_by_render(cornell, field, value, message):
     """A scene file's camera is checked as it loads; one changed by dataclasses.replace was
     not: width 0 rendered a (h, 0, 3) image, fov NaN a black one, width 4.5 a TypeError."""
     scene = dataclasses.replace(cornell, camera=dataclasses.replace(cornell.camera, **{field: value}))
     with pytest.raises(ValueError, match=message):
         render(scene, "lightcuts", workers=1)
+
+
+#: Cameras at the edges of the rules: (field, its value, the error's words or None: usable).
+CAMERA_EDGES = [("fov_deg", 179.5, None), ("fov_deg", 1e-4, None), ("fov_deg", 180.0, "must be in (0, 180) degrees"),
+                ("width", 65537, "must be an integer in [1, 65536]"),
+                ("position", (0.0, -1e13, 2.0), "must lie within ±1e+12 m"),
+                ("up", (1e-13, 3.0, -2.0), "must not be zero or parallel")]  # (along the view, camera())
+
+
+@pytest.mark.parametrize("field, value, words", CAMERA_EDGES)
+def test_scene_files_and_code_share_the_camera_rules(tmp_path, field, value, words):
+    """One set of camera rules (Camera.problem): TOML's reader had its own, fov in
+    [1e-3, 179] where a camera made in code got (0, 180); a position beyond ±1e12 m or an up
+    1e-13 off the view passed in code. Each side is asked here: the file names its key."""
+    fields = dict(position=(0, -3, 2), up=(0, 0, 1), width=16, fov=50)
+    fields["fov" if field == "fov_deg" else field] = value
+    text = camera(**fields) + FLOOR + point((0.0, 0.0, 1.5), 1.0)
+    base = scene_of(tmp_path, camera() + FLOOR + point((0.0, 0.0, 1.5), 1.0), "base")
+    changed = dataclasses.replace(base.camera, **{field: np.asarray(value) if isinstance(value, tuple) else value})
+    if words is None:
+        assert scene_of(tmp_path, text).camera.problem() is None
+        render(dataclasses.replace(base, camera=dataclasses.replace(changed, width=4, height=3)), "brute", workers=1)
+        return
+    with pytest.raises(SceneError, match=rf"scene\.toml: scene\.camera\.{field}: {re.escape(words)}"):
+        scene_of(tmp_path, text)
+    with pytest.raises(ValueError, match=rf"^camera\.{field} {re.escape(words)}"):
+        render(dataclasses.replace(base, camera=changed), "brute", workers=1)
 
 
 @pytest.mark.parametrize("name, value", [("error", -1), ("block", 16.0), ("max_cut", 0), ("min_block", 2**31),

@@ -270,6 +270,15 @@ def test_sensor_transforms_that_are_not_rigid_are_errors(tmp_path):
         assert f":{line_of(text, '<sensor')}:" in str(e.value) and "<sensor" in str(e.value)
 
 
+def test_a_sensor_obeys_the_cameras_rules(tmp_path):
+    """The camera a sensor gives is checked by Camera.problem, the rules of every camera: a
+    sensor 1e13 m out loaded (a TOML camera there was refused, and so is one in code)."""
+    text = xml(_sensor(40, "x", 8, 8, '<translate x="1e13"/>') + LIGHT + RECT)
+    with pytest.raises(SceneError, match=r"<sensor.*the camera's position must lie within ±1e\+12 m") as e:
+        load_scene(write(tmp_path, text))
+    assert f":{line_of(text, '<sensor')}:" in str(e.value)
+
+
 # ----------------------------------------------------------------------------- transforms and shapes
 def _placed(tmp_path, transform: str, shape: str = "cube", extra: str = ""):
     body = f'<shape type="{shape}"><transform name="to_world">{transform}</transform>{extra}</shape>'

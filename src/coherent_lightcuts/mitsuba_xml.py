@@ -898,8 +898,12 @@ class _Builder:
                      warn=("near_clip", "far_clip"))
         position = m[:3, 3].copy()
         up = rot[:, 1] / np.abs(rot[:, 1]).max()  # as the TOML reader stores it: to_toml round-trips
-        return Camera(position=position, look_at=position + rot[:, 2], up=up, fov_deg=fov_y, width=width,
-                      height=height)
+        camera = Camera(position=position, look_at=position + rot[:, 2], up=up, fov_deg=fov_y, width=width,
+                        height=height)
+        problem = camera.problem()  # (the film and the field of view were checked: its placement)
+        if problem:
+            raise obj.error(f"the camera's {problem[0]} {problem[1]}")
+        return camera
 
     def _fov_x(self, obj: _Object, aspect: float) -> float:
         """Horizontal field of view in degrees (Mitsuba's ``parse_fov``, src/render/sensor.cpp)."""

@@ -71,25 +71,46 @@ class Camera:
     width: int
     height: int
 
-    def check(self) -> None:
-        """A ValueError naming the field that no render can use (a scene file's loader
-        checks its camera; one made or changed in code, by ``dataclasses.replace`` say, is
-        checked here), or a MemoryError if its pixels alone would not fit this machine."""
+    def problem(self) -> tuple[str, str] | None:
+        """The first field no render can use and what is wrong with it, or None: the one set
+        of camera rules, which the scene readers apply to the cameras they build (naming
+        their keys) and ``check`` to any other."""
         for name in ("width", "height"):
             value = getattr(self, name)
             if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
                     and 1 <= value <= MAX_IMAGE_SIDE):
-                raise ValueError(f"camera.{name} must be an integer in [1, {MAX_IMAGE_SIDE}], got {value!r}")
-        if not (isinstance(self.fov_deg, (int, float, np.number)) and not isinstance(self.fov_deg, (bool, np.bool_))
-                and 0 < self.fov_deg < 180):
-            raise ValueError(f"camera.fov_deg must be in (0, 180) degrees, got {self.fov_deg!r}")
+                return name, f"must be an integer in [1, {MAX_IMAGE_SIDE}], got {value!r}"
+        fov = self.fov_deg
+        if not (isinstance(fov, (int, float, np.number)) and not isinstance(fov, (bool, np.bool_)) and 0 < fov < 180):
+            return "fov_deg", f"must be in (0, 180) degrees, got {fov!r}"
+        vectors = {}
         for name in ("position", "look_at", "up"):
-            value = np.asarray(getattr(self, name))
-            if value.shape != (3,) or not np.all(np.isfinite(value)):
-                raise ValueError(f"camera.{name} must be 3 finite numbers, got {getattr(self, name)!r}")
-        forward = np.asarray(self.look_at, np.float64) - np.asarray(self.position, np.float64)
-        if not np.linalg.norm(np.cross(forward, np.asarray(self.up, np.float64))) > 0:
-            raise ValueError("camera: look_at equals position, or up is along the view")
+            value = getattr(self, name)
+            try:
+                vectors[name] = np.asarray(value, np.float64)
+            except (TypeError, ValueError):
+                vectors[name] = np.empty(0)
+            shown = value.tolist() if isinstance(value, np.ndarray) else value
+            if vectors[name].shape != (3,) or not np.all(np.isfinite(vectors[name])):
+                return name, f"must be 3 finite numbers, got {shown!r}"
+            if name != "up" and np.abs(vectors[name]).max() > tolerances.MAX_COORDINATE:
+                return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
+        forward = vectors["look_at"] - vectors["position"]
+        if np.linalg.norm(forward) < tolerances.ZERO_LENGTH:
+            return "look_at", "must differ from position"
+        up = vectors["up"]
+        scale = np.abs(up).max()  # (any length: its squares must not overflow)
+        if not (scale > 0 and np.linalg.norm(np.cross(forward, up / scale))
+                >= tolerances.ZERO_LENGTH * np.linalg.norm(forward) * np.linalg.norm(up / scale)):
+            return "up", "must not be zero or parallel to the viewing direction"
+        return None
+
+    def check(self) -> None:
+        """A ValueError naming the field that no render can use (``problem``), or a
+        MemoryError if its pixels alone would not fit this machine."""
+        problem = self.problem()
+        if problem:
+            raise ValueError(f"camera.{problem[0]} {problem[1]}")
         pixels = int(self.width) * int(self.height)  # (NumPy integers would wrap)
         need, have = pixels * BYTES_PER_PIXEL, _physical_memory()
         if have and need > have:

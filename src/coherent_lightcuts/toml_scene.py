@@ -18,7 +18,7 @@ from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .data import ENV_VAR
 from .errors import SceneError
-from .scene import (CORE_INT_MAX, MAX_EXPONENT, MAX_IMAGE_SIDE, MAX_VPLS, METHODS, AreaLight, Camera,
+from .scene import (CORE_INT_MAX, MAX_EXPONENT, MAX_VPLS, METHODS, AreaLight, Camera,
                     DirectionalLight, EnvironmentMap, Material, PointLight, RenderSettings, Scene, SceneParts,
                     constant_environment)
 
@@ -230,16 +230,14 @@ class _SceneBuilder:
             position=t.vector("position", required=True, point=True),
             look_at=t.vector("look_at", required=True, point=True),
             up=up / np.abs(up).max() if np.any(up) else up,  # any length (its squares must not overflow)
-            fov_deg=float(t.number("fov_deg", 40.0, lo=1e-3, hi=179.0)),
-            width=t.number("width", 640, integer=True, lo=1, hi=MAX_IMAGE_SIDE),
-            height=t.number("height", 480, integer=True, lo=1, hi=MAX_IMAGE_SIDE),
+            fov_deg=float(t.number("fov_deg", 40.0)),
+            width=t.number("width", 640, integer=True),
+            height=t.number("height", 480, integer=True),
         )
         t.finish()
-        forward = cam.look_at - cam.position
-        if np.linalg.norm(forward) < tolerances.ZERO_LENGTH:
-            raise t.error("look_at", "must differ from position")
-        if np.linalg.norm(np.cross(forward, cam.up)) < tolerances.ZERO_LENGTH * np.linalg.norm(forward):
-            raise t.error("up", "must not be parallel to the viewing direction")
+        problem = cam.problem()  # (the keys are the Camera's fields)
+        if problem:
+            raise t.error(*problem)
         return cam
 
     def _add_material(self, t: _Table, name: str) -> int:
