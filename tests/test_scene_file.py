@@ -1009,6 +1009,44 @@ def test_a_mesh_file_that_is_no_regular_file_is_refused_at_once(tmp_path, kind):
     assert raised and re.search(r"meshes\[0\]\.file.*is not a regular file", str(raised[0])), raised
 
 
+@pytest.mark.parametrize("pipe", ["two.mtl", "tex.png"])
+def test_an_obj_whose_mtl_library_or_texture_is_a_pipe_loads_at_once(tmp_path, pipe):
+    """The mesh file was checked, not the files trimesh reads beside it: an MTL library or a
+    texture (map_Kd, never used here) that is a pipe hung the load. The library is refused,
+    naming it; the texture is skipped, as a missing one is, and the materials still load.
+    (In a thread: were the pipe read, the test opens it for writing, which ends each read.)"""
+    import threading
+
+    (tmp_path / "two.obj").write_text(OBJ)
+    if pipe == "tex.png":
+        (tmp_path / "two.mtl").write_text(MTL.replace("Ns 50", "Ns 50\nmap_Kd tex.png"))
+    os.mkfifo(tmp_path / pipe)
+    outcome = []
+
+    def run():
+        try:
+            outcome.append(load(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj"))))
+        except SceneError as e:
+            outcome.append(e)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(30)
+    if thread.is_alive():
+        while thread.is_alive():  # (each read of it ends; it may be read more than once)
+            try:
+                os.close(os.open(tmp_path / pipe, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:  # no reader at this instant
+                pass
+            thread.join(0.05)
+        pytest.fail(f"the load read the pipe {pipe}")
+    if pipe == "two.mtl":
+        assert isinstance(outcome[0], SceneError), outcome
+        assert re.search(r"meshes\[0\]\.file.*two\.obj: its MTL library .*two\.mtl is not a regular file", str(outcome[0]))
+    else:
+        assert sorted(m.name for m in outcome[0].materials) == ["glossy", "red"], outcome
+
+
 @pytest.mark.parametrize("table, key, value", [("lights", "position", "[0, 0, 1%s]"), ("lights", "intensity", "1%s"),
                                                ("lights", "intensity", "[1%s, 1, 1]"), ("render", "error", "1%s")])
 def test_integers_beyond_every_float_are_scene_errors_naming_the_key(tmp_path, table, key, value):

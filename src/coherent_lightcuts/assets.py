@@ -8,6 +8,7 @@ the file (``file`` or ``member``), for the reader to place in its own message.
 
 from __future__ import annotations
 
+import functools
 import gzip
 import io
 import warnings
@@ -56,6 +57,23 @@ def _check_regular(file: Path) -> None:
         raise AssetError("file", f"{file} is not a regular file")
 
 
+@functools.cache
+def _regular_files():
+    """trimesh's resolver of the files beside a mesh, serving regular files only: an MTL
+    library or a texture that is a pipe would hang the load (``_check_regular``; textures
+    are never used here, and one that is no regular file is skipped as a missing one is)."""
+    import trimesh
+
+    class RegularFiles(trimesh.resolvers.FilePathResolver):
+        def absolute(self, name: str) -> Path:
+            path = super().absolute(name)
+            if path.exists() and not path.is_file():
+                raise ValueError(f"{path} is not a regular file")  # (get() tries the next name)
+            return path
+
+    return RegularFiles
+
+
 def _parse_mesh_file(file: Path, member: str | None):
     """The loader's result, and the other files it read (an OBJ's MTL libraries)."""
     import trimesh
@@ -73,11 +91,15 @@ def _parse_mesh_file(file: Path, member: str | None):
         else:
             if member is not None:
                 raise AssetError("member", "only applies to .zip files")
-            data, resolver = file.read_bytes(), trimesh.resolvers.FilePathResolver(str(file))
+            data, resolver = file.read_bytes(), _regular_files()(str(file))
             resolver_is_folder = True
             kind = file.suffix.lower().lstrip(".")
             if kind == "gz":
                 data, kind = gzip.decompress(data), Path(file.stem).suffix.lower().lstrip(".")
+            for name in _mtllibs(data) if kind == "obj" else ():
+                library = file.parent / name
+                if library.exists() and not library.is_file():
+                    raise AssetError("file", f"{file}: its MTL library {library} is not a regular file")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if kind == "obj":
