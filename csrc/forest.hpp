@@ -8,6 +8,7 @@
 // the Python layout (light_tree.py) plus the VPL arrays.
 #pragma once
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #include "bounds.hpp"
@@ -41,6 +42,9 @@ struct alignas(64) Node {
     const ClusterBounds& bounds() const { return cluster; }
 };
 static_assert(sizeof(Node) == 128, "a node is two cache lines");
+
+inline bool same_bits(const Vec3& a, const float* b) { return std::memcmp(&a, b, sizeof a) == 0; }
+static_assert(sizeof(Vec3) == 3 * sizeof(float), "a Vec3 is three floats");
 
 class Forest {
 public:
@@ -80,6 +84,22 @@ public:
     }
     int32_t local(int32_t id) const { return id - offsets_[tree_of(id)]; }
     std::size_t memory_bytes() const { return nodes_.capacity() * sizeof(Node); }
+    // The first VPL in which `vpls` differs from those it was built over (its kind, its
+    // position or normal bit for bit, its intensity), or -1. Its leaves hold every VPL, each
+    // once (the binding checks the trees as they are packed), so a Forest reused with other
+    // VPLs of the same count is found in one pass over its nodes.
+    int64_t first_other_vpl(const VPLs& vpls) const {
+        for (const Node& d : nodes_) {
+            if (!d.is_leaf()) continue;
+            const std::size_t j = static_cast<std::size_t>(d.rep);
+            if (j >= vpls.count || vpls.kind[j] != static_cast<uint8_t>(d.kind()) ||
+                !same_bits(d.rep_position, vpls.position + 3 * j) || !same_bits(d.rep_normal, vpls.normal + 3 * j) ||
+                !(d.intensity.x == vpls.intensity[3 * j] && d.intensity.y == vpls.intensity[3 * j + 1] &&
+                  d.intensity.z == vpls.intensity[3 * j + 2]))  // (as the trees' check compares them)
+                return static_cast<int64_t>(j);
+        }
+        return -1;
+    }
 
 private:
     std::vector<Node> nodes_;

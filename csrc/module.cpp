@@ -779,6 +779,10 @@ std::shared_ptr<const Forest> forest_of(const py::object& trees, const VPLs& v) 
         if (f.vpls != v.count)
             throw std::invalid_argument("trees: a Forest of " + std::to_string(f.vpls) + " VPLs for tiles of " +
                                         std::to_string(v.count));
+        const int64_t other = f.forest->first_other_vpl(v);
+        if (other >= 0)
+            throw std::invalid_argument("trees: a Forest built over other VPLs: vpls[" + std::to_string(other) +
+                                        "] is not the one it was built with (its kind, position, normal or intensity)");
         return f.forest;
     }
     if (!py::isinstance<py::list>(trees))

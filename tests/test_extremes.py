@@ -1311,6 +1311,30 @@ def test_a_vpl_in_two_trees_is_refused(engine):
         make_tile(engine, points, materials, vpls, [*trees, trees[0]], px, py)
 
 
+@pytest.mark.parametrize("change", ["none", "position", "normal", "intensity", "count"])
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_forest_is_used_only_with_the_vpls_it_was_built_over(engine, change):
+    """A Forest (the trees packed once a render) holds its own copy of the VPLs, which the
+    tiles shade with: reused with other VPLs of the same count, it was accepted, and the
+    image was of its VPLs, not of those the tile was given. A copy of the same VPLs is fine."""
+    points, materials, vpls, trees, px, py = core_setup()
+    forest = _core.forest(vpls, trees)
+    other = {key: np.array(a) for key, a in vpls.items()}
+    j = int(np.flatnonzero(other["kind"] == ORIENTED)[3])
+    if change == "count":
+        other = {key: a[:-1].copy() for key, a in other.items()}
+    elif change != "none":
+        other[change][j] = np.nextafter(other[change][j], np.float32(2.0))  # one float32 step
+    if change == "none":
+        got = run_tile(make_tile(engine, points, materials, other, forest, px, py))["radiance"]
+        np.testing.assert_array_equal(got, run_tile(make_tile(engine, points, materials, vpls, trees, px, py))["radiance"])
+        return
+    message = (rf"a Forest of {len(vpls['kind'])} VPLs for tiles of {len(vpls['kind']) - 1}" if change == "count" else
+               rf"a Forest built over other VPLs: vpls\[{j}\] is not the one it was built with")
+    with pytest.raises(ValueError, match=rf"^trees: {message}"):
+        make_tile(engine, points, materials, other, forest, px, py)
+
+
 @pytest.mark.parametrize("value", ["no", 1, 0.0])
 def test_optimal_must_be_a_bool(cornell, value):
     with pytest.raises(TypeError, match=r"optimal must be True or False"):
