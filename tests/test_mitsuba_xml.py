@@ -287,6 +287,16 @@ def _placed(tmp_path, transform: str, shape: str = "cube", extra: str = ""):
     return geo.vertices[np.unique(geo.faces)], scene
 
 
+@pytest.mark.parametrize("where", ["sensor", "shape"])
+def test_a_projective_transform_is_an_error(tmp_path, where):
+    """A matrix whose last row is not 0 0 0 1 loaded with that row ignored."""
+    matrix = '<matrix value="1 0 0 0  0 1 0 0  0 0 1 -4  0 0 0.5 1"/>'
+    body = (_sensor(40, "x", 8, 8, matrix) if where == "sensor" else
+            f'<shape type="cube"><transform name="to_world">{matrix}</transform></shape>')
+    with pytest.raises(SceneError, match=r"<transform.*a projective transform is not supported .*got 0 0 0\.5 1"):
+        load(tmp_path, body)
+
+
 def test_transform_operations_compose_in_document_order(tmp_path):
     v, _ = _placed(tmp_path, '<translate x="1"/><scale value="2"/>')  # p -> 2 (p + (1, 0, 0))
     np.testing.assert_allclose([v.min(axis=0), v.max(axis=0)], [[0, -2, -2], [4, 2, 2]], atol=1e-12)
@@ -378,6 +388,17 @@ def test_diffuse_defaults_and_spectra(tmp_path):
     np.testing.assert_array_equal(albedo[0], [0.5] * 3)  # Mitsuba's default BSDF
     np.testing.assert_allclose(albedo[1], color.reflectance_to_rgb([400, 700], [0.2, 0.8]), rtol=1e-12)
     np.testing.assert_array_equal(albedo[2], [0.4] * 3)  # a uniform spectrum is grey off emitters
+
+
+@pytest.mark.parametrize("value, words", [("0.4:0.5, 0.7:0.5", r"span \[0\.4, 0\.7\] nm, none of it within"),
+                                          ("1e300:0.5, 2e300:0.5", r"span \[1e\+300, 2e\+300\] nm"),
+                                          ("-5:0.5, 700:0.5", r"must be positive, got -5")])
+def test_a_spectrum_outside_the_visible_range_is_an_error(tmp_path, value, words):
+    """Wholly outside 360-830 nm (micrometres for nanometres, say) a spectrum was black, and
+    one from -5 nm was taken: each is an error naming its line now."""
+    body = f'<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" value="{value}"/></bsdf></shape>'
+    with pytest.raises(SceneError, match=rf':\d+: <spectrum name="reflectance">: .*{words}'):
+        load(tmp_path, body)
 
 
 def test_spectrum_files_are_found_beside_the_scene_and_in_path_folders(tmp_path):

@@ -590,6 +590,12 @@ def test_area_light_material_not_defined(tmp_path):
     ("[materials.white]\nexponent = nan\n", "materials.white.exponent"),
     ("[materials.white]\ndiffuse = { wavelengths_nm = [400, 700] }\n", "materials.white.diffuse.values"),
     ("[materials.white]\ndiffuse = { wavelengths_nm = [400, 500], values = [0.5] }\n", "materials.white.diffuse"),
+    # A table wholly outside the colour matching functions' 360-830 nm was black, without a
+    # word (in micrometres, say), and wavelengths of -5 nm were taken:
+    ("[materials.white]\ndiffuse = { wavelengths_nm = [0.4, 0.7], values = [0.5, 0.5] }\n",
+     "materials.white.diffuse: wavelengths_nm span [0.4, 0.7] nm, none of it within the 360–830 nm"),
+    ("[materials.white]\ndiffuse = { wavelengths_nm = [-5, 700], values = [0.5, 0.5] }\n",
+     "materials.white.diffuse: wavelengths_nm must be positive, got -5"),
 ])
 def test_bad_material(tmp_path, materials, culprit):
     scene_error(tmp_path, scene_text(materials=materials), culprit)

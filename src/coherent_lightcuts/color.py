@@ -63,6 +63,11 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.einsum("...j,j->...", np.asarray(rgb, dtype=np.float64), luminance_weights())
 
 
+#: The wavelengths a spectrum is integrated over, nm (those of the CIE 1931 colour matching
+#: functions); outside, a spectrum adds nothing to a colour.
+VISIBLE_NM = (360.0, 830.0)
+
+
 def _spectral_distribution(wavelengths_nm, values, name: str):
     colour = _colour()
     try:
@@ -74,11 +79,17 @@ def _spectral_distribution(wavelengths_nm, values, name: str):
         raise ValueError(f"{name}: wavelengths_nm and values must be equal-length lists (>= 2)")
     if np.any(np.diff(wl) <= 0):
         raise ValueError(f"{name}: wavelengths_nm must increase")
+    if not wl[0] > 0:
+        raise ValueError(f"{name}: wavelengths_nm must be positive, got {wl[0]:g}")
+    if not (np.isfinite(wl[-1]) and wl[0] < VISIBLE_NM[1] and wl[-1] > VISIBLE_NM[0]):
+        # (all of it outside, it would be black: most likely µm or m for nm)
+        raise ValueError(f"{name}: wavelengths_nm span [{wl[0]:g}, {wl[-1]:g}] nm, none of it within the "
+                         f"{VISIBLE_NM[0]:g}–{VISIBLE_NM[1]:g} nm the colour matching functions cover (nanometres?)")
     if not np.all(np.isfinite(v)) or np.any(v < 0):
         raise ValueError(f"{name}: spectral values must be finite and >= 0")
     # Resample to 1 nm so that irregular tables (e.g. 4 points) integrate sensibly;
     # outside the table the spectrum is zero, as a measured table says nothing there.
-    grid = np.arange(360.0, 831.0)
+    grid = np.arange(VISIBLE_NM[0], VISIBLE_NM[1] + 1.0)
     sampled = np.interp(grid, wl, v, left=0.0, right=0.0)
     return colour.SpectralDistribution(dict(zip(grid, sampled)), name=name)
 

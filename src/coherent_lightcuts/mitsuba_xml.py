@@ -580,6 +580,9 @@ def _parse_transform(el: _Element) -> np.ndarray:
         m = t @ m
     if not np.all(np.isfinite(m)):
         raise el.error("the transform is not finite")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):  # (else its last row was ignored)
+        raise el.error(f"a projective transform is not supported (its last row must be 0 0 0 1, got "
+                       f"{' '.join(f'{x:g}' for x in m[3])})")
     return m
 
 
