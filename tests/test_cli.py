@@ -322,7 +322,11 @@ BAD_CASES = {
     "corrupt mesh": (["render", "corrupt_mesh.toml", "--out", OUT], ["corrupt_mesh.toml", "m.ply", "as PLY (corrupt"]),
     "corrupt envmap": (["render", "corrupt_envmap.toml", "--out", OUT], ["corrupt_envmap.toml", "sky.hdr"]),
     "missing data dir": (["render", "data_path.toml", "--out", OUT, "--data-dir", "no-such-dir"],
-                         ["data_path.toml", "data:m.ply", "no-such-dir"]),
+                         ["--data-dir no-such-dir: no such folder"]),
+    # (a scene that needs no data had the typo ignored)
+    "missing data dir, unused": (["render", GOOD, "--out", OUT, "--data-dir", "no-such-dir"],
+                                 ["--data-dir no-such-dir: no such folder"]),
+    "data dir a file": (["render", GOOD, "--out", OUT, "--data-dir", GOOD], [f"--data-dir {GOOD}: not a folder"]),
     "--out not .exr": (["render", GOOD, "--out", "out.png"], ["--out", ".exr", "out.png"]),
     "--out folder missing": (["render", GOOD, "--out", "no/such/out.exr"], ["--out", "no/such"]),
     "--png folder missing": (["render", GOOD, "--out", OUT, "--png", "no/such/a.png"], ["--png", "no/such"]),

@@ -101,6 +101,8 @@ def _load(args):
         if not sep or not name:
             raise ValueError(f"-D {item}: expected NAME=VALUE")
         defines[name] = value
+    if args.data_dir is not None and not Path(args.data_dir).is_dir():  # (else unused, without a word)
+        raise ValueError(f"--data-dir {args.data_dir}: " + ("not a folder" if Path(args.data_dir).exists() else "no such folder"))
     return load_scene(args.scene, data_dir=args.data_dir, cache=not args.no_cache, defines=defines or None,
                       area_vpls=args.area_vpls, envmap_vpls=args.envmap_vpls, indirect_vpls=args.indirect_vpls)
 
