@@ -299,6 +299,16 @@ def test_written_files_get_the_mode_of_any_new_file(tmp_path, mask):
 
 
 # ----------------------------------------------------------------------------- RenderResult
+def test_a_preview_of_an_image_it_cannot_show_says_so_without_a_temporary_file():
+    """_repr_png_ writes through a temporary file, whose name its errors gave."""
+    from coherent_lightcuts import load_scene, render
+
+    result = render(load_scene("cornell-direct"), "lightcuts", width=4, height=3, workers=1)
+    result.image[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"^the preview: 1 pixels are NaN or infinite \(the first at row 1, column 2"):
+        result._repr_png_()
+
+
 def test_render_result_shows_itself_and_saves(tmp_path):
     """In Jupyter: the sRGB preview (PNG) with a one-line summary; save() by suffix."""
     import base64

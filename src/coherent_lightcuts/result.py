@@ -74,5 +74,8 @@ def png_bytes(image: np.ndarray, exposure: float | None = None) -> bytes:
 
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "preview.png"
-        film.write_png(path, image, exposure)
+        try:
+            film.write_png(path, image, exposure)
+        except (TypeError, ValueError) as e:  # (named after a file the caller never sees)
+            raise type(e)(str(e).replace(str(path), "the preview")) from None
         return path.read_bytes()
