@@ -36,6 +36,7 @@ parent and the root is the last node.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -624,8 +625,20 @@ def _knn_edges(clusters: _Clusters, active: np.ndarray, neighbours: int, m: int)
     q = min(neighbours + 1, n)
     tree = cKDTree(feat, leafsize=16, balanced_tree=False)
     order = tree.indices.astype(_INDEX_DTYPE)
-    _, nb = tree.query(feat[order], k=q, workers=-1 if n >= _PARALLEL_QUERY else 1)
+    if n >= _PARALLEL_QUERY:
+        _, nb = _query_on_all_cores(tree, feat[order], q)
+    else:
+        _, nb = tree.query(feat[order], k=q, workers=1)
     return _unique_edges(np.repeat(active[order], q), active[nb.reshape(-1)], m)
+
+
+def _query_on_all_cores(tree: cKDTree, points: np.ndarray, k: int):
+    """``tree.query`` on every core, called from a thread of its own. SciPy's parallel query
+    (1.17) stops at an interrupt of the thread that called it while its own threads still
+    write into the buffers it then frees: Ctrl-C there was a segmentation fault. Only the
+    main thread sees Ctrl-C; it waits here, interruptibly, and the query ends on its own."""
+    with ThreadPoolExecutor(1, thread_name_prefix="clc-knn") as pool:
+        return pool.submit(tree.query, points, k=k, workers=-1).result()
 
 
 def _mutual_pairs(clusters: _Clusters, u: np.ndarray, v: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
