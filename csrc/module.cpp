@@ -13,6 +13,7 @@
 #include <array>
 #include <atomic>
 #include <cfloat>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <sstream>
@@ -248,10 +249,25 @@ bool cone_holds(const float* a, float ca, const float* b, float cb) {
     return d + std::acos(std::clamp(double(cb), -1.0, 1.0)) <= std::acos(std::clamp(double(ca), -1.0, 1.0)) + kConeSlack;
 }
 
+// Relative slack of a node's intensity against its children's sum: each is its VPLs' sum
+// rounded once to float32 (light_tree.py sums in float64), so they differ by ~1.5 float32
+// ulps of the sum.
+constexpr double kSumSlack = 1e-6;
+
+// Is internal node k's intensity its children's sum? (Else a cut that stops at it estimates
+// and bounds some other light: a root of intensity 0 gave a black image, bound 0.)
+bool sums_children(const Tree& t, std::size_t k) {
+    for (int c = 0; c < 3; ++c) {
+        const double sum = double(t.intensity[3 * t.left[k] + c]) + double(t.intensity[3 * t.right[k] + c]);
+        if (!(std::fabs(double(t.intensity[3 * k + c]) - sum) <= kSumSlack * sum)) return false;
+    }
+    return true;
+}
+
 // What the bounds rely on, as light_tree.py builds it: each VPL in one leaf of one tree
 // (`seen` is shared by a forest's trees), with its own intensity, inside the leaf's box and,
 // for an oriented VPL, with its normal in the leaf's cone; every box and cone inside its
-// parent's. (A VPL's position is its unit direction for a directional one.) Else a bound
+// parent's, and every intensity its children's sum. (A VPL's position is its unit direction for a directional one.) Else a bound
 // could be below the light it bounds.
 void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name, std::vector<uint8_t>& seen) {
     const auto node = [&name](std::size_t k) { return name + ": node " + std::to_string(k); };
@@ -270,6 +286,8 @@ void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name, st
                 if (oriented && !cone_holds(t.cone_axis + 3 * k, t.cone_cos[k], t.cone_axis + 3 * c, t.cone_cos[c]))
                     throw std::invalid_argument(node(k) + "'s cone does not hold its child " + std::to_string(child) + "'s");
             }
+            if (!sums_children(t, k))
+                throw std::invalid_argument(node(k) + "'s intensity is not the sum of its children's");
             continue;
         }
         const auto j = static_cast<std::size_t>(t.rep[k]);
@@ -748,6 +766,8 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
         ts.push_back(tree(kept[k].cast<py::dict>(), k, v, seen));
     }
     if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
+    for (std::size_t j = 0; j < v.count; ++j)  // (else it would be left out of every cut, unseen)
+        if (!seen[j]) throw std::invalid_argument("trees: vpls[" + std::to_string(j) + "] is in no tree");
     return ts;
 }
 

@@ -1284,11 +1284,19 @@ def _tree_mutations():
     def leaf_cone(t, v):
         t["cone_axis"][0] = [1, 0, 0]
 
+    def root_sum(t, v):  # every cut stops at the root: a black image with a bound of 0 (review 18a)
+        t["intensity"][-1] = 0.0
+
+    def low_sum(t, v):  # an internal node a little below its children's sum
+        t["intensity"][-1] *= np.float32(1 - 1e-5)
+
     return [(0, "twice", twice, r"is in two leaves"), (0, "outside", outside, r"box does not hold vpls\['position'\]"),
             (0, "intensity", intensity, r"intensity is not vpls\['intensity'\]"),
             (0, "parent", parent, r"box does not hold its child"),
             (1, "cones", cones, r"cone does not hold its child"),
-            (1, "leaf cone", leaf_cone, r"cone does not hold vpls\['normal'\]")]
+            (1, "leaf cone", leaf_cone, r"cone does not hold vpls\['normal'\]"),
+            (0, "root sum", root_sum, r"intensity is not the sum of its children's"),
+            (2, "low sum", low_sum, r"intensity is not the sum of its children's")]
 
 
 @pytest.mark.parametrize("index, name, mutate, message", _tree_mutations(), ids=[m[1] for m in _tree_mutations()])
@@ -1309,6 +1317,18 @@ def test_a_vpl_in_two_trees_is_refused(engine):
     points, materials, vpls, trees, px, py = core_setup()
     with pytest.raises(ValueError, match=r"trees\[3\]: node \d+: the VPL vpls\[\d+\] is in two leaves"):
         make_tile(engine, points, materials, vpls, [*trees, trees[0]], px, py)
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_vpl_in_no_tree_is_refused(engine):
+    """Trees without the directional VPLs' were accepted, and those VPLs left out of every
+    cut: a third of the light missing, every pixel outside its error bound (review 18a)."""
+    points, materials, vpls, trees, px, py = core_setup()
+    first = int(np.flatnonzero(vpls["kind"] == DIRECTIONAL)[0])
+    with pytest.raises(ValueError, match=rf"^trees: vpls\[{first}\] is in no tree$"):
+        make_tile(engine, points, materials, vpls, trees[:2], px, py)
+    with pytest.raises(ValueError, match=rf"^trees: vpls\[{first}\] is in no tree$"):
+        _core.forest(vpls, trees[:2])
 
 
 @pytest.mark.parametrize("change", ["none", "position", "normal", "intensity", "count"])
