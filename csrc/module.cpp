@@ -453,6 +453,8 @@ CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_vi
     py::ssize_t three = 3;
     const float* w = field<float>(wrap, "argument", "luminance", {3}, three);
     check_values(w, 1, 3, "luminance", true);
+    if (!(w[0] > 0.f || w[1] > 0.f || w[2] > 0.f))  // (every error would be 0: each cut its roots)
+        throw std::invalid_argument("luminance: at least one weight must be > 0, got 0, 0, 0");
     return {error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset, {w[0], w[1], w[2]}};
 }
 

@@ -1320,6 +1320,14 @@ def test_a_vpl_in_two_trees_is_refused(engine):
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
+def test_luminance_weights_all_zero_are_refused(engine):
+    """Every error bound is 0 under them: each cut stopped at its roots (review 18a)."""
+    points, materials, vpls, trees, px, py = core_setup()
+    with pytest.raises(ValueError, match=r"^luminance: at least one weight must be > 0"):
+        make_tile(engine, points, materials, vpls, trees, px, py, luminance=np.zeros(3, np.float32))
+
+
+@pytest.mark.parametrize("engine", CUT_METHODS)
 def test_a_vpl_in_no_tree_is_refused(engine):
     """Trees without the directional VPLs' were accepted, and those VPLs left out of every
     cut: a third of the light missing, every pixel outside its error bound (review 18a)."""
