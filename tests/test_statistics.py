@@ -156,6 +156,19 @@ def test_a_benchmarks_fresh_scene_leaves_each_render_its_own_bvh(tmp_path):
     assert scene.vpls().counts()["indirect"] > 0
     assert render(scene, "lightcuts", workers=1).stats["reused"]["tracer"] is False
 
+def test_a_first_render_with_indirect_vpls_builds_and_times_the_tracer(tmp_path):
+    """Indirect VPLs are traced through the scene's tracer: generated first, they built it, and
+    the first render said it was reused, its build (0.2 s of cornell's) in neither
+    time_tracer_build_s nor time_total_s (review 18b)."""
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE + "\n[render]\nindirect_vpls = 40\n")
+    scene = load_scene(path)
+    first = render(scene, "lightcuts", workers=1).stats
+    assert first["reused"]["tracer"] is False and scene.vpls().counts()["indirect"] > 0
+    assert 0 < first["time_tracer_build_s"] < first["time_total_s"]
+    assert render(scene, "lightcuts", workers=1).stats["reused"]["tracer"] is True
+
+
 def test_reused_says_what_came_from_the_scenes_earlier_renders(tmp_path):
     """stats["reused"]: nothing on a scene's first render, everything on the same render
     again; another resolution keeps the tracer and trees but traces its own camera rays

@@ -83,15 +83,21 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     check_render_settings(**{name: value for name, value in vars(settings).items() if name != "method"})
     scene = scene.with_resolution(width, height)
     scene.camera.check()
+    # The tracer first: indirect VPLs are traced through it, and its build is the render's
+    # (the VPLs' generation is not: as loading, it is outside the times).
+    reused, extra = {}, {}
+    t_start = time.perf_counter()
+    tracer, reused["tracer"] = scene._tracer()
+    extra["time_tracer_build_s"] = tracer_s = time.perf_counter() - t_start
     vpls = scene.vpls(seed=settings.seed)
 
     t_start = time.perf_counter()
-    shared, points, direct, reused, extra = _prepare(scene, settings, vpls, floor_fraction, adaptation_luminance,
-                                                     regions=optimal and method == "lightcuts")
+    shared, points, direct = _prepare(scene, tracer, settings, vpls, floor_fraction, adaptation_luminance,
+                                      reused, extra, regions=optimal and method == "lightcuts")
     radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
                                                progress)
     image = _image(scene.camera, direct, points, radiance)
-    total = time.perf_counter() - t_start
+    total = tracer_s + time.perf_counter() - t_start
     extra.update(_method_statistics(shared, per_point, counters))
     stats = _statistics(method, scene, vpls, points, per_point, counters, total, settings.max_cut)
     stats.update(seed=settings.seed, reused=reused, min_distance=settings.min_distance, **extra)
@@ -119,14 +125,12 @@ def _resolve(defaults: RenderSettings, **given) -> RenderSettings:
     return replace(defaults, **{name: value for name, value in given.items() if value is not None})
 
 
-def _prepare(scene: Scene, settings: RenderSettings, vpls: VPLSet, floor_fraction: float | None,
-             adaptation_luminance: float | None, regions: bool):
+def _prepare(scene: Scene, tracer: Tracer, settings: RenderSettings, vpls: VPLSet, floor_fraction: float | None,
+             adaptation_luminance: float | None, reused: dict, extra: dict, regions: bool):
     """What every tile reads (``tiles.SharedRender``), the gather points and what pixels see
-    directly; what came from the scene's earlier renders (``reused``) and the set-up's
-    statistics (``extra``)."""
-    reused: dict = {}
-    extra: dict = {}
-    tracer, points, direct = _camera_hits(scene, reused, extra)
+    directly; what came from the scene's earlier renders joins ``reused``, and the set-up's
+    statistics ``extra``."""
+    points, direct = _camera_hits(scene, tracer, reused)
     materials = material_arrays(scene)
     trees, cut = [], None
     if settings.method != "brute":
@@ -139,18 +143,15 @@ def _prepare(scene: Scene, settings: RenderSettings, vpls: VPLSet, floor_fractio
                                 settings.block, regions=regions, vertices=tracer.vertices, faces=tracer.faces,
                                 token=scene._derived.get("geometry_token", None, _token)[0], tracer=tracer,
                                 min_distance=settings.min_distance, min_block=settings.min_block)
-    return shared, points, direct, reused, extra
+    return shared, points, direct
 
 
-def _camera_hits(scene: Scene, reused: dict, extra: dict) -> tuple[Tracer, GatherPoints, np.ndarray]:
-    """The scene's tracer, and its camera's gather points and directly seen radiance (both
-    kept on the scene for its next render)."""
-    t0 = time.perf_counter()
-    tracer, reused["tracer"] = scene._tracer()
-    extra["time_tracer_build_s"] = time.perf_counter() - t0
+def _camera_hits(scene: Scene, tracer: Tracer, reused: dict) -> tuple[GatherPoints, np.ndarray]:
+    """The camera's gather points and directly seen radiance (kept on the scene for its next
+    render)."""
     (points, direct), reused["gather_points"] = scene._derived.get("camera_hits", _camera_key(scene.camera),
                                                                    lambda: camera_hits(scene, tracer), keep=2)
-    return tracer, points, direct
+    return points, direct
 
 
 def _image(cam, direct: np.ndarray, points: GatherPoints, radiance: np.ndarray) -> np.ndarray:
