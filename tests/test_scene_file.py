@@ -907,8 +907,11 @@ def test_bad_extends(tmp_path, text, message):
 def test_extends_cycle_through_two_files(tmp_path):
     write(tmp_path, 'extends = "b.toml"\n', "a.toml")
     write(tmp_path, 'extends = "a.toml"\n', "b.toml")
-    with pytest.raises(SceneError, match="a cycle"):
+    a, b = (str((tmp_path / name).resolve()) for name in ("a.toml", "b.toml"))
+    with pytest.raises(SceneError, match=re.escape(f"a cycle ({a} -> {b} -> {a})")):  # (b's part was left out)
         load_scene(tmp_path / "a.toml")
+    with pytest.raises(SceneError, match=re.escape(f"a cycle ({a} -> {a})")):
+        load_scene(write(tmp_path, 'extends = "a.toml"\n', "a.toml"))
 
 
 def test_the_scene_box_is_computed_once_for_the_scene_and_its_resolutions(monkeypatch):

@@ -46,7 +46,8 @@ def _read_tables(path: Path, extending: tuple) -> dict:
         raise SceneError(f"{path}: extends must be a file name (a string), got {name!r}")
     base = (path.parent / name).resolve()
     if base in extending or base == path.resolve():
-        raise SceneError(f"{path}: extends {name!r}: a cycle ({' -> '.join(str(p) for p in (*extending, base))})")
+        chain = (*extending, path.resolve(), base)
+        raise SceneError(f"{path}: extends {name!r}: a cycle ({' -> '.join(str(p) for p in chain[chain.index(base):])})")
     if not base.is_file():
         raise SceneError(f"{path}: extends {name!r}: {base} not found")
     tables = _read_tables(base, (*extending, path.resolve()))
