@@ -601,6 +601,20 @@ def test_bad_material(tmp_path, materials, culprit):
     scene_error(tmp_path, scene_text(materials=materials), culprit)
 
 
+@pytest.mark.parametrize("parts, culprit", [
+    ({"meshes": '[[meshes]]\nshape = "sphere"\ncenter = [0, 0, 0]\nraduis = 0.5\nmaterial = "white"\n'},
+     "meshes[0].radius: is required (misspelt as 'raduis'?)"),
+    ({"camera": CAMERA.replace("[camera]", "[camra]")}, "scene.camera: is required (misspelt as 'camra'?)"),
+    ({"materials": "[materials.white]\ndiffuse = { wavelengths_nm = [400, 700], valuse = [0.5, 0.5] }\n"},
+     "materials.white.diffuse.values: is required (misspelt as 'valuse'?)"),
+    ({"lights": LIGHT.replace("position", "postion")}, "lights[0].position: is required (misspelt as 'postion'?)"),
+])
+def test_a_misspelt_required_key_is_named(tmp_path, parts, culprit):
+    """A required key misspelt was reported as missing ("is required"), the typo unnamed: the
+    check for it comes before the one for unknown keys (review 18b)."""
+    scene_error(tmp_path, scene_text(**parts), culprit)
+
+
 def test_a_bad_spectrum_names_its_key_once(tmp_path):
     materials = "[materials.grey]\nspecular = { wavelengths_nm = [400, 500], values = [0.5] }\n"
     message = scene_error(tmp_path, scene_text(materials=materials, meshes=MESH.replace("white", "grey")),

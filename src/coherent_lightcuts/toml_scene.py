@@ -5,6 +5,7 @@ Every table rejects keys it does not know, naming the key and the file.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import re
@@ -78,6 +79,12 @@ class _Table:
         at = f"{self.where}.{key}" if key else self.where
         return SceneError(f"{self.file}: {at}: {message}")
 
+    def missing(self, key: str, why: str = "") -> SceneError:
+        """``key`` is required; a key of this table not yet read that is close to it is named
+        (a misspelt required key was reported missing, not misspelt)."""
+        near = difflib.get_close_matches(key, [k for k in self.raw if k not in self.used], n=1, cutoff=0.7)
+        return self.error(key, "is required" + (f" {why}" if why else "") + (f" (misspelt as {near[0]!r}?)" if near else ""))
+
     def has(self, key: str) -> bool:
         return key in self.raw
 
@@ -85,7 +92,7 @@ class _Table:
         self.used.add(key)
         if key not in self.raw:
             if required:
-                raise self.error(key, "is required")
+                raise self.missing(key)
             return default
         return self.raw[key]
 
@@ -421,7 +428,7 @@ class _SceneBuilder:
                     index[n] = shaded(table[n])
             ids = np.array([index[n] for n in face_names], dtype=np.int32)
         else:
-            raise t.error("material", "is required (the mesh has no MTL materials)")
+            raise t.missing("material", "(the mesh has no MTL materials)")
         t.finish()
         self.out.add(vertices, faces, ids, smooth, None, self._source(t))
 
@@ -471,7 +478,7 @@ class _SceneBuilder:
         if t.has("radiance") and t.has("file"):
             raise t.error("radiance", "excludes `file` (a uniform environment, or a map)")
         if not t.has("radiance") and not t.has("file"):
-            raise t.error("file", "is required (or `radiance`, for a uniform environment)")
+            raise t.missing("file", "(or `radiance`, for a uniform environment)")
         if t.has("radiance"):
             radiance = t.colour("radiance", emission=True)
             if not np.any(radiance > 0):  # envmap_vpls would refuse it at render time
@@ -502,7 +509,7 @@ def _flag(t: _Table, key: str) -> bool:
 
 
 def _missing(t: _Table, key: str):
-    raise t.error(key, "is required")
+    raise t.missing(key)
 
 
 def _material_name(t: _Table) -> str | None:
