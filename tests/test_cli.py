@@ -327,6 +327,12 @@ BAD_CASES = {
     "missing data dir, unused": (["render", GOOD, "--out", OUT, "--data-dir", "no-such-dir"],
                                  ["--data-dir no-such-dir: no such folder"]),
     "data dir a file": (["render", GOOD, "--out", OUT, "--data-dir", GOOD], [f"--data-dir {GOOD}: not a folder"]),
+    # (a setting's error named the keyword, not the option: "width must be ...")
+    "--width 0": (["render", GOOD, "--out", OUT, "--width", "0"],
+                  ["--width 0: width must be an integer in [1, 65536], got 0"]),
+    "--error -1": (["render", GOOD, "--out", OUT, "--error", "-1"],
+                   ["--error -1.0: error must be a finite number in [0, 3.4028235e+38], got -1.0"]),
+    "--max-cut 0 (maps)": (["maps", GOOD, "--out", "maps", "--max-cut", "0"], ["--max-cut 0: max_cut must be"]),
     "--out not .exr": (["render", GOOD, "--out", "out.png"], ["--out", ".exr", "out.png"]),
     "--out folder missing": (["render", GOOD, "--out", "no/such/out.exr"], ["--out", "no/such"]),
     "--png folder missing": (["render", GOOD, "--out", OUT, "--png", "no/such/a.png"], ["--png", "no/such"]),

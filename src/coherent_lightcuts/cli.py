@@ -133,7 +133,7 @@ def _maps(args) -> None:
     from .coherence import region_colours, table2_markdown
     from .render import render
 
-    _check_workers(args)
+    _check_options(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out} is a file: maps writes a folder of files")
@@ -163,7 +163,7 @@ def _render(args) -> None:
     from . import film
     from .render import render
 
-    _check_workers(args)
+    _check_options(args)
     if args.exposure is not None:
         film.check_exposure(args.exposure, "--exposure")
         if args.png is None:
@@ -207,10 +207,15 @@ def _check_outputs(args) -> None:
             raise type(e)(f"{option} {e.strerror or e}") from None
 
 
-def _check_workers(args) -> None:
-    """--workers and --scheduler exclude each other (checked before the scene loads)."""
+def _check_options(args) -> None:
+    """The render's options, before the scene loads (and before maps makes its folder):
+    --workers and --scheduler exclude each other, and the numbers obey render()'s rules."""
+    from .scene import check_render_settings
+
     if args.scheduler is not None and args.workers is not None:
         raise ValueError("pass --workers or --scheduler, not both: the cluster's workers render the tiles")
+    names = ("error", "max_cut", "block", "min_block", "seed", "width", "height", "workers", "indirect_vpls", "verify")
+    check_render_settings(**{name: getattr(args, name, None) for name in names})
 
 
 @contextlib.contextmanager
@@ -313,6 +318,17 @@ def _silence_stdout() -> None:
     os.close(devnull)
 
 
+def _as_option(error: Exception, args) -> str:
+    """A setting's error as its option gave it: ``width must be ...`` (render()'s and
+    load_scene()'s words) becomes ``--width 0: width must be ...`` where --width was given."""
+    message = str(error)
+    name = message.split(" ", 1)[0]
+    value = getattr(args, name, None) if type(error) is ValueError and name.isidentifier() else None
+    if value is None or isinstance(value, (bool, list)) or not message.startswith(f"{name} must "):
+        return message
+    return f"--{name.replace('_', '-')} {value}: {message}"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     script_args: list[str] = []
@@ -332,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: interrupted; no output was changed", file=sys.stderr)
         return 130
     except (SceneError, ValueError, FileNotFoundError, NotImplementedError, RenderError, OSError) as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {_as_option(e, args)}", file=sys.stderr)
         return 2
     except MemoryError as e:  # too large a render or too many VPLs for this machine
         print(f"{PROG}: error: out of memory: {e or 'ask for fewer pixels or VPLs'}", file=sys.stderr)
