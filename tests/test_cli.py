@@ -236,6 +236,12 @@ def test_info_prints_polygons_vpls_and_materials(scene_file, capsys):
     assert "emitter" in lines  # the area light's surface
 
 
+def test_info_counts_indirect_vpls_among_the_oriented(capsys):
+    """"oriented 21,000, indirect 20,000" read as 41,000 VPLs (review 18b)."""
+    assert cli.main(["info", "cornell"]) == 0
+    assert "VPLs: 21,000: oriented 21,000 of which 20,000 indirect\n" in capsys.readouterr().out
+
+
 def test_info_json(scene_file, capsys):
     assert cli.main(["info", str(scene_file), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)

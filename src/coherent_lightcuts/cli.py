@@ -75,7 +75,8 @@ def _parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("convert", help="write a scene (a Mitsuba 3 .xml, say) as this project's TOML scene file")
     c.add_argument("scene")
-    c.add_argument("out", help="the .toml file to write (its mesh files named relative to it)")
+    c.add_argument("out", help="the .toml file to write (its mesh files named relative to its folder where they "
+                               "lie under it, else by absolute path)")
     _scene_options(c)
     return p
 
@@ -279,6 +280,15 @@ def _bench(args) -> None:
         sys.argv = saved
 
 
+def _vpl_counts(vpls: dict) -> str:
+    """``21,000: oriented 21,000 of which 20,000 indirect``: the indirect VPLs are among the
+    oriented ones, not more of them."""
+    kinds = {k: v for k, v in vpls.items() if k != "indirect"}
+    parts = [f"{k} {v:,}" + (f" of which {vpls['indirect']:,} indirect" if k == "oriented" and vpls.get("indirect") else "")
+             for k, v in kinds.items() if v]
+    return f"{sum(kinds.values()):,}: {', '.join(parts)}"
+
+
 def _info(args) -> None:
 
     info = _load(args).info()
@@ -286,7 +296,7 @@ def _info(args) -> None:
         print(json.dumps(info, indent=2))
         return
     print(f"{info['name']}: {info['polygons']:,} polygons, {info['resolution'][0]}x{info['resolution'][1]}")
-    print("VPLs: " + ", ".join(f"{k} {v:,}" for k, v in info["vpls"].items() if v))
+    print(f"VPLs: {_vpl_counts(info['vpls'])}")
     print("materials:")
     for name, m in info["materials"].items():
         gloss = f", specular {m['specular']}, exponent {m['exponent']:g}" if any(m["specular"]) else ""

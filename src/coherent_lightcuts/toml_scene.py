@@ -324,10 +324,10 @@ class _SceneBuilder:
             return vertices, faces, None
         if kind == "sphere":
             c = t.vector("center", required=True)
-            r = t.number("radius", required=True, lo=0.0)
+            r = t.number("radius", required=True)
             sub = t.number("subdivisions", 3, integer=True, lo=0, hi=7)
-            if r <= 0:
-                raise t.error("radius", "must be > 0")
+            if not r > 0:
+                raise t.error("radius", f"must be > 0, got {r!r}")
             return (*shapes.sphere(c, r, sub), None)
         raise t.error("shape", f"must be quad, quads, box, sphere or triangles, got {kind!r}")
 
