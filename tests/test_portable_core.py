@@ -212,6 +212,19 @@ def test_the_core_build_is_picked_by_its_environment_variable(value, message):
         assert "CoreChoiceError" in run.stderr and "pip install" not in run.stderr, run.stderr
 
 
+@pytest.mark.parametrize("command", [["coherent-lightcuts", "--help"], ["-m", "coherent_lightcuts", "info", "cornell"]])
+def test_a_bad_core_choice_is_one_line_and_status_2_on_the_command_line(command):
+    """The package imports the core before the CLI's main can catch its error: a 16-line
+    traceback and status 1, --help included (reviews 17a, 18b)."""
+    script = Path(sys.executable).with_name("coherent-lightcuts")
+    if command[0] == "coherent-lightcuts" and not script.exists():
+        pytest.skip(f"no {script} (the package is not installed in this Python's environment)")
+    argv = [str(script), *command[1:]] if command[0] == "coherent-lightcuts" else [sys.executable, *command]
+    run = subprocess.run(argv, env=dict(os.environ, COHERENT_LIGHTCUTS_CORE="avx2"), capture_output=True, text=True)
+    assert run.returncode == 2 and run.stderr == ("coherent-lightcuts: error: COHERENT_LIGHTCUTS_CORE='avx2': expected "
+                                                  "one of baseline, x86-64-v3 (or unset: the best this CPU runs)\n"), run
+
+
 def test_a_package_without_the_x86_64_v3_build_loads_the_baseline(portable_package):
     """The portable package has one build (as a non-x86 wheel has): with nothing asked,
     it loads that one; asked for x86-64-v3 on a CPU that runs it, it says what is missing."""

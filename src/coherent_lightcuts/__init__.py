@@ -9,11 +9,19 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 from .errors import CoreChoiceError
 
 try:
     from . import _core  # noqa: F401  (the compiled module: fail early and clearly)
-except CoreChoiceError:  # its message says which setting to change
+except CoreChoiceError as e:  # its message says which setting to change
+    # The command line (its script, or `python -m` finding it) imports the package before its
+    # main can catch this: there, one line and status 2, as its other errors.
+    if os.path.basename(sys.argv[0]) == "coherent-lightcuts" or sys.argv[0] == "-m":
+        sys.stderr.write(f"coherent-lightcuts: error: {e}\n")
+        raise SystemExit(2) from None
     raise
 except ImportError as e:  # pragma: no cover - depends on the installation
     raise ImportError(
