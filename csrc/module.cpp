@@ -777,8 +777,11 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
 // read-only, on any thread, and skip the trees' checks and packing. It copies what it needs.
 struct PyForest {
     std::shared_ptr<const Forest> forest;
-    std::size_t vpls;  // the number of VPLs it was built over
+    std::size_t vpls;          // the number of VPLs it was built over
+    py::dict arrays;           // their arrays, as given (a tile given these same ones is not compared)
 };
+
+constexpr const char* kVPLKeys[] = {"kind", "position", "normal", "intensity"};
 
 PyForest make_forest(py::dict lights, py::list trees) {
     lights = own(lights);
@@ -790,18 +793,26 @@ PyForest make_forest(py::dict lights, py::list trees) {
         py::gil_scoped_release release;
         forest = std::make_shared<const Forest>(ts, v);
     }
-    return {std::move(forest), v.count};
+    return {std::move(forest), v.count, lights};
+}
+
+// Are the VPL arrays of `lights` the very objects the forest was built over?
+bool same_arrays(const PyForest& f, const py::dict& lights) {
+    for (const char* key : kVPLKeys)
+        if (!lights.contains(key) || !f.arrays.contains(key) || !lights[key].is(f.arrays[key])) return false;
+    return true;
 }
 
 // The trees a tile factory was given: a Forest (checked against the VPLs), or a list of
 // dicts of arrays, packed for this tile alone.
-std::shared_ptr<const Forest> forest_of(const py::object& trees, const VPLs& v) {
+std::shared_ptr<const Forest> forest_of(const py::object& trees, const py::dict& lights, const VPLs& v) {
     if (py::isinstance<PyForest>(trees)) {
         const PyForest& f = trees.cast<const PyForest&>();
         if (f.vpls != v.count)
             throw std::invalid_argument("trees: a Forest of " + std::to_string(f.vpls) + " VPLs for tiles of " +
                                         std::to_string(v.count));
-        const int64_t other = f.forest->first_other_vpl(v);
+        // Other arrays are compared with the VPLs it holds (a render's tiles get its own: O(1)).
+        const int64_t other = same_arrays(f, lights) ? -1 : f.forest->first_other_vpl(v);
         if (other >= 0)
             throw std::invalid_argument("trees: a Forest built over other VPLs: vpls[" + std::to_string(other) +
                                         "] is not the one it was built with (its kind, position, normal or intensity)");
@@ -837,7 +848,7 @@ std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::
                                                            float min_cos_view, float min_distance2, float ray_offset,
                                                            py::array luminance, bool track_refinements) {
     const TileInputs in = tile_inputs(points, mats, lights);
-    std::shared_ptr<const Forest> forest = forest_of(trees, in.v);
+    std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
     const CutParams params = cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance);
     auto engine = std::make_unique<LightcutsTile>(in.g, in.m, std::move(forest), params);
     if (track_refinements) engine->track_refinements();
@@ -852,7 +863,7 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
                                                          float ray_offset, py::array luminance, bool cubemaps,
                                                          int32_t min_block) {
     const TileInputs in = tile_inputs(points, mats, lights);
-    std::shared_ptr<const Forest> forest = forest_of(trees, in.v);
+    std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
     py::dict px;
     px["pixel_x"] = pixel_x;
     px["pixel_y"] = pixel_y;
@@ -941,7 +952,8 @@ RuntimeError, and so is every call once begin() or advance() has raised.)doc";
     py::class_<PyForest>(mod, "Forest", R"doc(Light trees packed once for every tile of a render (``forest``).
 
 Pass it as the ``trees`` of ``lightcuts_tile`` and ``coherent_tile``: the tiles share it,
-read-only, on any thread. It holds its own copy of what it needs from the trees and VPLs.)doc")
+read-only, on any thread. It holds its own copy of what it needs from the trees and VPLs, so
+a tile takes it only with those VPLs: the same arrays (not changed since), or equal ones.)doc")
         .def_property_readonly("vpls", [](const PyForest& f) { return f.vpls; })
         .def_property_readonly("nodes", [](const PyForest& f) { return f.forest->size(); })
         .def_property_readonly("memory_bytes", [](const PyForest& f) { return f.forest->memory_bytes(); });
