@@ -267,8 +267,8 @@ bool sums_children(const Tree& t, std::size_t k) {
 // What the bounds rely on, as light_tree.py builds it: each VPL in one leaf of one tree
 // (`seen` is shared by a forest's trees), with its own intensity, inside the leaf's box and,
 // for an oriented VPL, with its normal in the leaf's cone; every box and cone inside its
-// parent's, and every intensity its children's sum. (A VPL's position is its unit direction for a directional one.) Else a bound
-// could be below the light it bounds.
+// parent's, and every intensity its children's sum. (A VPL's position is its unit direction
+// for a directional one.) Else a bound could be below the light it bounds.
 void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name, std::vector<uint8_t>& seen) {
     const auto node = [&name](std::size_t k) { return name + ": node " + std::to_string(k); };
     const auto inside = [&t](std::size_t outer, const float* lo, const float* hi) {
