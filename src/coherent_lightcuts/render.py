@@ -86,9 +86,9 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     # The tracer first: indirect VPLs are traced through it, and its build is the render's
     # (the VPLs' generation is not: as loading, it is outside the times).
     reused, extra = {}, {}
-    t_start = time.perf_counter()
+    t_tracer = time.perf_counter()
     tracer, reused["tracer"] = scene._tracer()
-    extra["time_tracer_build_s"] = tracer_s = time.perf_counter() - t_start
+    extra["time_tracer_build_s"] = tracer_s = time.perf_counter() - t_tracer
     vpls = scene.vpls(seed=settings.seed)
 
     t_start = time.perf_counter()
