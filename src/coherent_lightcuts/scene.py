@@ -281,7 +281,8 @@ def check_render_settings(**values) -> None:
         ok = ok and (integer or _finite(value)) and value >= lo and (hi is None or value <= hi)
         if not ok:
             kind = "an integer" if integer else "a finite number"
-            limit = f">= {lo}" if hi is None else f"in [{lo}, {hi:.8g}]"  # (float32's largest: 3.4028235e+38)
+            shown = hi if hi is None or isinstance(hi, int) else f"{hi:.8g}"  # (float32's largest: 3.4028235e+38)
+            limit = f">= {lo}" if hi is None else f"in [{lo}, {shown}]"
             raise ValueError(f"{name} must be {kind} {limit}, got {value!r}")
 
 
