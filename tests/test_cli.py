@@ -349,12 +349,10 @@ BAD_CASES = {
     "--png and --stats one file": (["render", GOOD, "--out", OUT, "--png", "a.png", "--stats", "a.png"],
                                    ["--png", "--stats", "a.png"]),
     "--out and --png one file": (["render", GOOD, "--out", OUT, "--png", f"./{OUT}"], ["--out", "--png", OUT]),
-    "--width 0": (["render", GOOD, "--out", OUT, "--width", "0"], ["width", "0"]),
     "--height -3": (["render", GOOD, "--out", OUT, "--height", "-3"], ["height", "-3"]),
     "--width abc": (["render", GOOD, "--out", OUT, "--width", "abc"], ["--width", "abc"]),
     "--workers 0": (["render", GOOD, "--out", OUT, "--workers", "0"], ["workers", "0"]),
     "--seed -1": (["render", GOOD, "--out", OUT, "--seed", "-1"], ["seed", "-1"]),
-    "--error -1": (["render", GOOD, "--out", OUT, "--error", "-1"], ["error", "-1"]),
     "--exposure nan": (["render", GOOD, "--out", OUT, "--png", "a.png", "--exposure", "nan"], ["--exposure", "nan"]),
     "--exposure 1e6": (["render", GOOD, "--out", OUT, "--png", "a.png", "--exposure", "1e6"],
                        ["--exposure", "1000000.0"]),
@@ -373,6 +371,16 @@ BAD_CASES = {
     "--exposure without --png": (["render", GOOD, "--out", OUT, "--exposure", "1"], ["--exposure", "--png"]),
     "maps: --out a file": (["maps", GOOD, "--out", GOOD], ["--out", GOOD, "is a file"]),  # was "[Errno 17] File exists"
 }
+
+
+def test_bad_cases_are_named_once():
+    """A name given twice in BAD_CASES replaces its first case unseen (two did: review 18c)."""
+    import ast
+
+    table = next(node.value for node in ast.parse(Path(__file__).read_text(encoding="utf-8")).body
+                 if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "BAD_CASES")
+    names = [ast.literal_eval(key) for key in table.keys]
+    assert len(names) == len(set(names)), sorted({n for n in names if names.count(n) > 1})
 
 
 @pytest.mark.parametrize("case", list(BAD_CASES))
