@@ -279,6 +279,13 @@ def test_a_sensor_obeys_the_cameras_rules(tmp_path):
     assert f":{line_of(text, '<sensor')}:" in str(e.value)
 
 
+def test_a_sensor_at_the_coordinate_limit_loads(tmp_path):
+    """Its look_at (position + forward, made by the reader) lies a metre beyond: the rules
+    check the position, where the rays start (review 18c)."""
+    text = xml(_sensor(40, "x", 8, 8, '<lookat origin="1e12, 0, 0" target="2e12, 0, 0" up="0, 0, 1"/>') + LIGHT + RECT)
+    assert load_scene(write(tmp_path, text)).camera.position[0] == 1e12
+
+
 # ----------------------------------------------------------------------------- transforms and shapes
 def _placed(tmp_path, transform: str, shape: str = "cube", extra: str = ""):
     body = f'<shape type="{shape}"><transform name="to_world">{transform}</transform>{extra}</shape>'
@@ -399,6 +406,14 @@ def test_a_spectrum_outside_the_visible_range_is_an_error(tmp_path, value, words
     body = f'<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" value="{value}"/></bsdf></shape>'
     with pytest.raises(SceneError, match=rf':\d+: <spectrum name="reflectance">: .*{words}'):
         load(tmp_path, body)
+
+
+@pytest.mark.parametrize("value", ["830:0.5, 900:0.5", "300:0.5, 360:0.5"])
+def test_a_spectrum_touching_the_visible_range_at_an_end_loads(tmp_path, value):
+    """The range is closed, as the grid it is integrated on: the first version of the check
+    above refused these, which had loaded (review 18c)."""
+    body = f'<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" value="{value}"/></bsdf></shape>'
+    assert load(tmp_path, body).materials[0].diffuse.max() > 0
 
 
 def test_spectrum_files_are_found_beside_the_scene_and_in_path_folders(tmp_path):

@@ -225,6 +225,17 @@ def test_a_bad_core_choice_is_one_line_and_status_2_on_the_command_line(command)
                                                   "one of baseline, x86-64-v3 (or unset: the best this CPU runs)\n"), run
 
 
+def test_a_bad_core_choice_in_another_programs_import_stays_an_exception(tmp_path):
+    """Only the command line turns it into one line and status 2: another package run with
+    -m that imports this one gets the exception (review 18c)."""
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "__init__.py").write_text("import coherent_lightcuts\n")
+    (tmp_path / "other" / "__main__.py").write_text("")
+    run = subprocess.run([sys.executable, "-m", "other"], cwd=tmp_path, capture_output=True, text=True,
+                         env=dict(os.environ, COHERENT_LIGHTCUTS_CORE="avx2"))
+    assert run.returncode == 1 and "CoreChoiceError" in run.stderr, run
+
+
 def test_a_package_without_the_x86_64_v3_build_loads_the_baseline(portable_package):
     """The portable package has one build (as a non-x86 wheel has): with nothing asked,
     it loads that one; asked for x86-64-v3 on a CPU that runs it, it says what is missing."""

@@ -158,8 +158,8 @@ def test_a_benchmarks_fresh_scene_leaves_each_render_its_own_bvh(tmp_path):
 
 def test_a_first_render_with_indirect_vpls_builds_and_times_the_tracer(tmp_path):
     """Indirect VPLs are traced through the scene's tracer: generated first, they built it, and
-    the first render said it was reused, its build (0.2 s of cornell's) in neither
-    time_tracer_build_s nor time_total_s (review 18b)."""
+    the first render said it was reused, its build in neither time_tracer_build_s nor
+    time_total_s (review 18b)."""
     path = tmp_path / "scene.toml"
     path.write_text(SCENE + "\n[render]\nindirect_vpls = 40\n")
     scene = load_scene(path)

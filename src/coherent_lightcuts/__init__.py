@@ -9,17 +9,19 @@
 
 from __future__ import annotations
 
-import os
 import sys
+from pathlib import Path
 
 from .errors import CoreChoiceError
 
 try:
     from . import _core  # noqa: F401  (the compiled module: fail early and clearly)
 except CoreChoiceError as e:  # its message says which setting to change
-    # The command line (its script, or `python -m` finding it) imports the package before its
-    # main can catch this: there, one line and status 2, as its other errors.
-    if os.path.basename(sys.argv[0]) == "coherent-lightcuts" or sys.argv[0] == "-m":
+    # The command line (its script, or `python -m coherent_lightcuts`) imports the package
+    # before its main can catch this: there, one line and status 2, as its other errors.
+    # (While `-m` looks for its module, sys.argv[0] is "-m".)
+    module = sys.orig_argv[sys.orig_argv.index("-m") + 1] if sys.argv[0] == "-m" else ""
+    if Path(sys.argv[0]).stem == "coherent-lightcuts" or module.partition(".")[0] == "coherent_lightcuts":
         sys.stderr.write(f"coherent-lightcuts: error: {e}\n")
         raise SystemExit(2) from None
     raise

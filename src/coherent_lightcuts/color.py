@@ -81,7 +81,7 @@ def _spectral_distribution(wavelengths_nm, values, name: str):
         raise ValueError(f"{name}: wavelengths_nm must increase")
     if not wl[0] > 0:
         raise ValueError(f"{name}: wavelengths_nm must be positive, got {wl[0]:g}")
-    if not (np.isfinite(wl[-1]) and wl[0] < VISIBLE_NM[1] and wl[-1] > VISIBLE_NM[0]):
+    if not (np.isfinite(wl[-1]) and wl[0] <= VISIBLE_NM[1] and wl[-1] >= VISIBLE_NM[0]):  # (a closed range, as the grid)
         # (all of it outside, it would be black: most likely µm or m for nm)
         raise ValueError(f"{name}: wavelengths_nm span [{wl[0]:g}, {wl[-1]:g}] nm, none of it within the "
                          f"{VISIBLE_NM[0]:g}–{VISIBLE_NM[1]:g} nm the colour matching functions cover (nanometres?)")

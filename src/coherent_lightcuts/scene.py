@@ -93,7 +93,7 @@ class Camera:
             shown = value.tolist() if isinstance(value, np.ndarray) else value
             if vectors[name].shape != (3,) or not np.all(np.isfinite(vectors[name])):
                 return name, f"must be 3 finite numbers, got {shown!r}"
-            if name != "up" and np.abs(vectors[name]).max() > tolerances.MAX_COORDINATE:
+            if name == "position" and np.abs(vectors[name]).max() > tolerances.MAX_COORDINATE:  # (the rays' origin)
                 return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
         forward = vectors["look_at"] - vectors["position"]
         if np.linalg.norm(forward) < tolerances.ZERO_LENGTH:
