@@ -441,6 +441,24 @@ py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& b
     return out;
 }
 
+// An integer argument held in int32 (the core's cut sizes and block sides): a TypeError or a
+// ValueError naming it, where pybind11's own conversion would print the whole signature.
+int32_t int32_arg(const py::object& value, const char* name, int32_t lo) {
+    if (py::isinstance<py::bool_>(value) || !PyIndex_Check(value.ptr()))  // (Python and NumPy integers)
+        throw py::type_error(std::string(name) + " must be an integer, got " +
+                             py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " +
+                             py::repr(value).cast<std::string>());
+    const py::int_ v = py::reinterpret_steal<py::int_>(PyNumber_Index(value.ptr()));
+    if (!v) throw py::error_already_set();
+    int overflow = 0;
+    const long long x = PyLong_AsLongLongAndOverflow(v.ptr(), &overflow);
+    if (overflow == 0 && x >= lo && x <= INT32_MAX) return static_cast<int32_t>(x);
+    const std::string got = py::repr(v).cast<std::string>();
+    if (overflow < 0 || (overflow == 0 && x < lo))
+        throw std::invalid_argument(std::string(name) + " must be >= " + std::to_string(lo) + ", got " + got);
+    throw std::invalid_argument(std::string(name) + " must be <= " + std::to_string(INT32_MAX) + " (int32), got " + got);
+}
+
 CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_view, float min_distance2,
                      float ray_offset, const py::array& luminance) {
     if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
@@ -844,12 +862,14 @@ TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
 }
 
 std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights,
-                                                           py::object trees, float error, float floor, int32_t max_cut,
-                                                           float min_cos_view, float min_distance2, float ray_offset,
-                                                           py::array luminance, bool track_refinements) {
+                                                           py::object trees, float error, float floor,
+                                                           const py::object& max_cut, float min_cos_view,
+                                                           float min_distance2, float ray_offset, py::array luminance,
+                                                           bool track_refinements) {
+    const int32_t cut = int32_arg(max_cut, "max_cut", 1);
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
-    const CutParams params = cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance);
+    const CutParams params = cut_params(error, floor, cut, min_cos_view, min_distance2, ray_offset, luminance);
     auto engine = std::make_unique<LightcutsTile>(in.g, in.m, std::move(forest), params);
     if (track_refinements) engine->track_refinements();
     return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights},
@@ -858,10 +878,14 @@ std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::
 
 std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y,
                                                          py::dict mats, py::dict lights, py::object trees, float error,
-                                                         float floor, int32_t max_cut, int32_t block,
-                                                         int32_t min_points, float min_cos_view, float min_distance2,
-                                                         float ray_offset, py::array luminance, bool cubemaps,
-                                                         int32_t min_block) {
+                                                         float floor, const py::object& max_cut_arg,
+                                                         const py::object& block_arg, const py::object& min_points_arg,
+                                                         float min_cos_view, float min_distance2, float ray_offset,
+                                                         py::array luminance, bool cubemaps,
+                                                         const py::object& min_block_arg) {
+    const int32_t max_cut = int32_arg(max_cut_arg, "max_cut", 1), block = int32_arg(block_arg, "block", 1);
+    const int32_t min_points = int32_arg(min_points_arg, "min_points", 1);
+    const int32_t min_block = int32_arg(min_block_arg, "min_block", 1);
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
     py::dict px;
@@ -871,9 +895,6 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
     const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
     const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
     check_pixels(x, y, n);
-    if (block < 1) throw std::invalid_argument("block must be >= 1");
-    if (min_points < 1) throw std::invalid_argument("min_points must be >= 1");
-    if (min_block < 1) throw std::invalid_argument("min_block must be >= 1");
     auto engine = std::make_unique<CoherentTile>(
         in.g, x, y, in.m, std::move(forest),
         cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,

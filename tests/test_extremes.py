@@ -1319,6 +1319,27 @@ def test_a_vpl_in_two_trees_is_refused(engine):
         make_tile(engine, points, materials, vpls, [*trees, trees[0]], px, py)
 
 
+@pytest.mark.parametrize("name, value, error, words", [
+    ("max_cut", 2**31, ValueError, "max_cut must be <= 2147483647 (int32), got 2147483648"),
+    ("max_cut", 2**70, ValueError, "max_cut must be <= 2147483647 (int32), got 1180591620717411303424"),
+    ("max_cut", -2**70, ValueError, "max_cut must be >= 1, got -1180591620717411303424"),
+    ("max_cut", 1.5, TypeError, "max_cut must be an integer, got float 1.5"),
+    ("max_cut", True, TypeError, "max_cut must be an integer, got bool True"),
+    ("block", 2**31, ValueError, "block must be <= 2147483647 (int32), got 2147483648"),
+    ("min_points", 0, ValueError, "min_points must be >= 1, got 0"),
+    ("min_block", "4", TypeError, "min_block must be an integer, got str '4'"),
+])
+def test_the_cores_integer_arguments_are_checked_by_name(name, value, error, words):
+    """pybind11's own conversion refused these with the whole signature, naming no argument
+    (review 18a); NumPy integers are integers."""
+    points, materials, vpls, trees, px, py = core_setup()
+    engine = "lightcuts" if name == "max_cut" and isinstance(value, float) else "coherent"
+    with pytest.raises(error, match=f"^{re.escape(words)}$"):
+        make_tile(engine, points, materials, vpls, trees, px, py, **{name: value})
+    run_tile(make_tile("lightcuts", points, materials, vpls, trees, max_cut=np.int64(5)))
+    run_tile(make_tile("coherent", points, materials, vpls, trees, px, py, block=np.int32(2), min_block=np.uint8(1)))
+
+
 @pytest.mark.parametrize("engine", CUT_METHODS)
 def test_luminance_weights_all_zero_are_refused(engine):
     """Every error bound is 0 under them: each cut stopped at its roots (review 18a)."""
