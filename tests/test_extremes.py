@@ -838,7 +838,7 @@ def test_begin_twice_starts_afresh(engine):
 @pytest.mark.parametrize("name", ["block", "min_points", "min_block"])
 def test_the_cores_block_sizes_below_1_are_value_errors(name):
     points, materials, vpls, trees, px, py = core_setup()
-    with pytest.raises(ValueError, match=rf"^{name} must be >= 1$"):
+    with pytest.raises(ValueError, match=rf"^{name} must be >= 1, got 0$"):
         make_tile("coherent", points, materials, vpls, trees, px, py, **{"block": 2, "min_points": 2, name: 0})
 
 
