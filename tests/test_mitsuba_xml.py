@@ -17,6 +17,7 @@ import pytest
 from coherent_lightcuts import SceneError, SceneWarning, color, data, load_scene, render
 from coherent_lightcuts import mitsuba_xml
 from coherent_lightcuts.scene import MAX_VPLS
+from pipe_reads import load_beside
 
 CBOX = "cornell-box/mitsuba-cbox"
 
@@ -961,21 +962,13 @@ def test_command_line_defines_and_vpls(tmp_path, capsys):
 
 @pytest.mark.parametrize("kind", ["include", "spectrum"])
 def test_an_include_or_spectrum_file_that_is_a_pipe_is_refused(tmp_path, kind):
-    """Reading a pipe nobody writes to would hang (were it read, the test opens it for writing,
-    which ends the read, and fails)."""
+    """Reading a pipe nobody writes to would hang (tests/pipe_reads.py: were it read, the test
+    fails rather than hangs)."""
     import os
-    import threading
 
     os.mkfifo(tmp_path / "pipe")
     body = ('<include filename="pipe"/>' if kind == "include" else
             '<shape type="rectangle"><bsdf type="diffuse"><spectrum name="reflectance" filename="pipe"/></bsdf></shape>')
     path = write(tmp_path, xml(SENSOR + LIGHT + RECT + body))
-    raised = []
-    thread = threading.Thread(target=lambda: raised.append(pytest.raises(SceneError, load_scene, path)), daemon=True)
-    thread.start()
-    thread.join(30)
-    if thread.is_alive():
-        os.close(os.open(tmp_path / "pipe", os.O_WRONLY))
-        thread.join()
-        pytest.fail("the reader read the pipe")
-    assert raised and "pipe: not a regular file" in str(raised[0].value)
+    error = load_beside(tmp_path / "pipe", lambda: load_scene(path))
+    assert isinstance(error, SceneError) and "pipe: not a regular file" in str(error), error

@@ -15,6 +15,7 @@ from coherent_lightcuts import data as data_module
 from coherent_lightcuts import scene as scene_module
 from coherent_lightcuts.errors import SceneError
 from coherent_lightcuts.scene import load_scene
+from pipe_reads import load_beside
 
 # ----------------------------------------------------------------------------- a good scene
 CAMERA = """[camera]
@@ -1005,69 +1006,32 @@ def test_mtl_values_that_are_not_finite_name_the_material(tmp_path, key, line):
 @pytest.mark.parametrize("kind", ["fifo", "device", "folder"])
 def test_a_mesh_file_that_is_no_regular_file_is_refused_at_once(tmp_path, kind):
     """A pipe nobody writes to made the load hang forever, and /dev/zero read until memory ran
-    out. (The load runs in a thread: were the pipe read again, the test would open it for
-    writing, which ends the read, and fail rather than hang.)"""
-    import threading
-
+    out (tests/pipe_reads.py: were the pipe read, the test fails rather than hangs)."""
     name = {"fifo": "mesh.obj", "device": "/dev/null", "folder": "mesh.obj"}[kind]
     if kind == "fifo":
         os.mkfifo(tmp_path / "mesh.obj")
     elif kind == "folder":
         (tmp_path / "mesh.obj").mkdir()
-    raised = []
-
-    def run():
-        try:
-            load(tmp_path, scene_text(meshes=mesh_file(name, 'material = "white"')))
-        except SceneError as e:
-            raised.append(e)
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    thread.join(30)
-    if thread.is_alive():
-        os.close(os.open(tmp_path / "mesh.obj", os.O_WRONLY))  # the reader gets its end of file
-        thread.join()
-        pytest.fail("the load read the pipe")
-    assert raised and re.search(r"meshes\[0\]\.file.*is not a regular file", str(raised[0])), raised
+    error = load_beside(tmp_path / "mesh.obj", lambda: load(tmp_path, scene_text(meshes=mesh_file(name, 'material = "white"'))))
+    assert isinstance(error, SceneError) and re.search(r"meshes\[0\]\.file.*is not a regular file", str(error)), error
 
 
 @pytest.mark.parametrize("pipe", ["two.mtl", "tex.png"])
 def test_an_obj_whose_mtl_library_or_texture_is_a_pipe_loads_at_once(tmp_path, pipe):
     """The mesh file was checked, not the files trimesh reads beside it: an MTL library or a
     texture (map_Kd, never used here) that is a pipe hung the load. The library is refused,
-    naming it; the texture is skipped, as a missing one is, and the materials still load.
-    (In a thread: were the pipe read, the test opens it for writing, which ends each read.)"""
-    import threading
-
+    naming it; the texture is skipped, as a missing one is, and the materials still load
+    (tests/pipe_reads.py: were the pipe read, the test fails rather than hangs)."""
     (tmp_path / "two.obj").write_text(OBJ)
     if pipe == "tex.png":
         (tmp_path / "two.mtl").write_text(MTL.replace("Ns 50", "Ns 50\nmap_Kd tex.png"))
     os.mkfifo(tmp_path / pipe)
-    outcome = []
-
-    def run():
-        try:
-            outcome.append(load(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj"))))
-        except SceneError as e:
-            outcome.append(e)
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    thread.join(30)
-    if thread.is_alive():
-        while thread.is_alive():  # (each read of it ends; it may be read more than once)
-            try:
-                os.close(os.open(tmp_path / pipe, os.O_WRONLY | os.O_NONBLOCK))
-            except OSError:  # no reader at this instant
-                pass
-            thread.join(0.05)
-        pytest.fail(f"the load read the pipe {pipe}")
+    outcome = load_beside(tmp_path / pipe, lambda: load(tmp_path, scene_text(materials="", meshes=mesh_file("two.obj"))))
     if pipe == "two.mtl":
-        assert isinstance(outcome[0], SceneError), outcome
-        assert re.search(r"meshes\[0\]\.file.*two\.obj: its MTL library .*two\.mtl is not a regular file", str(outcome[0]))
+        assert isinstance(outcome, SceneError), outcome
+        assert re.search(r"meshes\[0\]\.file.*two\.obj: its MTL library .*two\.mtl is not a regular file", str(outcome))
     else:
-        assert sorted(m.name for m in outcome[0].materials) == ["glossy", "red"], outcome
+        assert sorted(m.name for m in outcome.materials) == ["glossy", "red"], outcome
 
 
 @pytest.mark.parametrize("table, key, value", [("lights", "position", "[0, 0, 1%s]"), ("lights", "intensity", "1%s"),
