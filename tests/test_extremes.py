@@ -527,6 +527,21 @@ def test_scene_files_and_code_share_the_camera_rules(tmp_path, field, value, wor
         render(dataclasses.replace(base, camera=changed), "brute", workers=1)
 
 
+@pytest.mark.parametrize("distance", [1e160, 1e300, 1.7e308])
+def test_a_camera_looking_at_a_far_point_sees_what_it_sees_looking_at_a_near_one(tmp_path, distance):
+    """Only the direction to look_at counts, and no rule bounds its distance. Beyond ~1e154 m
+    the norm of position → look_at overflowed: the rays were NaN and the image black."""
+    lights = FLOOR + point((0.0, 0.0, 1.5), 1.0)
+    near = scene_of(tmp_path, camera(look_at=(0, 0, 0)) + lights, "near")  # from (0, -3, 2): along (0, 3, -2)
+    far = scene_of(tmp_path, camera(look_at=(0, distance, -distance / 3 * 2)) + lights, "far")
+    (o1, d1), (o2, d2) = near.camera.rays(), far.camera.rays()
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_allclose(d2, d1, rtol=0, atol=1e-15)
+    lit = render(far, "brute", workers=1).image
+    np.testing.assert_allclose(lit, render(near, "brute", workers=1).image, rtol=1e-6)
+    assert lit.max() > 0
+
+
 @pytest.mark.parametrize("name, value", [("error", -1), ("block", 16.0), ("max_cut", 0), ("min_block", 2**31),
                                          ("seed", -1), ("indirect_vpls", -5), ("indirect_vpls", 2.5),
                                          ("min_distance", float("nan"))])

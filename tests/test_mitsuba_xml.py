@@ -510,6 +510,19 @@ def test_point_and_directional_emitters(tmp_path):
     assert scene.directional_lights[0].irradiance.tolist() == [4] * 3
 
 
+def test_directions_of_any_magnitude(tmp_path):
+    """A lookat target or a direction beyond ~1e154 overflowed the norm's squares: the lookat
+    was refused as "target equals origin", the directional light pointed nowhere."""
+    body = """
+    <sensor type="perspective"><transform name="to_world">
+        <lookat origin="0, 0, 0" target="0, 0, 1e200" up="0, 1, 0"/></transform></sensor>
+    <emitter type="directional"><vector name="direction" x="0" y="-1e200" z="0"/></emitter>
+    """
+    scene = load(tmp_path, body)
+    assert scene.directional_lights[0].direction.tolist() == [0, 1, 0]
+    np.testing.assert_array_equal(scene.camera.look_at - scene.camera.position, [0, 0, 1])
+
+
 def test_area_vpls_are_shared_by_power(tmp_path):
     body = """
     <shape type="rectangle"><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>

@@ -604,17 +604,15 @@ def rotation(axis: np.ndarray, degrees: float) -> np.ndarray:
 def look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray, el: _Element | None = None) -> np.ndarray:
     """(4, 4) camera-to-world of Mitsuba's ``lookat``: columns left = up × dir, up' = dir ×
     left, dir, origin (so image x, which grows toward −left, is along dir × up)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        direction = (target - origin) / np.linalg.norm(target - origin)
-        if not np.any(up):  # Mitsuba makes one up: coordinate_system(dir)
-            up = _frame(direction)[0]
-        left = np.cross(up, direction)
-        left /= np.linalg.norm(left)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, np.cross(direction, left), direction, origin
-    if not np.all(np.isfinite(m)):
+    direction = shapes.unit(target - origin)
+    if not np.any(up):  # Mitsuba makes one up: coordinate_system(dir)
+        up = _frame(direction)[0]
+    left = shapes.unit(np.cross(up, direction))
+    if not (np.any(direction) and np.any(left)):
         raise (el.error("invalid lookat: target equals origin, or up is along the view")
                if el else SceneError("invalid lookat"))
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, np.cross(direction, left), direction, origin
     return m
 
 
@@ -1132,9 +1130,9 @@ class _Builder:
             if direction is not None and m is not None:
                 raise obj.error("give direction or to_world, not both")
             direction = m[:3, 2] if m is not None else (np.array([0.0, 0.0, 1.0]) if direction is None else direction)
-            if not np.linalg.norm(direction) > tolerances.ZERO_LENGTH:
+            if not np.abs(direction).max() >= tolerances.ZERO_LENGTH:
                 raise obj.error("the direction must not be zero")
-            toward = -direction / np.linalg.norm(direction)  # Mitsuba's points along propagation
+            toward = -shapes.unit(direction)  # Mitsuba's points along propagation
             self.lights["directional"].append(DirectionalLight(toward, self._colour(obj, "irradiance", 1.0, "emission")))
         elif kind in ("envmap", "constant"):
             self.lights["envmap"].append(self._environment(obj))

@@ -21,7 +21,7 @@ from . import tolerances
 from .data import builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
 from .derived import DerivedCache
 from .errors import SceneError
-from .shapes import row_times
+from .shapes import row_times, unit
 
 METHODS = ("brute", "lightcuts", "coherent")
 
@@ -96,12 +96,9 @@ class Camera:
             if name == "position" and np.abs(vectors[name]).max() > tolerances.MAX_COORDINATE:  # (the rays' origin)
                 return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
         forward = vectors["look_at"] - vectors["position"]
-        if np.linalg.norm(forward) < tolerances.ZERO_LENGTH:
+        if not np.abs(forward).max() >= tolerances.ZERO_LENGTH:  # (no norm: its squares may overflow)
             return "look_at", "must differ from position"
-        up = vectors["up"]
-        scale = np.abs(up).max()  # (any length: its squares must not overflow)
-        if not (scale > 0 and np.linalg.norm(np.cross(forward, up / scale))
-                >= tolerances.ZERO_LENGTH * np.linalg.norm(forward) * np.linalg.norm(up / scale)):
+        if not np.linalg.norm(np.cross(unit(forward), unit(vectors["up"]))) >= tolerances.ZERO_LENGTH:
             return "up", "must not be zero or parallel to the viewing direction"
         return None
 
@@ -118,10 +115,8 @@ class Camera:
                               f"({BYTES_PER_PIXEL} B each), more than this machine's {have / 2**30:,.0f} GiB")
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        forward = self.look_at - self.position
-        forward = forward / np.linalg.norm(forward)
-        right = np.cross(forward, self.up)
-        right /= np.linalg.norm(right)
+        forward = unit(self.look_at - self.position)
+        right = unit(np.cross(forward, self.up))
         return forward, right, np.cross(right, forward)
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Triangle meshes of the scene-file primitives, and the placement transform.
+"""Triangle meshes of the scene-file primitives, the placement transform, and unit vectors.
 
 Every function returns ``(vertices (v, 3) float64, faces (f, 3) int64)``. Faces wind
 counter-clockwise seen from the side their normal points to (right-hand rule).
@@ -43,6 +43,19 @@ def sphere(center: np.ndarray, radius: float, subdivisions: int = 3) -> tuple[np
 
     mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
     return np.asarray(mesh.vertices) + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
+
+
+def unit(v) -> np.ndarray:
+    """The finite 3-vector ``v`` at unit length, zero if it is zero. Beyond ~1e150 (or below
+    ~1e-150) the norm's squares overflow (or underflow), where ``v / |v|`` would be zero or
+    NaN, so such a ``v`` is scaled by its largest component first."""
+    v = np.asarray(v, dtype=np.float64)
+    largest = np.abs(v).max()
+    if not largest > 0:
+        return np.zeros(3)
+    if not 1e-150 < largest < 1e150:
+        v = v / largest
+    return v / np.linalg.norm(v)
 
 
 def rotation_matrix(rotate_deg) -> np.ndarray:

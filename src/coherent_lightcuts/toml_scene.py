@@ -133,11 +133,9 @@ class _Table:
         d = self.vector(key, default, required=required)
         if d is None:
             return None
-        m = np.abs(d).max()  # |d| lies in [m, √3 m]: no norm of a huge d is needed
-        if m < tolerances.ZERO_LENGTH and np.linalg.norm(d) < tolerances.ZERO_LENGTH:
+        if not np.abs(d).max() >= tolerances.ZERO_LENGTH:
             raise self.error(key, "must be non-zero")
-        d = d / m
-        return d / np.linalg.norm(d)
+        return shapes.unit(d)
 
     def _array(self, key: str, value, shape) -> np.ndarray:
         if not isinstance(value, list) or not _all_numbers(value):
@@ -235,8 +233,8 @@ class _SceneBuilder:
     def _camera(self, t: _Table) -> Camera:
         up = t.vector("up", [0.0, 1.0, 0.0])
         cam = Camera(
-            position=t.vector("position", required=True, point=True),
-            look_at=t.vector("look_at", required=True, point=True),
+            position=t.vector("position", required=True),  # (bounded by the camera rules below)
+            look_at=t.vector("look_at", required=True),
             up=up / np.abs(up).max() if np.any(up) else up,  # any length (its squares must not overflow)
             fov_deg=float(t.number("fov_deg", 40.0)),
             width=t.number("width", 640, integer=True),
