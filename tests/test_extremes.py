@@ -52,7 +52,7 @@ import coherent_lightcuts
 from coherent_lightcuts import SceneError, _core, color, load_scene, render, tolerances
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
-from coherent_lightcuts.scene import RenderSettings
+from coherent_lightcuts.scene import Camera, RenderSettings
 from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 from core_tiles import LUMINANCE, make_tile, run_tile
@@ -540,6 +540,16 @@ def test_a_camera_looking_at_a_far_point_sees_what_it_sees_looking_at_a_near_one
     lit = render(far, "brute", workers=1).image
     np.testing.assert_allclose(lit, render(near, "brute", workers=1).image, rtol=1e-6)
     assert lit.max() > 0
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e200, 1.7e308])
+def test_a_cameras_up_may_have_any_length(scale):
+    """The rules take an up of any finite length; one beyond ~1e154 made NaN rays (its cross
+    product with the view overflowed)."""
+    cam = Camera(np.array([0.0, -3, 2]), np.zeros(3), np.array([0.0, 1, 1]), 50.0, 8, 6)
+    scaled = dataclasses.replace(cam, up=cam.up * scale)
+    assert scaled.problem() is None
+    np.testing.assert_allclose(scaled.rays()[1], cam.rays()[1], rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("name, value", [("error", -1), ("block", 16.0), ("max_cut", 0), ("min_block", 2**31),

@@ -116,7 +116,8 @@ class Camera:
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         forward = unit(self.look_at - self.position)
-        right = unit(np.cross(forward, self.up))
+        up = self.up if np.abs(self.up).max() < 1e150 else unit(self.up)  # (the cross product must not overflow)
+        right = unit(np.cross(forward, up))
         return forward, right, np.cross(right, forward)
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
