@@ -26,9 +26,11 @@ struct ByError {
 };
 constexpr ByError by_error{};
 
-// As in cut.cpp: decisions taken ahead of the answers compare with T at the largest possible
-// estimates, raised by this factor, so that the rounding of the running sums never decides.
-constexpr float kAheadMargin = 1.f + 1e-5f;
+// The block's cone of normals: no axis where the sum of its unit normals is this short, and
+// its cosine lowered by this much (~1e-6 rad at 0), so that float rounding of the axis never
+// excludes a normal (as tolerances.CONE_MARGIN does for the VPLs' cones).
+constexpr float kMinNormalSum = 1e-6f;
+constexpr float kNormalConeSlack = 1e-6f;
 
 // The side of a block's quarters (the last row and column may be narrower: side 3 gives 2).
 int64_t quarter_side(int64_t side) { return (side + 1) / 2; }
@@ -138,9 +140,11 @@ void CoherentTile::init_geometry(Block& b) const {
                     {fmax(g.wo.hi.x, wo.x), fmax(g.wo.hi.y, wo.y), fmax(g.wo.hi.z, wo.z)}};
         }
     }
+    // Normals that (nearly) cancel have no axis: the cone is the sphere.
     const float len = length(sum);
-    g.normal_axis = len > 1e-6f ? sum * (1.f / len) : Vec3{0.f, 0.f, 1.f};
-    g.normal_cos = len > 1e-6f ? 1.f : -1.f;
+    const bool axis = len > kMinNormalSum;
+    g.normal_axis = axis ? sum * (1.f / len) : Vec3{0.f, 0.f, 1.f};
+    g.normal_cos = axis ? 1.f : -1.f;
     g.normal = frame(g.normal_axis);
     b.fields.clear();
 #ifdef CLC_SSE2
@@ -153,10 +157,9 @@ void CoherentTile::init_geometry(Block& b) const {
         }
     }
 #endif
-    if (len > 1e-6f)
+    if (axis)
         for (uint32_t i : b.pts) g.normal_cos = fmin(g.normal_cos, dot(g.normal_axis, load3(points_.normal + 3 * i)));
-    // Widen the cone by ~1e-6 rad so float rounding of the axis never excludes a normal.
-    g.normal_cos = g.normal_cos >= 1.f ? 1.f - 1e-6f : g.normal_cos - 1e-6f;
+    g.normal_cos = g.normal_cos >= 1.f ? 1.f - kNormalConeSlack : g.normal_cos - kNormalConeSlack;
     if (g.normal_cos <= 0.f) g.normal_cos = -1.f;
     b.cube.reset();
     // The coherence test's sample: the points nearest the block's corners and centre. The
@@ -290,14 +293,11 @@ float CoherentTile::tight_error(Block& b, const Entry& e, float limit) {
     return error;
 }
 
-// T at the block's smallest estimate (T grows with Y(L)).
-float CoherentTile::threshold_min(const Block& b) const {
-    double y = INFINITY;
-    for (std::size_t k = 0; k < b.pts.size(); ++k) {
-        const double* L = &b.L[3 * k];
-        y = std::min(y, L[0] * params_.luminance.x + L[1] * params_.luminance.y + L[2] * params_.luminance.z);
-    }
-    return params_.error * fmax(0.f, static_cast<float>(y)) + params_.floor;
+// T at the smallest of the block's estimates L (b.L, or b.L_hi ahead of answers): T grows with Y(L).
+float CoherentTile::threshold_min(const Block& b, const std::vector<double>& L) const {
+    float y = INFINITY;
+    for (std::size_t k = 0; k < b.pts.size(); ++k) y = std::min(y, cuts_.luminance(&L[3 * k]));
+    return cuts_.threshold(y);
 }
 
 // Coherence test: does every sampled point need this refinement (its own error > T)?
@@ -388,7 +388,7 @@ void CoherentTile::split(std::vector<Block>& out, Block&& b) {
             const Timed timed(*this, &select_split_.bounds);
             init_geometry(c);
         }
-        const float t_min = threshold_min(c);
+        const float t_min = threshold_min(c, c.L);
         // Room for the quarter's refinements too: a slot a refinement (new_slot), each growth a
         // copy of every estimate so far.
         c.mgv.reserve(2 * b.heap.size() * m);
@@ -434,7 +434,7 @@ void CoherentTile::undefer(Block& b) {
 // cluster is then done for the block; a point above it makes the cluster incoherent as it is.
 bool CoherentTile::coherent_top(Block& b) {
     const Timed timed(*this, &select_split_.bounds);
-    const float t_min = threshold_min(b);
+    const float t_min = threshold_min(b, b.L);
     while (!b.heap.empty() && b.cut < params_.max_cut && b.heap.front().error > t_min &&
            b.deferred.size() <= kMaxDeferred) {
         if (coherent(b, b.heap.front())) return true;
@@ -535,7 +535,6 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const std::size_t n = b.pts.size();
     int64_t* ray = b.ray.data() + b.ray.size() - n;
     float other_max = 0.f;
-    const auto add = [](double* L, Vec3 v) { L[0] += v.x, L[1] += v.y, L[2] += v.z; };
     Shading4 lanes;
     const Receiver* four[4];
     std::size_t k = 0;
@@ -667,14 +666,7 @@ bool CoherentTile::surely_refines(Block& b) {
     const Entry& top = b.heap.front();
     for (const InFlight& r : b.pending)
         if (!cuts_.forest()[r.other].is_leaf() && !by_error(Entry{r.other_hi, r.other, {}, 0}, top)) return false;
-    const std::size_t n = b.pts.size();
-    double y_min = INFINITY;
-    for (std::size_t k = 0; k < n; ++k) {
-        const double* L = &b.L_hi[3 * k];
-        y_min = std::min(y_min, L[0] * params_.luminance.x + L[1] * params_.luminance.y + L[2] * params_.luminance.z);
-    }
-    const float t_min = params_.error * fmax(0.f, static_cast<float>(y_min)) + params_.floor;
-    if (!(top.error > t_min * kAheadMargin)) return false;
+    if (!(top.error > threshold_min(b, b.L_hi) * kAheadMargin)) return false;
     for (uint32_t k : b.samples)
         if (!needs(b, top, k, cuts_.threshold_at(&b.L_hi[3 * k]) * kAheadMargin)) return false;
     return true;

@@ -165,7 +165,7 @@ private:
     float tight_error(Block& b, const Entry& e, float limit);
     Vec3 block_upper(Block& b, int32_t node);
     void block_uppers(Block& b, int32_t a, int32_t c, Vec3 out[2]);  // of two clusters at once
-    float threshold_min(const Block& b) const;
+    float threshold_min(const Block& b, const std::vector<double>& L) const;
     bool coherent(Block& b, const Entry& e);
     bool coherent_top(Block& b);  // defers clusters until the top one is coherent
     bool needs(Block& b, const Entry& e, uint32_t k, float threshold);

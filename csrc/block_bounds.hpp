@@ -73,7 +73,7 @@ inline float blinn_max(float c, float lo, float hi) {
     if (!(c > 0.f)) return lo == 0.f ? 2.f / (2.f * kPi) : 0.f;
     float e = hi;
     if (c < 1.f) e = fmin(hi, fmax(lo, -1.f / std::log(c) - 2.f));
-    return (e + 2.f) / (2.f * kPi) * std::pow(c, e);
+    return blinn(e, c);
 }
 
 // Unit-vector box of cube-map cell k: face f = k / 36 (+x, -x, +y, -y, +z, -z).

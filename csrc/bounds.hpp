@@ -94,6 +94,11 @@ inline void project(const Box& b, const Frame& f, float lo[3], float hi[3]) {
 #endif
 }
 
+// box_cos_bound widens the projected box by this fraction of the sum of the |extremes| of
+// its projections (bounds.py's PROJECTION_SLACK), so that their float rounding never makes
+// it optimistic.
+constexpr float kProjectionSlack = 1e-6f;
+
 // Boxes whose largest |coordinate| lies outside [kRescaleBelow, kRescaleAbove] are brought
 // to unit scale before box_cos_bound squares their projections (see there).
 constexpr float kRescaleBelow = 1e-15f, kRescaleAbove = 1e15f;
@@ -130,7 +135,7 @@ inline float box_cos_bound(const Box& box, const Frame& f) {
     float lo[3], hi[3];
     project(b, f, lo, hi);
     float xl = lo[0], xh = hi[0], yl = lo[1], yh = hi[1], zl = lo[2], zh = hi[2];
-    const float slack = 1e-6f * (std::fabs(xl) + std::fabs(xh) + std::fabs(yl) + std::fabs(yh) +
+    const float slack = kProjectionSlack * (std::fabs(xl) + std::fabs(xh) + std::fabs(yl) + std::fabs(yh) +
                                  std::fabs(zl) + std::fabs(zh));
     xl -= slack; xh += slack; yl -= slack; yh += slack; zh += slack;
     if (zh >= 0.f) {
@@ -195,7 +200,7 @@ inline bool box_cos_bound4(const BoxLanes& b, Rows&& rows, __m128& out) {
     __m128 xl = l[0], xh = h[0], yl = l[1], yh = h[1], zl = l[2], zh = h[2];
     const __m128 sum = _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_add_ps(abs(xl), abs(xh)), abs(yl)), abs(yh)),
                                              abs(zl)), abs(zh));
-    const __m128 slack = _mm_mul_ps(_mm_set1_ps(1e-6f), sum);
+    const __m128 slack = _mm_mul_ps(_mm_set1_ps(kProjectionSlack), sum);
     xl = _mm_sub_ps(xl, slack), xh = _mm_add_ps(xh, slack);
     yl = _mm_sub_ps(yl, slack), yh = _mm_add_ps(yh, slack);
     zh = _mm_add_ps(zh, slack);
@@ -339,14 +344,6 @@ inline float geometric_bound(const ClusterBounds& c, Vec3 x, const ShadingParams
     return geometric_bound(c, x, sp, cone ? box_cos_bound(away_from(c, x), c.cone) : 1.f);
 }
 
-// Upper bound of the material term M = f_r * cos_i (RGB) over every direction toward
-// the cluster, at a point with shading normal n and view direction wo:
-//   diffuse:  rho_d / pi * cos_ub(n, W)
-//   glossy:   k_s * D_ub / (4 max(n.v, min_cos_view)), F <= 1, G <= 1, with
-//             D_ub = (e + 2) / (2 pi) * cos_ub(n, H)^e and H = box of (w + wo), w in the
-//             box of unit directions toward the cluster (Walter's half-angle bound),
-//             widened by kUnitSlack.
-// Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
 // The box of (unnormalised) directions from x toward the cluster.
 inline Box toward_from(const ClusterBounds& c, Vec3 x) {
     return c.kind == kDirectional ? c.box : translate(c.box, x * -1.f);
@@ -393,6 +390,14 @@ inline void frame_rows(const Frame& n, const Frame& a, const Frame& b, int j, __
 }
 #endif
 
+// Upper bound of the material term M = f_r * cos_i (RGB) over every direction toward
+// the cluster, at a point with shading normal n and view direction wo:
+//   diffuse:  rho_d / pi * cos_ub(n, W)
+//   glossy:   k_s * D_ub / (4 max(n.v, min_cos_view)), F <= 1, G <= 1, with
+//             D_ub = (e + 2) / (2 pi) * cos_ub(n, H)^e and H = box of (w + wo), w in the
+//             box of unit directions toward the cluster (Walter's half-angle bound),
+//             widened by kUnitSlack.
+// Zero when no direction toward the cluster is above the surface (cos_ub <= 0).
 // `n`: the shading normal's frame; `nv` = max(n.wo, min_cos_view), as in material_term.
 inline Vec3 material_bound(const Material& mat, const Frame& n, Vec3 wo, float nv, const ClusterBounds& c, Vec3 x) {
     const Box toward = toward_from(c, x);
@@ -415,9 +420,7 @@ inline Vec3 material_bound(const Material& mat, const Frame& n, Vec3 wo, float n
         h.lo = h.lo - Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
         h.hi = h.hi + Vec3{kUnitSlack, kUnitSlack, kUnitSlack};
         const float cos_h = box_cos_bound(h, n);
-        const float e = mat.exponent;
-        const float d_ub = (e + 2.f) / (2.f * kPi) * std::pow(fmax(0.f, cos_h), e);
-        result = result + mat.ks * (d_ub / (4.f * nv));
+        result = result + mat.ks * (blinn(mat.exponent, fmax(0.f, cos_h)) / (4.f * nv));
     }
     return result;
 }

@@ -18,13 +18,6 @@ namespace clc {
 
 namespace {
 
-// Decisions taken ahead of the answers compare the largest error bound with T at the
-// largest possible estimate, raised by this factor: L's running sum is rounded in another
-// order than it will be when the answers are in (double, ~1e-16 relative a term), and T is a
-// float (~6e-8 relative a rounding); 1e-5 covers both with room to spare. Nearer than that,
-// the point waits for its answers and decides on its exact L.
-constexpr float kAheadMargin = 1.f + 1e-5f;
-
 // needs() takes a representative's unoccluded estimate for a lower bound of the cluster's
 // error bound only above the threshold by this factor: the two are rounded in different
 // operations (a few float roundings each, ~1e-7 relative).
@@ -52,11 +45,6 @@ void heap_replace(std::vector<CutEntry>& h, const CutEntry& e) {
 void heap_remove_top(std::vector<CutEntry>& h) { dary_pop<kArity>(h, rank_of); }
 void heap_make(std::vector<CutEntry>& h) { dary_make<kArity>(h, rank_of); }
 
-void add(double* L, Vec3 v) {
-    L[0] += v.x;
-    L[1] += v.y;
-    L[2] += v.z;
-}
 
 void subtract(double* L, Vec3 v) {
     L[0] -= v.x;
@@ -132,10 +120,6 @@ LightcutsTile::LightcutsTile(GatherPoints points, Materials materials, std::shar
     : shared_forest_(std::move(forest)), forest_(*shared_forest_), receivers_(clc::receivers(points, materials, params)),
       params_(params), state_(points.count), settled_bound_(3 * points.count), settled_largest_(points.count),
       roots_(roots) {}
-
-float LightcutsTile::threshold_at(const double L[3]) const {
-    return params_.error * fmax(0.f, luminance(L)) + params_.floor;
-}
 
 bool LightcutsTile::surely_continues(const PointState& st, float top_key, const double L_hi[3]) const {
     return st.cut < params_.max_cut && top_key > threshold_at(L_hi) * kAheadMargin;
@@ -328,18 +312,15 @@ bool lobe_bounds(const Receiver& r, const BoxLanes& boxes, bool positional, cons
     if (!box_cos_bound4(h, rows, cos_h)) [[unlikely]] return false;
     alignas(16) float ch[4];
     _mm_store_ps(ch, cos_h);
-    const float e = r.mat.exponent;
     for (int k = 0; k < 2; ++k) {
         // The power (the lanes' costliest part) only where the bound reads it: not where no
         // direction toward the cluster is above the surface (cluster_upper drops the material
-        // bound) or the receiver is inside the box; pow(1, e) is 1 exactly.
+        // bound) or the receiver is inside the box.
         if (!lit[k] || inside[k]) {
             lobe[k] = 0.f;
             continue;
         }
-        const float c = fmax(0.f, ch[k]);
-        const float d_ub = (e + 2.f) / (2.f * kPi) * (c == 1.f ? 1.f : std::pow(c, e));
-        lobe[k] = d_ub / (4.f * r.nv);
+        lobe[k] = blinn(r.mat.exponent, fmax(0.f, ch[k])) / (4.f * r.nv);
     }
     return true;
 }
@@ -546,7 +527,7 @@ bool LightcutsTile::send(std::size_t i, int32_t node) {
 const ShadowRays& LightcutsTile::begin() {
     const auto t0 = Clock::now();
     rays_->clear();
-    // A fresh start, also when called again: begin() twice used to add the roots twice.
+    // A fresh start, also when called again (each point takes the roots once).
     state_.assign(receivers_.size(), PointState{});
     std::fill(settled_bound_.begin(), settled_bound_.end(), 0.0);
     std::fill(settled_largest_.begin(), settled_largest_.end(), 0.f);

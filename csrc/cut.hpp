@@ -38,9 +38,23 @@ struct CutParams {
     Vec3 luminance;         // weights of Y = w . RGB
 };
 
+// Decisions taken ahead of the answers compare the largest error bound with T at the
+// largest possible estimate, raised by this factor: L's running sum is rounded in another
+// order than it will be when the answers are in (double, ~1e-16 relative a term), and T is a
+// float (~6e-8 relative a rounding); 1e-5 covers both with room to spare. Nearer than that,
+// the point waits for its answers and decides on its exact L.
+constexpr float kAheadMargin = 1.f + 1e-5f;
+
+// An estimate's running sum (double) plus a term.
+inline void add(double* L, Vec3 v) {
+    L[0] += v.x;
+    L[1] += v.y;
+    L[2] += v.z;
+}
+
 // A wave's shadow rays as embreex reads them: origins and directions (n, 3), tfar (n,). The
 // buffers are kept across waves and a ray is appended with one capacity check (seven
-// std::vector push_backs, each with its own, were half the cost of setting up a ray). A
+// std::vector push_backs, each with its own, would be half the cost of setting up a ray). A
 // wave's buffers may be shared with its reader (the binding hands them to NumPy without a
 // copy): a wave that starts while the last one is still held is written into a second set,
 // the one before it, which the reader has let go of by then (or into fresh buffers).
@@ -249,8 +263,7 @@ public:
 
     // The rays of the initial cuts (tree roots).
     const ShadowRays& begin();
-    const ShadowRays& rays() const { return *rays_; }
-    // Consumes the answers to the last wave (one bool a ray, `count` == rays().size(), else
+    // Consumes the answers to the last wave (one bool a ray, `count` its size, else
     // std::invalid_argument and no change) and returns the next wave.
     const ShadowRays& advance(const uint8_t* occluded, std::size_t count);
     // The same, appending the next wave's rays to the current ray buffer (cleared by its
@@ -267,8 +280,8 @@ public:
     // reads from its block's shared cut counts with the block's U_B (RGB) and with the smaller
     // of E and its error under U_B (luminance).
     void errors(double* bound, float* largest) const;
-    // The same point by point over the tile, as errors() was before it read shared cuts view
-    // by view: its reference, for the tests.
+    // The same, point by point over the tile (each point's heap, then what it still reads of
+    // its shared cut): the reference errors() is tested against.
     void errors_point_by_point(double* bound, float* largest) const;
     void cut_size(int32_t* out) const;            // (n,)
     void threshold(float* out) const;             // (n,) T at the final estimate
@@ -303,7 +316,11 @@ public:
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }
-    float threshold_at(const double L[3]) const;
+    // The threshold T = error * Y + floor at an estimate L, or at its luminance Y (of a double
+    // L rounded once to float: the smallest of several Y is the Y of the smallest L).
+    float threshold_at(const double L[3]) const { return threshold(luminance(L)); }
+    float threshold(float y) const { return params_.error * fmax(0.f, y) + params_.floor; }
+    float luminance(const double* c) const;
     const Forest& forest() const { return forest_; }
     const Receiver& receiver(std::size_t i) const { return receivers_[i]; }
     CutCounters& counters_mut() { return counters_; }
@@ -366,7 +383,6 @@ private:
         return st.shared ? st.shared->clusters.size() - st.next : 0;
     }
     float luminance(Vec3 c) const { return dot(c, params_.luminance); }
-    float luminance(const double* c) const;
 
     std::shared_ptr<const Forest> shared_forest_;
     const Forest& forest_;

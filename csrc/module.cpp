@@ -659,31 +659,28 @@ public:
 
     // Fig. 1 and Table II (optimal) data of a Lightcuts tile; see common_refinements.
     py::dict regions(const py::array& pixel_x, const py::array& pixel_y, std::vector<int32_t> sides) const {
+        static_assert(std::is_same_v<Engine, LightcutsTile>, "regions() is bound for Lightcuts tiles only");
         const Use use(*this);
-        if constexpr (std::is_same_v<Engine, LightcutsTile>) {
-            finished("regions()");
-            if (!engine_->tracking())
-                throw std::invalid_argument("regions(): the tile was made without track_refinements=True");
-            py::dict px;
-            px["pixel_x"] = pixel_x;
-            px["pixel_y"] = pixel_y;
-            py::ssize_t n = n_;
-            const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
-            const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
-            check_pixels(x, y, n);
-            for (int32_t side : sides)
-                if (side < 1) throw std::invalid_argument("sides must be >= 1");
-            const auto l = static_cast<py::ssize_t>(sides.size());
-            py::array_t<int32_t> common({n_, l});
-            py::array_t<uint64_t> hash(n_);
-            engine_->common_refinements(x, y, sides, common.mutable_data(), hash.mutable_data());
-            py::dict out;
-            out["common"] = common;
-            out["cut_hash"] = hash;
-            return out;
-        } else {
-            throw std::invalid_argument("regions() is for Lightcuts tiles");
-        }
+        finished("regions()");
+        if (!engine_->tracking())
+            throw std::invalid_argument("regions(): the tile was made without track_refinements=True");
+        py::dict px;
+        px["pixel_x"] = pixel_x;
+        px["pixel_y"] = pixel_y;
+        py::ssize_t n = n_;
+        const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
+        const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
+        check_pixels(x, y, n);
+        for (int32_t side : sides)
+            if (side < 1) throw std::invalid_argument("sides must be >= 1");
+        const auto l = static_cast<py::ssize_t>(sides.size());
+        py::array_t<int32_t> common({n_, l});
+        py::array_t<uint64_t> hash(n_);
+        engine_->common_refinements(x, y, sides, common.mutable_data(), hash.mutable_data());
+        py::dict out;
+        out["common"] = common;
+        out["cut_hash"] = hash;
+        return out;
     }
 
     // (n, levels) cut size of each point when it left its last block of side >= level.

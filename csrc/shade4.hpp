@@ -118,7 +118,7 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
     const __m128 hlen = _mm_sqrt_ps(dot(hv, hv)), hinv = _mm_div_ps(one, hlen);
     const __m128 h[3] = {O::mul(hv[0], hinv), O::mul(hv[1], hinv), O::mul(hv[2], hinv)};
     const __m128 nh = _mm_min_ps(one, _mm_max_ps(zero, dot(n, h)));
-    const __m128 vh = _mm_max_ps(_mm_set1_ps(1e-20f), dot(wo, h));
+    const __m128 vh = _mm_max_ps(_mm_set1_ps(kMinViewHalfCos), dot(wo, h));
     const __m128 nv = lanes([](const Receiver& q) { return q.nv; });
     const __m128 glossy_lanes = _mm_castsi128_ps(_mm_setr_epi32(-r[0]->mat.glossy, -r[1]->mat.glossy,
                                                                 -r[2]->mat.glossy, -r[3]->mat.glossy));
@@ -129,8 +129,7 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
     _mm_store_ps(nh4, nh);
     for (int j = 0; j < 4; ++j) {
         if (!(lobes >> j & 1)) continue;
-        const float e = r[j]->mat.exponent;
-        d4[j] = (e + 2.f) / (2.f * kPi) * std::pow(nh4[j], e);
+        d4[j] = blinn(r[j]->mat.exponent, nh4[j]);
     }
     const __m128 two_nh = O::mul(_mm_set1_ps(2.f), nh);
     const __m128 masking =

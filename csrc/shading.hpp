@@ -10,7 +10,7 @@
 // Material: Lambertian  rho_d / pi  plus Torrance-Sparrow with Blinn's distribution,
 //   f_s = k_s * D(h) * G / (4 cos_i cos_o),   D(h) = (e + 2) / (2 pi) * (n.h)^e,
 // with the Fresnel factor folded into k_s (F = 1) and G the V-cavity masking term
-// min(1, 2(n.h)(n.v)/(v.h), 2(n.h)(n.l)/(v.h)). The bound (issue 3) uses F <= 1, G <= 1.
+// min(1, 2(n.h)(n.v)/(v.h), 2(n.h)(n.l)/(v.h)). The bounds use F <= 1, G <= 1.
 // cos_o = n.v is clamped below at `min_cos_view` in evaluation and bound alike.
 #pragma once
 #include <cmath>
@@ -22,6 +22,15 @@
 namespace clc {
 
 constexpr float kPi = 3.14159265358979323846f;
+
+// The floor of v.h in the masking term's divisions (tolerances.MIN_COS_VIEW_HALF): v.h is
+// |v + l| / 2 > 0 wherever there is a half vector; the floor keeps the division finite under
+// rounding.
+constexpr float kMinViewHalfCos = 1e-20f;
+
+// Blinn's normalised distribution D = (e + 2) / (2 pi) * c^e at c = n.h in [0, 1]
+// (pow(1, e) is 1 exactly: skipped there, as it often is in bounds).
+inline float blinn(float e, float c) { return (e + 2.f) / (2.f * kPi) * (c == 1.f ? 1.f : std::pow(c, e)); }
 
 enum VPLKind : uint8_t { kOmni = 0, kOriented = 1, kDirectional = 2 };
 
@@ -109,9 +118,8 @@ inline Vec3 material_term(const Material& mat, Vec3 n, Vec3 wi, Vec3 wo, float n
             // Clamped to [0, 1]: normals are unit only to ~1e-7, and (n.h)^e at e = 1e4
             // would otherwise exceed any bound built on cosines <= 1.
             const float nh = fmin(1.f, fmax(0.f, dot(n, h)));
-            const float vh = fmax(1e-20f, dot(wo, h));
-            const float e = mat.exponent;
-            const float distribution = (e + 2.f) / (2.f * kPi) * std::pow(nh, e);
+            const float vh = fmax(kMinViewHalfCos, dot(wo, h));
+            const float distribution = blinn(mat.exponent, nh);
             const float masking = fmin(1.f, fmin(2.f * nh * nv / vh, 2.f * nh * cos_i / vh));
             result = result + mat.ks * (distribution * masking / (4.f * nv));
         }

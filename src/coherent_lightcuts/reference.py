@@ -77,7 +77,7 @@ def unoccluded_contributions(points: GatherPoints, materials: dict, vpls: VPLSet
     h = wi + wo
     h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
     nh = np.clip(np.einsum("ijk,ijk->ij", n, h), 0.0, 1.0)
-    vh = np.maximum(1e-20, np.einsum("ijk,ijk->ij", wo, h))
+    vh = np.maximum(tolerances.MIN_COS_VIEW_HALF, np.einsum("ijk,ijk->ij", wo, h))
     nv = np.maximum(tolerances.MIN_COS_VIEW, np.einsum("ijk,ijk->ij", n, wo))
     distribution = (e + 2) / (2 * np.pi) * nh**e
     masking = np.minimum(1.0, np.minimum(2 * nh * nv / vh, 2 * nh * cos_i / vh))

@@ -14,6 +14,11 @@ RAY_OFFSET_RELATIVE = 1e-5
 #: anything a pixel can resolve.
 MIN_COS_VIEW = 1e-2
 
+#: Floor of v.h in the masking term's divisions by it (the core's ``kMinViewHalfCos``): v.h
+#: is |v + l| / 2 > 0 wherever there is a half vector; the floor keeps the division finite
+#: under rounding.
+MIN_COS_VIEW_HALF = 1e-20
+
 #: Triangles whose area is below this fraction of diagonal^2 are dropped as degenerate:
 #: they have no well-defined normal and can never be hit by a float32 ray.
 DEGENERATE_AREA_RELATIVE = 1e-14
