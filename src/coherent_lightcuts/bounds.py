@@ -49,7 +49,8 @@ def basis(n) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal t, s with (t, s, n) right-handed, for unit n (Duff et al. 2017).
 
     n : (..., 3) unit vectors. Returns t, s : (..., 3) float64. No singularity: the sign
-    of n_z (−0 counts as negative, as ``std::copysign``) picks the branch, so n = ±z works.
+    of n_z (−0 counts as negative, as ``std::copysign`` in the core's ``basis``, which this
+    twins; Mitsuba's ``shapes.tangents`` takes −0 as positive) picks the branch, so n = ±z works.
     """
     n = _f64(n)
     nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]

@@ -15,27 +15,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 from . import color
+from .shapes import tangents
+from .vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 
 #: Hard cap on bounces; Russian roulette ends paths long before in any albedo < 1 scene.
 MAX_BOUNCES = 64
 
 
-def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Orthonormal tangents of unit normals (n, 3) (Duff et al. 2017, no singularity)."""
-    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t = np.stack([1 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
-    s = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
-    return t, s
-
-
 def _cosine_directions(n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     u = rng.random((len(n), 2))
     r, phi = np.sqrt(u[:, 0]), 2 * np.pi * u[:, 1]
-    t, s = _frame(n)
+    t, s = tangents(n)
     z = np.sqrt(np.maximum(0.0, 1 - u[:, 0]))
     return (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * s + z[:, None] * n
 
@@ -64,7 +55,7 @@ def _emit(scene, direct: VPLSet, count: int, rng: np.random.Generator):
     d[omni] = v / np.linalg.norm(v, axis=1, keepdims=True)
     if dirl.any():
         toward = pos[dirl]
-        t, s = _frame(toward)
+        t, s = tangents(toward)
         u = rng.random((len(toward), 2))
         r, phi = radius * np.sqrt(u[:, 0]), 2 * np.pi * u[:, 1]
         o[dirl] = centre + toward * radius * 1.01 + (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * s

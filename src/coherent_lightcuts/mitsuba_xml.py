@@ -606,7 +606,7 @@ def look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray, el: _Element
     left, dir, origin (so image x, which grows toward −left, is along dir × up)."""
     direction = shapes.unit(target - origin)
     if not np.any(up):  # Mitsuba makes one up: coordinate_system(dir)
-        up = _frame(direction)[0]
+        up = shapes.tangents(direction)[0]
     left = shapes.unit(np.cross(up, direction))
     if not (np.any(direction) and np.any(left)):
         raise (el.error("invalid lookat: target equals origin, or up is along the view")
@@ -614,15 +614,6 @@ def look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray, el: _Element
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, np.cross(direction, left), direction, origin
     return m
-
-
-def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mitsuba's ``coordinate_system`` (Duff et al. 2017): two tangents of the unit ``n``."""
-    sign = 1.0 if n[2] >= 0 else -1.0
-    a = -1.0 / (sign + n[2])
-    b = n[0] * n[1] * a
-    return (np.array([1 + sign * n[0] ** 2 * a, sign * b, -sign * n[0]]),
-            np.array([b, sign + n[1] ** 2 * a, -n[1]]))
 
 
 # --------------------------------------------------------------------------- materials

@@ -58,6 +58,20 @@ def unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def tangents(n) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal tangents t, s of unit normals ``n`` (..., 3), with (t, s, n) right-handed:
+    Mitsuba 3's ``coordinate_system`` (Duff et al. 2017), whose branch is n_z >= 0 (−0 too).
+    No singularity, so n = ±z works. (The bounds' frames follow the core's ``basis``, whose
+    branch is the sign bit: ``bounds.basis``.)"""
+    n = np.asarray(n, dtype=np.float64)
+    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
+    sign = np.where(nz >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return (np.stack([1 + sign * nx ** 2 * a, sign * b, -sign * nx], axis=-1),
+            np.stack([b, sign + ny ** 2 * a, -ny], axis=-1))
+
+
 def rotation_matrix(rotate_deg) -> np.ndarray:
     """(3, 3) rotation about x, then y, then z (world axes), angles in degrees."""
     ax, ay, az = np.radians(np.asarray(rotate_deg, dtype=np.float64))
