@@ -173,9 +173,6 @@ class LightTree:
         """(k,) int32: the VPL of each leaf (global index into the VPLSet)."""
         return self.rep[: self.leaf_count]
 
-    def is_leaf(self, node) -> np.ndarray | bool:
-        return self.left[node] < 0
-
     def as_core(self) -> dict[str, np.ndarray]:
         return {"left": self.left, "right": self.right, "rep": self.rep, "intensity": self.intensity,
                 "box_min": self.box_min, "box_max": self.box_max, "cone_axis": self.cone_axis,
@@ -358,8 +355,6 @@ def _check_index(vpls: VPLSet, index) -> np.ndarray:
     kinds = np.unique(vpls.kind[index])
     if len(kinds) != 1:
         raise ValueError(f"index: VPLs of one kind expected, got kinds {[KIND_NAMES.get(int(k), int(k)) for k in kinds]}")
-    if kinds[0] not in KIND_NAMES:
-        raise ValueError(f"vpls.kind: unknown kind {int(kinds[0])}")
     if kinds[0] == ORIENTED:
         length = np.linalg.norm(vpls.normal[index].astype(np.float64), axis=1)
         bad = ~(length > tolerances.ZERO_LENGTH)

@@ -66,7 +66,7 @@ class RenderResult:
             film.write_stats(path, self.stats)
 
 
-def png_bytes(image: np.ndarray, exposure: float | None = None) -> bytes:
+def png_bytes(image: np.ndarray) -> bytes:
     """An 8-bit sRGB PNG of linear radiance, in memory (written and read back through film)."""
     import tempfile
 
@@ -75,7 +75,7 @@ def png_bytes(image: np.ndarray, exposure: float | None = None) -> bytes:
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "preview.png"
         try:
-            film.write_png(path, image, exposure)
+            film.write_png(path, image)
         except (TypeError, ValueError) as e:  # (named after a file the caller never sees)
             raise type(e)(str(e).replace(str(path), "the preview")) from None
         return path.read_bytes()

@@ -253,23 +253,29 @@ class RenderSettings:
     min_distance: float = 0.0
 
 
+#: The limits of the render settings (``RenderSettings``' fields) and of ``render()``'s other
+#: numbers: name -> (least, greatest or None, integer?). Real numbers reach the core as
+#: float32 (at most FLOAT32_MAX); min_distance, squared there, is capped as coordinates are.
+SETTING_LIMITS = {
+    "error": (0, tolerances.FLOAT32_MAX, False), "max_cut": (1, CORE_INT_MAX, True),
+    "block": (1, CORE_INT_MAX, True), "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
+    "seed": (0, None, True), "width": (1, MAX_IMAGE_SIDE, True), "height": (1, MAX_IMAGE_SIDE, True),
+    "workers": (1, None, True), "floor_fraction": (0, tolerances.FLOAT32_MAX, False),
+    "adaptation_luminance": (0, tolerances.FLOAT32_MAX, False), "verify": (0, None, True),
+    "min_distance": (0, tolerances.MAX_COORDINATE, False),
+}
+
+
 def check_render_settings(**values) -> None:
-    """Render settings (``RenderSettings``' fields) and ``render()``'s other numbers, each given
-    by name, as a ValueError naming the first that is wrong; None is unset. The one set of
-    rules for a scene's ``[render]`` table, ``render()``'s keywords and the scene's own
-    ``with_resolution``, ``vpls`` and ``light_trees``."""
-    # Real numbers reach the core as float32 (at most FLOAT32_MAX); min_distance, squared
-    # there, is capped as the scene files cap it (MAX_COORDINATE metres).
-    f32 = tolerances.FLOAT32_MAX
-    rules = {"error": (0, f32, False), "max_cut": (1, CORE_INT_MAX, True), "block": (1, CORE_INT_MAX, True),
-             "min_block": (1, CORE_INT_MAX, True), "indirect_vpls": (0, MAX_VPLS, True),
-             "seed": (0, None, True), "width": (1, MAX_IMAGE_SIDE, True), "height": (1, MAX_IMAGE_SIDE, True),
-             "workers": (1, None, True), "floor_fraction": (0, f32, False), "adaptation_luminance": (0, f32, False),
-             "verify": (0, None, True), "min_distance": (0, tolerances.MAX_COORDINATE, False)}
+    """Render settings and ``render()``'s other numbers, each given by name, as a ValueError
+    naming the first outside ``SETTING_LIMITS``; None is unset. The one set of rules for
+    ``render()``'s keywords and the scene's own ``with_resolution``, ``vpls`` and
+    ``light_trees``; a scene file's ``[render]`` table reads its numbers within the same
+    limits."""
     for name, value in values.items():
         if value is None:
             continue
-        lo, hi, integer = rules[name]
+        lo, hi, integer = SETTING_LIMITS[name]
         # Integer settings must be integers (16.0 would reach the core, which takes int32, as a
         # TypeError); bools are not numbers here.
         types = (int, np.integer) if integer else (int, float, np.integer, np.floating)
@@ -341,8 +347,8 @@ class Scene:
     @property
     def bounds(self) -> np.ndarray:
         """(2, 3) box of the geometry and finite lights, computed once for the scene and the
-        copies ``with_resolution`` makes of it (every render makes one: on conference, 331k
-        triangles, the box took 75 ms of a 1 s render when each copy computed its own)."""
+        copies ``with_resolution`` makes of it (every render makes one, and on conference, 331k
+        triangles, the box takes 75 ms: a copy of its own would cost each render that)."""
         return self._derived.get("bounds", None, self._bounds)[0]
 
     def _bounds(self) -> np.ndarray:
@@ -570,7 +576,7 @@ def _unit_or_zero(v: np.ndarray) -> np.ndarray:
     """Rows of ``v`` (n, 3) scaled to unit length; zero rows stay zero.
 
     Cross products of edges have units of m², so no absolute floor on their length is
-    scale-free: a floor such as ZERO_LENGTH shrank the normals of the fine triangles of a
+    scale-free: a floor such as ZERO_LENGTH would shrink the normals of the fine triangles of a
     millimetre-sized scene. Degenerate faces are dropped beforehand, relative to the scene
     diagonal (DEGENERATE_AREA_RELATIVE); only exact zeros are guarded here.
     """

@@ -19,7 +19,7 @@ from . import color, shapes, tolerances
 from .assets import AssetError, load_mesh_file, read_radiance_image
 from .data import ENV_VAR
 from .errors import SceneError
-from .scene import (CORE_INT_MAX, MAX_EXPONENT, MAX_VPLS, METHODS, AreaLight, Camera,
+from .scene import (MAX_EXPONENT, MAX_VPLS, METHODS, SETTING_LIMITS, AreaLight, Camera,
                     DirectionalLight, EnvironmentMap, Material, PointLight, RenderSettings, Scene, SceneParts,
                     constant_environment)
 
@@ -261,16 +261,13 @@ class _SceneBuilder:
         method = t.get("method", d.method)
         if method not in METHODS:
             raise t.error("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
-        s = RenderSettings(
-            method=method,
-            error=float(t.number("error", d.error, lo=0.0, hi=tolerances.FLOAT32_MAX)),
-            max_cut=t.number("max_cut", d.max_cut, integer=True, lo=1, hi=CORE_INT_MAX),
-            block=t.number("block", d.block, integer=True, lo=1, hi=CORE_INT_MAX),
-            min_block=t.number("min_block", d.min_block, integer=True, lo=1, hi=CORE_INT_MAX),
-            seed=t.number("seed", d.seed, integer=True, lo=0),
-            indirect_vpls=t.number("indirect_vpls", d.indirect_vpls, integer=True, lo=0, hi=MAX_VPLS),
-            min_distance=float(t.number("min_distance", d.min_distance, lo=0.0, hi=tolerances.MAX_COORDINATE)),
-        )
+        def setting(name: str):
+            lo, hi, integer = SETTING_LIMITS[name]
+            value = t.number(name, getattr(d, name), integer=integer, lo=lo, hi=hi)
+            return value if integer else float(value)
+
+        names = ("error", "max_cut", "block", "min_block", "seed", "indirect_vpls", "min_distance")
+        s = RenderSettings(method=method, **{name: setting(name) for name in names})
         t.finish()
         return s
 
