@@ -348,9 +348,14 @@ def test_primitives_have_mitsubas_size_and_orientation(tmp_path, shape, area):
 
 
 def test_sphere_centre_radius_and_to_world(tmp_path):
-    v, _ = _placed(tmp_path, '<translate x="1"/>', "sphere",
-                   '<point name="center" x="0" y="2" z="0"/><float name="radius" value="0.5"/>')
-    np.testing.assert_allclose(np.linalg.norm(v - [1, 2, 0], axis=1), 0.5, rtol=1e-12)
+    v, scene = _placed(tmp_path, '<translate x="1"/>', "sphere",
+                       '<point name="center" x="0" y="2" z="0"/><float name="radius" value="0.5"/>')
+    distance = np.linalg.norm(v - [1, 2, 0], axis=1)  # an icosphere of the sphere's area
+    np.testing.assert_allclose(distance, distance[0], rtol=1e-12)
+    assert 0.5 < distance[0] < 0.5 * 1.001
+    tri = scene.geometry.vertices[scene.geometry.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    np.testing.assert_allclose(area, 4 * np.pi * 0.5**2, rtol=1e-9)
 
 
 @pytest.mark.parametrize("transform, flip, flipped", [("", "false", False), ("", "true", True),
@@ -561,9 +566,9 @@ def test_constant_environment(tmp_path):
     env = scene.envmaps[0]
     dirs = np.random.default_rng(1).normal(size=(50, 3))
     np.testing.assert_array_equal(env.lookup(dirs), np.broadcast_to([0.5, 1, 2], (50, 3)))
-    vpls = scene.vpls()  # a plane facing +y gathers π·L from the upper hemisphere
+    vpls = scene.vpls()  # a plane facing +y, the map's pole, gathers π·L from the upper hemisphere
     irradiance = (vpls.intensity * np.maximum(vpls.position[:, 1:2], 0)).sum(axis=0)
-    np.testing.assert_allclose(irradiance, np.pi * np.array([0.5, 1, 2]), rtol=0.02)
+    np.testing.assert_allclose(irradiance, np.pi * np.array([0.5, 1, 2]), rtol=2e-3)  # (16 rows: +5.2e-3)
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -106,10 +106,16 @@ by +1.2e-3 (computed in closed form), and pieces straddling the horizon add to i
 Measured at 4000 VPLs: 1.6e-3 (horizontal plane, pbrt), ≤ 3.2e-4 for tilted planes and for
 the y-up layout; the tolerance is ~3× the worst."""
 
+CONSTANT_FURNACE_TOLERANCE = 2e-3
+"""The same for a uniform environment given by its radiance: its 64×128 map is off by at
+most 6.6e-4 at 4000 VPLs (a plane facing its pole; computed from its VPLs, 200 random
+planes ≤ 2.4e-4). Its 16×32 map had been off by +5.2e-3 there."""
 
-def _furnace_error(tmp_path: Path, rotate_deg, layout: str, vpls: int = 4000) -> float:
+
+def _furnace_error(tmp_path: Path, rotate_deg, layout: str, vpls: int = 4000, constant: bool = False) -> float:
     L, rho = 1.7, 0.5
     write_exr(tmp_path / "white.exr", np.full((32, 64, 3), L, np.float32))
+    source = f"radiance = {L}" if constant else 'file = "white.exr"'
     normal = rotation_matrix(rotate_deg) @ [0.0, 0.0, 1.0]  # the plane still contains the origin
     text = _camera(2.0 * normal + [0.2, 0.1, 0.0], [0, 0, 0]) + f"""
 [materials.floor]
@@ -121,7 +127,7 @@ material = "floor"
 transform = {{ rotate_deg = {list(map(float, rotate_deg))} }}
 [[lights]]
 type = "envmap"
-file = "white.exr"
+{source}
 layout = "{layout}"
 vpls = {vpls}
 """
@@ -131,13 +137,15 @@ vpls = {vpls}
     return float(pixel[0] / (rho * L) - 1)
 
 
+@pytest.mark.parametrize("constant", [False, True], ids=["map", "constant"])
 @pytest.mark.parametrize("layout", ["pbrt", "y-up"])
-@pytest.mark.parametrize("rotate_deg", [(0, 0, 0), (30, 15, 0), (63, 31.5, 0), (180, 0, 0)])
-def test_uniform_environment_furnace(tmp_path, rotate_deg, layout):
-    """A uniform map of radiance L gives E = π L on any unoccluded plane: L_o = ρ L."""
-    err = _furnace_error(tmp_path, rotate_deg, layout)
-    report(f"furnace layout={layout} rotate_deg={rotate_deg} err={err:+.2e}")
-    assert abs(err) < FURNACE_TOLERANCE
+@pytest.mark.parametrize("rotate_deg", [(0, 0, 0), (-90, 0, 0), (30, 15, 0), (63, 31.5, 0), (180, 0, 0)])
+def test_uniform_environment_furnace(tmp_path, rotate_deg, layout, constant):
+    """A uniform environment of radiance L, a map or its radiance alone, gives E = π L on any
+    unoccluded plane: L_o = ρ L. (Planes 0 and -90 face the pole of one layout each.)"""
+    err = _furnace_error(tmp_path, rotate_deg, layout, constant=constant)
+    report(f"furnace {'constant' if constant else 'map'} layout={layout} rotate_deg={rotate_deg} err={err:+.2e}")
+    assert abs(err) < (CONSTANT_FURNACE_TOLERANCE if constant else FURNACE_TOLERANCE)
 
 
 # --------------------------------------------------------------------------- area light

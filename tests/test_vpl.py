@@ -9,7 +9,7 @@ import pytest
 from coherent_lightcuts import color, load_scene
 from coherent_lightcuts.indirect import indirect_vpls
 from coherent_lightcuts.scene import EnvironmentMap
-from coherent_lightcuts.shapes import box, quads, rotation_matrix
+from coherent_lightcuts.shapes import box, quads, rotation_matrix, sphere
 from coherent_lightcuts.vpl import (DIRECTIONAL, OMNI, ORIENTED, VPLSet, area_light_vpls, envmap_vpls,
                                     generate_vpls)
 
@@ -43,6 +43,15 @@ def test_area_light_power_is_conserved(name, count):
     np.testing.assert_allclose(vpls.intensity.astype(np.float64).sum(axis=0), RADIANCE * area, rtol=1e-6)
     np.testing.assert_allclose(vpls.flux().sum(axis=0), np.pi * RADIANCE * area, rtol=1e-6)
     np.testing.assert_allclose(vpls.intensity, np.broadcast_to(RADIANCE * area / count, (count, 3)), rtol=1e-6)
+
+
+@pytest.mark.parametrize("subdivisions", [1, 3, 5])
+def test_a_sphere_light_emits_the_spheres_power(subdivisions):
+    """Φ = π L · 4πr²: its icosphere has the sphere's area. The inscribed one was 0.48% short
+    at 3 subdivisions (7.4% at 1)."""
+    vertices, faces = sphere(np.array([1.0, -2.0, 0.5]), 0.3, subdivisions)
+    vpls = area_light_vpls(_triangles(vertices, faces), RADIANCE, 500, np.random.default_rng(0))
+    np.testing.assert_allclose(vpls.flux().sum(axis=0), np.pi * RADIANCE * 4 * np.pi * 0.3**2, rtol=1e-6)
 
 
 @pytest.mark.parametrize("name", EMITTERS)

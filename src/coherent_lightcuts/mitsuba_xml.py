@@ -27,7 +27,7 @@ Conventions where the two renderers differ. Lengths are the file's units, read a
 metres (radiance does not depend on the unit). Every surface reflects on both sides here:
 Mitsuba's one-sided BSDFs are black from behind, which shows only where a back face is
 both seen and lit. Vertex normals of smooth meshes are computed (area-weighted), not read
-from the file. A sphere is an icosphere and a disk a polygon of the same area. The field of
+from the file. A sphere is an icosphere and a disk a polygon, each of the shape's area. The field of
 view is kept as the vertical one of the film's aspect when another resolution is
 rendered. An environment map's rows are bands of θ here (pbrt's convention); Mitsuba 3.9
 takes them as samples at θ = πj/(H − 1), at most half a row away. Area lights become ``area_vpls`` VPLs in all, shared in proportion to their
@@ -66,7 +66,7 @@ SMOOTH_ALPHA = 0.01
 MAX_INCLUDE_DEPTH = 15
 
 #: A ``disk`` is a regular polygon of this many sides (scaled to the disk's area); a
-#: ``sphere`` an icosphere of this many subdivisions (5120 triangles).
+#: ``sphere`` an icosphere of this many subdivisions (5120 triangles), of the sphere's area.
 DISK_SEGMENTS = 128
 SPHERE_SUBDIVISIONS = 4
 
@@ -965,7 +965,7 @@ class _Builder:
             vertices, faces = shapes.box([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0])
             silent = ("face_normals",)  # flat either way
         elif obj.type == "disk":
-            vertices, faces = _disk(DISK_SEGMENTS)
+            vertices, faces = shapes.disk(DISK_SEGMENTS)
             silent = ()
         elif obj.type == "sphere":
             centre = self._point(obj, "center", np.zeros(3))
@@ -1176,17 +1176,6 @@ def _material_name(obj: _Object) -> str:
 def _same_material(a: Material, b: Material) -> bool:
     return (np.array_equal(a.diffuse, b.diffuse) and np.array_equal(a.specular, b.specular)
             and a.exponent == b.exponent)
-
-
-def _disk(segments: int) -> tuple[np.ndarray, np.ndarray]:
-    """A regular polygon in z = 0 of the unit disk's area π, normal +z (a triangle fan)."""
-    radius = math.sqrt(2 * math.pi / (segments * math.sin(2 * math.pi / segments)))
-    phi = 2 * math.pi * np.arange(segments) / segments
-    rim = np.stack([radius * np.cos(phi), radius * np.sin(phi), np.zeros(segments)], axis=1)
-    vertices = np.concatenate([np.zeros((1, 3)), rim])
-    k = np.arange(segments)
-    faces = np.stack([np.zeros(segments, np.int64), 1 + k, 1 + (k + 1) % segments], axis=1)
-    return vertices, faces
 
 
 def _shares(weights: np.ndarray, total: int) -> np.ndarray:

@@ -201,9 +201,11 @@ class EnvironmentMap:
 
 
 def constant_environment(radiance: np.ndarray, rotation: np.ndarray, layout: str, vpls: int) -> EnvironmentMap:
-    """A uniform environment of ``radiance`` (3,) as a small constant lat-long map (its VPLs
-    spread evenly over the sphere; ``rotation`` turns their pattern)."""
-    image = np.broadcast_to(np.asarray(radiance, dtype=np.float32), (16, 32, 3)).copy()
+    """A uniform environment of ``radiance`` (3,) as a constant lat-long map (its VPLs spread
+    evenly over the sphere; ``rotation`` turns their pattern). Its 64 rows put the irradiance
+    its VPLs give a plane within 6.6e-4 of π·L at 4000 VPLs, a plane facing the map's pole the
+    worst (16 rows: 5.2e-3, the texel centres' quadrature)."""
+    image = np.broadcast_to(np.asarray(radiance, dtype=np.float32), (64, 128, 3)).copy()
     return EnvironmentMap(image, np.asarray(rotation, dtype=np.float64), layout, vpls, "constant")
 
 

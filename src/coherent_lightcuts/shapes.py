@@ -6,6 +6,8 @@ counter-clockwise seen from the side their normal points to (right-hand rule).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import tolerances
@@ -38,11 +40,25 @@ def box(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sphere(center: np.ndarray, radius: float, subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Icosphere with outward normals (trimesh)."""
+    """An icosphere (trimesh's) of the sphere's area 4πr², outward normals: its vertices lie a
+    little outside the sphere (0.24% at 3 subdivisions), so that a sphere light emits the
+    sphere's power (the inscribed icosphere's area is 0.48% short at 3 subdivisions)."""
     import trimesh
 
-    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-    return np.asarray(mesh.vertices) + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    scale = radius * math.sqrt(4 * math.pi / mesh.area)
+    return np.asarray(mesh.vertices) * scale + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
+
+
+def disk(segments: int) -> tuple[np.ndarray, np.ndarray]:
+    """A regular polygon in z = 0 of the unit disk's area π, normal +z (a triangle fan)."""
+    radius = math.sqrt(2 * math.pi / (segments * math.sin(2 * math.pi / segments)))
+    phi = 2 * math.pi * np.arange(segments) / segments
+    rim = np.stack([radius * np.cos(phi), radius * np.sin(phi), np.zeros(segments)], axis=1)
+    vertices = np.concatenate([np.zeros((1, 3)), rim])
+    k = np.arange(segments)
+    faces = np.stack([np.zeros(segments, np.int64), 1 + k, 1 + (k + 1) % segments], axis=1)
+    return vertices, faces
 
 
 def unit(v) -> np.ndarray:
