@@ -191,7 +191,7 @@ bool LightcutsTile::needs(std::size_t i, int32_t node, Vec3 mgv, float threshold
 
 // The per-point error bound of a cluster with estimate mgv * I at point i.
 CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
-    const uint64_t t0 = timing_ ? ticks() : 0;
+    const uint64_t t0 = part_start();
     const Receiver& r = receivers_[i];
     CutEntry e;
     bool done = false;
@@ -200,10 +200,7 @@ CutEntry LightcutsTile::entry(std::size_t i, int32_t node, Vec3 mgv) {
 #endif
     if (!done) e = scalar_entry(r, node, mgv);
     ++counters_.bound_evals;
-    if (timing_) {
-        split_.bounds += split_.since(t0);
-        ++reads_;
-    }
+    part_end(split_.bounds, t0);
     return e;
 }
 
@@ -404,13 +401,10 @@ __m128 upper(const PairBounds& p, __m128 m, __m128 intensity) {
                                                           const Vec3& mgv_b, CutEntry& ea, CutEntry& eb) {
 #ifdef CLC_SSE2
     {
-        const uint64_t t0 = timing_ ? ticks() : 0;
+        const uint64_t t0 = part_start();
         if (entries_sse(receivers_[i], a, mgv_a, b, mgv_b, ea, eb)) [[likely]] {
             counters_.bound_evals += 2;
-            if (timing_) {
-                split_.bounds += split_.since(t0);
-                ++reads_;
-            }
+            part_end(split_.bounds, t0);
             return;
         }
     }
@@ -509,16 +503,13 @@ void LightcutsTile::start(std::size_t i) {
 // A cluster with a new representative joins point i's cut: if its estimate can be non-zero,
 // its shadow ray joins the wave (returns true); otherwise its estimate is 0 and no ray is needed.
 bool LightcutsTile::send(std::size_t i, int32_t node) {
-    const uint64_t t0 = timing_ ? ticks() : 0;
+    const uint64_t t0 = part_start();
     const Node& d = forest_[node];
     const Vec3 mg = contribution(i, node);
     const Vec3 e = mg * d.intensity;
     const bool seen = max_component(e) > 0.f;
     const uint32_t ray = seen ? append_shadow_ray(*rays_, receivers_[i], d, params_.ray_offset) : 0;
-    if (timing_) {
-        split_.shading += split_.since(t0);
-        ++reads_;
-    }
+    part_end(split_.shading, t0);
     if (!seen) return false;
     record(node, ray, mg, e, d.is_leaf(), d.is_leaf() ? CutEntry{} : entry(i, node, mg));
     return true;
@@ -569,6 +560,92 @@ inline Vec3 in_order(bool first, const Vec3& a, const Vec3& b) {
 #endif
 }
 
+// Point i's next shared cluster (it comes first) joins its heap under its own bound.
+[[gnu::always_inline]] inline void LightcutsTile::take_shared(std::size_t i, PointState& st) {
+    const SharedCut::Cluster& c = st.shared->clusters[st.next];
+    if (st.next + 1 < st.shared->clusters.size()) {
+        // With the next shared cluster, in the same lanes (a pair costs what one does): the
+        // next to come first, mostly. Its own bound joins the heap early, which moves it in
+        // the order where that bound exceeds its E (see SharedCut), and tightens the error
+        // maps where it is below.
+        const SharedCut::Cluster& d = st.shared->clusters[st.next + 1];
+        CutEntry ec, ed;
+        entries(i, c.node, st.shared->mgv_of(c, st.member), d.node, st.shared->mgv_of(d, st.member), ec, ed);
+        push(st, ec);
+        push(st, ed);
+        st.next += 2;
+    } else {
+        push(st, entry(i, c.node, st.shared->mgv_of(c, st.member)));
+        ++st.next;
+    }
+    if (st.next == st.shared->clusters.size()) st.shared.reset();
+}
+
+// Point i refines the top of its heap: the parent leaves its cut and estimates, its children
+// join them, the one that needs a shadow ray in flight (then `pending` is raised to the
+// largest error bound it may get, and true returned).
+[[gnu::always_inline]] inline bool LightcutsTile::refine_top(std::size_t i, PointState& st, double L_hi[3],
+                                                             uint64_t& pending) {
+    const CutEntry parent = st.heap.front();
+    const Node& p = forest_[parent.node];
+    const Vec3 est = parent.mgv * p.intensity;
+    subtract(st.L, est);
+    subtract(L_hi, est);
+    st.cut += 1;
+    ++counters_.refinements;
+    if (track_) st.refined.push_back(parent.node);
+    // The children: one shares the parent's representative (its M*G*V is known), the other
+    // needs its M*G and, if its estimate can be non-zero, a shadow ray. Which is left and
+    // which right is a coin toss: they are taken by role (the binding checks that exactly one
+    // shares), with selects rather than branches on which.
+    const uint64_t t0 = part_start();
+    const bool right_shares = forest_[p.left].rep != p.rep;
+    const int32_t shared = right_shares ? p.right : p.left, other = right_shares ? p.left : p.right;
+    const Node& ds = forest_[shared];
+    const Node& dother = forest_[other];
+    const bool shared_leaf = ds.is_leaf(), other_leaf = dother.is_leaf();
+    const Vec3 shared_est = parent.mgv * ds.intensity;
+    Vec3 other_mgv = contribution(i, other);
+    const Vec3 other_est = other_mgv * dother.intensity;
+    const bool sent = max_component(other_est) > 0.f;
+    uint32_t ray = 0;
+    if (sent) ray = append_shadow_ray(*rays_, receivers_[i], dother, params_.ray_offset);
+    else other_mgv = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
+    part_end(split_.shading, t0);
+    // Their bounds (the same floats in either lane of a pair).
+    CutEntry shared_bound, other_bound;
+    if (!shared_leaf && !other_leaf)
+        entries(i, shared, parent.mgv, other, other_mgv, shared_bound, other_bound);
+    else if (!shared_leaf)
+        shared_bound = entry(i, shared, parent.mgv);
+    else if (!other_leaf)
+        other_bound = entry(i, other, other_mgv);
+    add(st.L, shared_est);
+    // L_hi takes the shared child's estimate and the sent one's in left-to-right order, the
+    // order of its rounding before (+0 where no ray was sent: x + 0 is x).
+    const Vec3 sent_est = sent ? other_est : Vec3{0.f, 0.f, 0.f};
+    add(L_hi, in_order(right_shares, sent_est, shared_est));
+    add(L_hi, in_order(right_shares, shared_est, sent_est));
+    // The parent leaves the heap with the first child that joins it, left to right (one sift
+    // instead of a pop's and a push's), or alone.
+    if (!sent && !other_leaf) [[unlikely]] {  // an unlit cluster joins it too
+        if (shared_leaf) {
+            heap_replace(st.heap, other_bound);
+        } else {
+            heap_replace(st.heap, right_shares ? other_bound : shared_bound);
+            push(st, right_shares ? shared_bound : other_bound);
+        }
+    } else if (!shared_leaf) {
+        heap_replace(st.heap, shared_bound);
+    } else {
+        heap_remove_top(st.heap);
+    }
+    if (!sent) return false;
+    const uint64_t worst = record(other, ray, other_mgv, other_est, other_leaf, other_bound);
+    pending = pending < worst ? worst : pending;
+    return true;
+}
+
 // Refine point i until it is done, or until what it does next depends on rays in flight.
 void LightcutsTile::refine(std::size_t i) {
     PointState& st = state_[i];
@@ -585,90 +662,13 @@ void LightcutsTile::refine(std::size_t i) {
                 // A shared cluster first: the point's own bound decides, unless the point is
                 // done even at E (which bounds its error too).
                 if (!waiting && done(st, c.error)) break;
-                if (st.next + 1 < st.shared->clusters.size()) {
-                    // With the next shared cluster, in the same lanes (a pair costs what one
-                    // does): the next to come first, mostly. Its own bound joins the heap
-                    // early, which moves it in the order where that bound exceeds its E
-                    // (see SharedCut), and tightens the error maps where it is below.
-                    const SharedCut::Cluster& d = st.shared->clusters[st.next + 1];
-                    CutEntry ec, ed;
-                    entries(i, c.node, st.shared->mgv_of(c, st.member), d.node, st.shared->mgv_of(d, st.member), ec,
-                            ed);
-                    push(st, ec);
-                    push(st, ed);
-                    st.next += 2;
-                } else {
-                    push(st, entry(i, c.node, st.shared->mgv_of(c, st.member)));
-                    ++st.next;
-                }
-                if (st.next == st.shared->clusters.size()) st.shared.reset();
+                take_shared(i, st);
                 continue;
             }
         }
         const CutEntry& top = st.heap.front();
         if (waiting ? !(pending < heap_rank(top) && surely_continues(st, top.key, L_hi)) : done(st, top.key)) break;
-        const CutEntry parent = top;
-        const Node& p = forest_[parent.node];
-        const Vec3 est = parent.mgv * p.intensity;
-        subtract(st.L, est);
-        subtract(L_hi, est);
-        st.cut += 1;
-        ++counters_.refinements;
-        if (track_) st.refined.push_back(parent.node);
-        // The children: one shares the parent's representative (its M*G*V is known), the
-        // other needs its M*G and, if its estimate can be non-zero, a shadow ray. Which is left
-        // and which right is a coin toss: they are taken by role (the binding checks that
-        // exactly one shares), with selects rather than branches on which.
-        const uint64_t t0 = timing_ ? ticks() : 0;
-        const bool right_shares = forest_[p.left].rep != p.rep;
-        const int32_t shared = right_shares ? p.right : p.left, other = right_shares ? p.left : p.right;
-        const Node& ds = forest_[shared];
-        const Node& dother = forest_[other];
-        const bool shared_leaf = ds.is_leaf(), other_leaf = dother.is_leaf();
-        const Vec3 shared_est = parent.mgv * ds.intensity;
-        Vec3 other_mgv = contribution(i, other);
-        const Vec3 other_est = other_mgv * dother.intensity;
-        const bool sent = max_component(other_est) > 0.f;
-        uint32_t ray = 0;
-        if (sent) ray = append_shadow_ray(*rays_, receivers_[i], dother, params_.ray_offset);
-        else other_mgv = {0.f, 0.f, 0.f};  // nothing to see: no ray, estimate 0
-        if (timing_) {
-            split_.shading += split_.since(t0);
-            ++reads_;
-        }
-        // Their bounds (the same floats in either lane of a pair).
-        CutEntry shared_bound, other_bound;
-        if (!shared_leaf && !other_leaf)
-            entries(i, shared, parent.mgv, other, other_mgv, shared_bound, other_bound);
-        else if (!shared_leaf)
-            shared_bound = entry(i, shared, parent.mgv);
-        else if (!other_leaf)
-            other_bound = entry(i, other, other_mgv);
-        add(st.L, shared_est);
-        // L_hi takes the shared child's estimate and the sent one's in left-to-right order, the
-        // order of its rounding before (+0 where no ray was sent: x + 0 is x).
-        const Vec3 sent_est = sent ? other_est : Vec3{0.f, 0.f, 0.f};
-        add(L_hi, in_order(right_shares, sent_est, shared_est));
-        add(L_hi, in_order(right_shares, shared_est, sent_est));
-        // The parent leaves the heap with the first child that joins it, left to right (one
-        // sift instead of a pop's and a push's), or alone.
-        if (!sent && !other_leaf) [[unlikely]] {  // an unlit cluster joins it too
-            if (shared_leaf) {
-                heap_replace(st.heap, other_bound);
-            } else {
-                heap_replace(st.heap, right_shares ? other_bound : shared_bound);
-                push(st, right_shares ? shared_bound : other_bound);
-            }
-        } else if (!shared_leaf) {
-            heap_replace(st.heap, shared_bound);
-        } else {
-            heap_remove_top(st.heap);
-        }
-        if (sent) {
-            const uint64_t worst = record(other, ray, other_mgv, other_est, other_leaf, other_bound);
-            pending = pending < worst ? worst : pending;
-            waiting = true;
-        }
+        waiting |= refine_top(i, st, L_hi, pending);
     }
     st.count = static_cast<uint32_t>(records_.size()) - st.first;
     if (st.count > 0) {

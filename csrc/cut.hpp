@@ -373,6 +373,8 @@ private:
     void visit(std::size_t i, const uint8_t* occluded);  // consume the answers, then refine
     template <typename F> void sampled(F&& work);        // runs a visit, timed if sampled
     void refine(std::size_t i);                          // as far as the answers allow
+    void take_shared(std::size_t i, PointState& st);  // refine()'s parts
+    bool refine_top(std::size_t i, PointState& st, double L_hi[3], uint64_t& pending);
     bool send(std::size_t i, int32_t node);              // a new representative's ray
     uint64_t record(int32_t node, uint32_t ray, const Vec3& mg, const Vec3& est, bool leaf,
                     const CutEntry& bound);              // a cluster in flight
@@ -402,6 +404,13 @@ private:
     SampledSplit split_;
     bool timing_ = false;    // the current visit is sampled
     uint32_t reads_ = 0;     // inner intervals timed in it
+    // An inner interval of a sampled visit (entry()'s bounds, a ray's set-up), added to `part`.
+    uint64_t part_start() const { return timing_ ? ticks() : 0; }
+    void part_end(uint64_t& part, uint64_t t0) {
+        if (!timing_) return;
+        part += split_.since(t0);
+        ++reads_;
+    }
     bool roots_;
     bool track_ = false;
 };
