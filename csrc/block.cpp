@@ -103,6 +103,12 @@ CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t
     : points_(points), px_(px), py_(py), materials_(materials), params_(params),
       block_side_(block), min_points_(min_points), min_block_(min_block), cubemaps_(cubemaps),
       cuts_(points, materials, std::move(forest), params, /*roots=*/false) {
+    // Where max_cut can stop a point short of its VPLs (a cut of every leaf cannot grow), a
+    // block refines for all its points up to half of it: a point the cap stops then spends the
+    // other half on its own largest errors, as Lightcuts does, not all of it on its block's.
+    const std::size_t leaves = (cuts_.forest().size() + cuts_.forest().trees()) / 2;  // (full binary trees)
+    const bool can_stop = static_cast<std::size_t>(params.max_cut) < leaves;
+    block_cut_limit_ = can_stop ? std::max<int32_t>(1, params.max_cut / 2) : params.max_cut;
     cuts_.use_rays(&rays_);
     for (int32_t s : {16, 8, 4, 2}) levels_.push_back(s);
     for (int32_t s = block; s > 16; s /= 2) levels_.push_back(s);
@@ -435,7 +441,7 @@ void CoherentTile::undefer(Block& b) {
 bool CoherentTile::coherent_top(Block& b) {
     const Timed timed(*this, &select_split_.bounds);
     const float t_min = threshold_min(b, b.L);
-    while (!b.heap.empty() && b.cut < params_.max_cut && b.heap.front().error > t_min &&
+    while (!b.heap.empty() && b.cut < block_cut_limit_ && b.heap.front().error > t_min &&
            b.deferred.size() <= kMaxDeferred) {
         if (coherent(b, b.heap.front())) return true;
         Entry e = heap_pop(b.heap, by_error);
@@ -460,7 +466,9 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     }
     const bool incoherent = !b.deferred.empty() && b.cut < params_.max_cut;
     undefer(b);
-    if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
+    if (b.cut >= block_cut_limit_ && b.cut < params_.max_cut) {
+        hand_off(b, true);
+    } else if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
     } else if (static_cast<int32_t>(b.pts.size()) < min_points_ || b.side == 1 || quarter_side(b.side) < min_block_) {
         // (a block of one pixel cannot split: its quarter would be itself again, forever. The
@@ -661,7 +669,7 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
 // flight can get a larger E), stays above T(min L) at the largest possible estimates, and
 // every sampled point needs it there too.
 bool CoherentTile::surely_refines(Block& b) {
-    if (b.heap.empty() || b.cut >= params_.max_cut) return false;
+    if (b.heap.empty() || b.cut >= block_cut_limit_) return false;
     const Timed timed(*this, &select_split_.bounds);
     const Entry& top = b.heap.front();
     for (const InFlight& r : b.pending)

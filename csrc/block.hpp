@@ -193,6 +193,7 @@ private:
     CutParams params_;
     int32_t block_side_, min_points_, min_block_;
     bool cubemaps_;
+    int32_t block_cut_limit_;  // the largest cut a block refines for all its points
     LightcutsTile cuts_;
     std::vector<Block> blocks_;
     ShadowRays rays_;          // the wave: blocks' rays and the per-point cuts' rays

@@ -12,6 +12,8 @@ embree for their visibility; tests/oracle.py adds the least bound any method cou
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -149,6 +151,60 @@ def test_block_1_is_exactly_lightcuts(name):
     coh = render(scene, method="coherent", block=1, **size)
     assert coh.image.tobytes() == lc.image.tobytes()
     np.testing.assert_array_equal(coh.maps["cut_size"], lc.maps["cut_size"])
+
+
+@pytest.mark.parametrize("vpls, max_cut, limit", [(1000, 40, 20), (1000, 101, 50), (40, 39, 19), (40, 40, None)])
+def test_blocks_refine_for_all_their_points_up_to_half_of_a_cap_that_can_stop_them(vpls, max_cut, limit):
+    """Where max_cut is below the VPLs, a block's cut stops at max_cut // 2 and its points go
+    on by themselves; where no cap can stop a point (a cut of every VPL), blocks go on."""
+    s = Setup("cornell-direct", 48, 36)
+    s.vpls = s.vpls.subset(np.arange(vpls))
+    s.trees = build_light_trees(s.vpls, seed=0)
+    s.settings = dataclasses.replace(s.settings, max_cut=max_cut)
+    built = s.coherent(16)[1]["built_before_split"].max()  # the largest cut a point left its blocks with
+    if limit is None:
+        assert max_cut // 2 < built <= max_cut
+    else:
+        assert built == limit
+
+
+def _near_lights_scene(folder, seed: int):
+    """A glossy floor under 120 point lights, a third of them 10 µm to 1 cm above it (whose
+    bounds stay loose: a = 0.1% with max_cut 100 stops most pixels), and an area light."""
+    rng = np.random.default_rng(seed)
+    parts = ["[camera]\nposition = [0.0, 0.15, 3.0]\nlook_at = [0.0, 0.0, -1.0]\nup = [0.0, 1.0, 0.0]\n"
+             "fov_deg = 60\nwidth = 64\nheight = 48\n",
+             "[materials.gloss]\ndiffuse = [0.3, 0.2, 0.1]\nspecular = [0.5, 0.6, 0.7]\nexponent = 100\n",
+             '[[meshes]]\nshape = "quad"\ncorners = [[-4, 0, -4], [-4, 0, 4], [4, 0, 4], [4, 0, -4]]\n'
+             'material = "gloss"\n',
+             '[[lights]]\ntype = "area"\nshape = "quad"\ncorners = [[-1, 1.9, -1], [1, 1.9, -1], [1, 1.9, 0.5], '
+             '[-1, 1.9, 0.5]]\nradiance = 3\nvpls = 300\n']
+    for i in range(120):
+        p = rng.uniform([-3, 0.0005, -3.5], [3, 2.0, 2.5])
+        if i % 3 == 0:
+            p[1] = 10 ** rng.uniform(-5, -2)
+        parts.append(f'[[lights]]\ntype = "point"\nposition = {p.tolist()}\n'
+                     f'intensity = {rng.uniform(0.01, 1, 3).tolist()}\n')
+    path = folder / f"near{seed}.toml"
+    path.write_text("\n".join(parts))
+    return load_scene(path)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pixels_the_cap_stops_are_about_as_accurate_as_lightcuts(tmp_path, seed):
+    """A pixel max_cut stops meets no criterion, and its error is whatever its cut leaves. A
+    block's refinements had spent the whole cut of such pixels on the block's largest errors:
+    their p99 error against brute force was 1.3-4.3x Lightcuts' (0.8-1.3x now)."""
+    scene = _near_lights_scene(tmp_path, seed)
+    exact = color.luminance(render(scene, "brute", workers=1).image.astype(np.float64))
+    p99 = {}
+    for method in ("lightcuts", "coherent"):
+        r = render(scene, method, workers=1, max_cut=100, error=0.001)
+        assert r.stats["max_cut_pixels"] > 1000  # of 3,072
+        seen = r.maps["cut_size"] > 0
+        error = np.abs(color.luminance(r.image.astype(np.float64)) - exact)[seen] / exact[seen]
+        p99[method] = np.percentile(error, 99)
+    assert p99["coherent"] <= 1.6 * p99["lightcuts"]
 
 
 def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
