@@ -301,9 +301,9 @@ float CoherentTile::tight_error(Block& b, const Entry& e, float limit) {
 
 // T at the smallest of the block's estimates L (b.L, or b.L_hi ahead of answers): T grows with Y(L).
 float CoherentTile::threshold_min(const Block& b, const std::vector<double>& L) const {
-    float y = INFINITY;
-    for (std::size_t k = 0; k < b.pts.size(); ++k) y = std::min(y, cuts_.luminance(&L[3 * k]));
-    return cuts_.threshold(y);
+    double y = INFINITY;
+    for (std::size_t k = 0; k < b.pts.size(); ++k) y = std::min(y, cuts_.luminance_double(&L[3 * k]));
+    return cuts_.threshold(static_cast<float>(y));
 }
 
 // Coherence test: does every sampled point need this refinement (its own error > T)?

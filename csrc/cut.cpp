@@ -125,11 +125,6 @@ bool LightcutsTile::surely_continues(const PointState& st, float top_key, const 
     return st.cut < params_.max_cut && top_key > threshold_at(L_hi) * kAheadMargin;
 }
 
-float LightcutsTile::luminance(const double* c) const {
-    return static_cast<float>(c[0] * params_.luminance.x + c[1] * params_.luminance.y +
-                              c[2] * params_.luminance.z);
-}
-
 CutEntry LightcutsTile::scalar_entry(const Receiver& r, int32_t node, Vec3 mgv) const {
     const Node& d = forest_[node];
     // U = M_ub * G_ub * I is 0 where M_ub is (cluster_upper), whatever G_ub: skip G_ub then.

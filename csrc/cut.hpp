@@ -316,11 +316,14 @@ public:
     Vec3 contribution(std::size_t i, int32_t node) const {
         return clc::contribution(receivers_[i], forest_[node], params_.shading);
     }
-    // The threshold T = error * Y + floor at an estimate L, or at its luminance Y (of a double
-    // L rounded once to float: the smallest of several Y is the Y of the smallest L).
+    // The threshold T = error * Y + floor at an estimate L, or at its luminance Y.
     float threshold_at(const double L[3]) const { return threshold(luminance(L)); }
     float threshold(float y) const { return params_.error * fmax(0.f, y) + params_.floor; }
-    float luminance(const double* c) const;
+    // Y of a double estimate, in double, and rounded once to float.
+    double luminance_double(const double* c) const {
+        return c[0] * params_.luminance.x + c[1] * params_.luminance.y + c[2] * params_.luminance.z;
+    }
+    float luminance(const double* c) const { return static_cast<float>(luminance_double(c)); }
     const Forest& forest() const { return forest_; }
     const Receiver& receiver(std::size_t i) const { return receivers_[i]; }
     CutCounters& counters_mut() { return counters_; }
