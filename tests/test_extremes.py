@@ -57,6 +57,7 @@ from coherent_lightcuts.visibility import Tracer
 from coherent_lightcuts.vpl import DIRECTIONAL, OMNI, ORIENTED, VPLSet
 from core_tiles import LUMINANCE, make_tile, run_tile
 from oracle import Pipeline, check_cuts
+from scene_text import load_toml
 
 #: Float slack of the oracle: leaf estimates are (M·G)·I in float32 where brute force
 #: computes (M·I)·G, and the image is float32 (as tests/test_lightcuts.py).
@@ -131,12 +132,6 @@ def area(corners, radiance=3.0, vpls=64) -> str:
 DOWN_LIGHT = area([[-0.5, -0.5, 2], [-0.5, 0.5, 2], [0.5, 0.5, 2], [0.5, -0.5, 2]])
 
 
-def scene_of(tmp_path: Path, text: str, name: str = "scene"):
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    return load_scene(path)
-
-
 def with_vpls(scene, vpls: VPLSet):
     """The scene lit by ``vpls`` instead of its lights: render() takes scene.vpls(seed), which
     comes from the scene's cache of derived data, keyed by (seed, indirect count); a copy
@@ -183,7 +178,7 @@ def test_vpls_on_and_within_1e_6_of_the_receiving_surface(tmp_path, method):
     lights = (point((0.3, 0.2, 1e-6), 1.0) + point((-0.5, 0.7, 1e-7), 1.0) + point((0.9, -0.6, 0.0), 2.0)
               + point((1.0, 1.0, 1.5), 1.0)
               + area([[-1.5, -1.5, 1e-6], [-1.0, -1.5, 1e-6], [-1.0, -1.0, 1e-6], [-1.5, -1.0, 1e-6]]))
-    scene = scene_of(tmp_path, camera(width=32, height=24) + FLOOR + lights)
+    scene = load_toml(tmp_path, camera(width=32, height=24) + FLOOR + lights)
     result, brute = oracle(scene, method)
     assert brute.image.max() > 0
     again = render(scene, method, workers=1)
@@ -192,7 +187,7 @@ def test_vpls_on_and_within_1e_6_of_the_receiving_surface(tmp_path, method):
     # above): L = ρ/π · I·h/d³ there (≈ 0.7/π · 1e12; the rest, lit by the area light, is
     # 1e-12 of it). The point is where embree's float u, v put the hit: ~1e-7 m off the axis
     # on some machines, which at h = 1e-6 m is 4% of L, so d is taken from it.
-    scene = scene_of(tmp_path, camera((0, 0, 3), (0, 0, 0), up=(0, 1, 0), width=15, height=15) + FLOOR_ASIDE
+    scene = load_toml(tmp_path, camera((0, 0, 3), (0, 0, 0), up=(0, 1, 0), width=15, height=15) + FLOOR_ASIDE
                      + point((0, 0, 1e-6), 1.0) + area([[2.5, -0.5, 2], [2.5, 0.5, 2], [3.5, 0.5, 2], [3.5, -0.5, 2]]),
                      "above")
     result, brute = oracle(scene, method)
@@ -210,7 +205,7 @@ def test_receivers_inside_a_cluster_box(tmp_path, method):
     box (d_min = 0, G_ub = ∞), so cuts refine until the boxes leave the receivers."""
     lights = "".join(point(p, 0.5) for p in [(-1.5, -1.5, -0.5), (1.5, 1.5, 1.2), (0.1, -1.0, 0.05),
                                                (-1, 1, 0.3), (1.5, -1.5, 0.01)])
-    scene = scene_of(tmp_path, camera(width=24, height=18) + FLOOR + lights)
+    scene = load_toml(tmp_path, camera(width=24, height=18) + FLOOR + lights)
     tree = build_light_trees(scene.vpls())[0]
     assert tree.box_min[tree.root, 2] < 0 < tree.box_max[tree.root, 2]  # the floor z = 0 is inside
     oracle(scene, method)
@@ -220,7 +215,7 @@ def test_receivers_inside_a_cluster_box(tmp_path, method):
 def test_coincident_vpls(tmp_path, method):
     """Zero-size boxes: point lights sharing a position, and 40 oriented VPLs in one place
     with one normal (a cluster with a zero-size box and a cone of half-angle 0)."""
-    scene = scene_of(tmp_path, camera(width=24, height=18) + FLOOR + DOWN_LIGHT)
+    scene = load_toml(tmp_path, camera(width=24, height=18) + FLOOR + DOWN_LIGHT)
     oriented = VPLSet.make(ORIENTED, np.tile([0.3, -0.2, 1.5], (40, 1)), np.tile([0.0, 0.0, -1.0], (40, 1)),
                            np.linspace(0.01, 0.1, 120).reshape(40, 3))
     omni = VPLSet.make(OMNI, np.repeat([[0.5, -0.8, 1.0], [-0.7, 0.3, 0.9]], [6, 7], axis=0),
@@ -238,7 +233,7 @@ def test_all_vpls_on_one_plane(tmp_path, method):
     rng = np.random.default_rng(1)
     for z, name in ((1.0, "above"), (0.0, "in_the_floor")):
         lights = "".join(point((x, y, z), 0.3) for x, y in rng.uniform(-1.5, 1.5, (25, 2)))
-        scene = scene_of(tmp_path, camera(width=24, height=18) + FLOOR + lights, name)
+        scene = load_toml(tmp_path, camera(width=24, height=18) + FLOOR + lights, name)
         tree = build_light_trees(scene.vpls())[0]
         assert tree.box_min[tree.root, 2] == tree.box_max[tree.root, 2] == z
         oracle(scene, method)
@@ -273,7 +268,7 @@ CONE_LIGHTS = {
 @pytest.mark.parametrize("name", CONE_LIGHTS)
 def test_normal_cones_of_every_width_and_along_every_axis(tmp_path, name, method):
     lights, root_cos = CONE_LIGHTS[name]
-    scene = scene_of(tmp_path, ROOM_CAMERA.replace("width = 16", "width = 24").replace("height = 12", "height = 18")
+    scene = load_toml(tmp_path, ROOM_CAMERA.replace("width = 16", "width = 24").replace("height = 12", "height = 18")
                      + ROOM + lights)
     vpls = scene.vpls()
     (tree,) = build_light_trees(vpls)
@@ -313,7 +308,7 @@ def test_grazing_views_of_glossy_surfaces_with_blinn_exponents_1_and_1e4(tmp_pat
     camera beyond the floor and two point lights near the floor's plane."""
     lights = (area([[-2, 8, 0.3], [2, 8, 0.3], [2, 8, 1.3], [-2, 8, 1.3]], vpls=100)
               + point((0, 12, 0.05), 5.0) + point((3, 3, 0.01), 0.2))
-    scene = scene_of(tmp_path, camera((0, -3, 0.02), (0, 10, 0), fov=10, width=32, height=24) + GRAZING + lights)
+    scene = load_toml(tmp_path, camera((0, -3, 0.02), (0, 10, 0), fov=10, width=32, height=24) + GRAZING + lights)
     geo = scene.with_resolution(32, 24)
     points, _ = camera_hits(geo, Tracer(geo.geometry.vertices, geo.geometry.faces))
     floor = points.material < 2  # 0: e = 10⁴, 1: e = 1 (2: the emitter, seen beyond the floor)
@@ -333,7 +328,7 @@ def test_intensities_from_1e_minus20_to_1e20(tmp_path, method):
     lights = (point((1, -1, 1), 1e-20) + point((-1, -1, 1), 1e-10) + point((0, 1, 1.2), 1.0)
               + point((1.3, 1.3, 0.8), 1e10) + point((-1.5, 1.0, 0.5), 1e20)
               + area([[-0.5, -0.5, 2], [-0.5, 0.5, 2], [0.5, 0.5, 2], [0.5, -0.5, 2]], radiance=1e-15, vpls=30))
-    scene = scene_of(tmp_path, camera(width=24, height=18) + FLOOR + lights)
+    scene = load_toml(tmp_path, camera(width=24, height=18) + FLOOR + lights)
     _, brute = oracle(scene, method)
     lit = brute.image[brute.image > 0]
     assert lit.max() / lit.min() > 1e25
@@ -353,7 +348,7 @@ def test_a_scene_whose_pixels_are_all_black(tmp_path, method, why):
         "facing away": area([[-0.5, -0.5, 2], [0.5, -0.5, 2], [0.5, 0.5, 2], [-0.5, 0.5, 2]], vpls=40),
         "zero intensity": point((0, 0, 1), 0.0) + point((1, 0, 1), [0.0, 0.0, 0.0]),
     }[why]
-    scene = scene_of(tmp_path, camera() + FLOOR + lights)
+    scene = load_toml(tmp_path, camera() + FLOOR + lights)
     for max_cut in (1000, 16):
         result, brute = oracle(scene, method, max_cut=max_cut)
         assert not result.image.any() and not brute.image.any()
@@ -375,7 +370,7 @@ def test_one_pixel_a_million_times_brighter_than_the_rest(tmp_path, method):
     other pixels, and every pixel meets the criterion."""
     lights = (point((0, 0, 1e-3), 2.0) + '[[lights]]\ntype = "directional"\ndirection = [0.2, 0.1, 1]\nirradiance = 1\n'
               + area([[2.5, -0.5, 2], [2.5, 0.5, 2], [3.5, 0.5, 2], [3.5, -0.5, 2]], radiance=0.3, vpls=30))
-    scene = scene_of(tmp_path, camera((0, 0, 3), (0, 0, 0), up=(0, 1, 0), width=15, height=15) + FLOOR_ASIDE + lights)
+    scene = load_toml(tmp_path, camera((0, 0, 3), (0, 0, 0), up=(0, 1, 0), width=15, height=15) + FLOOR_ASIDE + lights)
     result, brute = oracle(scene, method)
     y = color.luminance(brute.image)
     assert np.unravel_index(np.argmax(y), y.shape) == (7, 7)
@@ -407,7 +402,7 @@ def test_error_from_0_to_1_and_beyond(cornell, method, error):
 def test_max_cut_1_and_1e6(tmp_path, method, max_cut):
     """Two trees (omni and oriented VPLs): with max_cut = 1 the cut is the two roots (a cut
     cannot be smaller than the number of trees); with 10⁶ no cut is capped."""
-    scene = scene_of(tmp_path, camera() + FLOOR + DOWN_LIGHT + point((1, -1, 1), 0.5))
+    scene = load_toml(tmp_path, camera() + FLOOR + DOWN_LIGHT + point((1, -1, 1), 0.5))
     result, _ = oracle(scene, method, max_cut=max_cut)
     cut = result.maps["cut_size"][result.maps["cut_size"] > 0]
     if max_cut <= 2:
@@ -443,7 +438,7 @@ def test_image_sizes_1x1_and_not_multiples_of_the_block(cornell, method, width, 
 def test_an_image_without_gather_points(tmp_path, method, optimal):
     """Every camera ray misses: the image is black and every statistic and map exists (the
     cut methods used to raise KeyError: 'built_before_split' / 'common_refinements')."""
-    scene = scene_of(tmp_path, camera((0, -3, 2), (0, -6, 4)) + FLOOR + point((0, 0, 1), 1.0))
+    scene = load_toml(tmp_path, camera((0, -3, 2), (0, -6, 4)) + FLOOR + point((0, 0, 1), 1.0))
     result = render(scene, method, workers=1, optimal=optimal)
     assert not result.image.any() and result.stats["gather_points"] == 0
     assert result.stats["cut_size_mean"] == 0.0
@@ -457,7 +452,7 @@ def test_an_image_without_gather_points(tmp_path, method, optimal):
 def test_a_single_vpl(tmp_path, method, light):
     """One VPL: a tree of one node, a leaf; the cut is it, exact, with a zero error bound."""
     lights = point((0.3, -0.2, 1.5), 2.0) if light == "point" else DOWN_LIGHT.replace("vpls = 64", "vpls = 1")
-    scene = scene_of(tmp_path, camera() + FLOOR + lights)
+    scene = load_toml(tmp_path, camera() + FLOOR + lights)
     assert len(scene.vpls()) == 1
     result, brute = oracle(scene, method)
     hit = result.maps["cut_size"] > 0
@@ -515,14 +510,14 @@ def test_scene_files_and_code_share_the_camera_rules(tmp_path, field, value, wor
     fields = dict(position=(0, -3, 2), up=(0, 0, 1), width=16, fov=50)
     fields["fov" if field == "fov_deg" else field] = value
     text = camera(**fields) + FLOOR + point((0.0, 0.0, 1.5), 1.0)
-    base = scene_of(tmp_path, camera() + FLOOR + point((0.0, 0.0, 1.5), 1.0), "base")
+    base = load_toml(tmp_path, camera() + FLOOR + point((0.0, 0.0, 1.5), 1.0), "base")
     changed = dataclasses.replace(base.camera, **{field: np.asarray(value) if isinstance(value, tuple) else value})
     if words is None:
-        assert scene_of(tmp_path, text).camera.problem() is None
+        assert load_toml(tmp_path, text).camera.problem() is None
         render(dataclasses.replace(base, camera=dataclasses.replace(changed, width=4, height=3)), "brute", workers=1)
         return
     with pytest.raises(SceneError, match=rf"scene\.toml: scene\.camera\.{field}: {re.escape(words)}"):
-        scene_of(tmp_path, text)
+        load_toml(tmp_path, text)
     with pytest.raises(ValueError, match=rf"^camera\.{field} {re.escape(words)}"):
         render(dataclasses.replace(base, camera=changed), "brute", workers=1)
 
@@ -532,8 +527,8 @@ def test_a_camera_looking_at_a_far_point_sees_what_it_sees_looking_at_a_near_one
     """Only the direction to look_at counts, and no rule bounds its distance. Beyond ~1e154 m
     the norm of position → look_at overflowed: the rays were NaN and the image black."""
     lights = FLOOR + point((0.0, 0.0, 1.5), 1.0)
-    near = scene_of(tmp_path, camera(look_at=(0, 0, 0)) + lights, "near")  # from (0, -3, 2): along (0, 3, -2)
-    far = scene_of(tmp_path, camera(look_at=(0, distance, -distance / 3 * 2)) + lights, "far")
+    near = load_toml(tmp_path, camera(look_at=(0, 0, 0)) + lights, "near")  # from (0, -3, 2): along (0, 3, -2)
+    far = load_toml(tmp_path, camera(look_at=(0, distance, -distance / 3 * 2)) + lights, "far")
     (o1, d1), (o2, d2) = near.camera.rays(), far.camera.rays()
     np.testing.assert_array_equal(o1, o2)
     np.testing.assert_allclose(d2, d1, rtol=0, atol=1e-15)

@@ -12,9 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coherent_lightcuts import load_scene, render
+from coherent_lightcuts import render
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.visibility import Tracer
+from scene_text import load_toml
 
 METHODS = ["brute", "lightcuts", "coherent"]
 
@@ -31,12 +32,6 @@ def pixel_rays(position, right, up, forward, fov_deg: float, width: int, height:
     d = np.asarray(forward, float) + sx[..., None] * np.asarray(right, float) + sy[..., None] * np.asarray(up, float)
     d = d.reshape(-1, 3)
     return np.broadcast_to(np.asarray(position, float), d.shape), d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-def scene_file(tmp_path, text: str):
-    path = tmp_path / "scene.toml"
-    path.write_text(text)
-    return load_scene(path)
 
 
 # ----------------------------------------------------------------------------- camera
@@ -73,7 +68,7 @@ def quadrant_scene(cam: dict, fov: float, width: int, height: int) -> str:
 def test_image_x_runs_along_forward_cross_up_and_row_0_is_the_top(tmp_path, name, method):
     cam = CAMERAS[name]
     width, height, fov = 8, 6, 40.0
-    scene = scene_file(tmp_path, quadrant_scene(cam, fov, width, height))
+    scene = load_toml(tmp_path, quadrant_scene(cam, fov, width, height))
     image = render(scene, method, workers=1).image
     rows, cols = np.divmod(np.arange(width * height), width)
     expected = np.array([QUADRANTS[(1 if c >= width // 2 else -1, 1 if r < height // 2 else -1)]
@@ -149,13 +144,13 @@ def ridge_closed_form(smooth: bool) -> np.ndarray:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_smooth_shading_interpolates_the_vertex_normals(tmp_path, method):
-    image = render(scene_file(tmp_path, ridge_scene(smooth=True)), method, workers=1).image.reshape(-1, 3)
+    image = render(load_toml(tmp_path, ridge_scene(smooth=True)), method, workers=1).image.reshape(-1, 3)
     (smooth, _), (flat, on_edge) = ridge_closed_form(smooth=True), ridge_closed_form(smooth=False)
     hit = smooth.max(axis=1) > 0
     assert hit.sum() > 200
     np.testing.assert_allclose(image, smooth, rtol=1e-4, atol=1e-6)  # continuous across the edge A–C
     assert np.abs(smooth - flat)[hit].max() > 0.05  # the interpolation matters here
-    flat_image = render(scene_file(tmp_path, ridge_scene(smooth=False)), method, workers=1).image.reshape(-1, 3)
+    flat_image = render(load_toml(tmp_path, ridge_scene(smooth=False)), method, workers=1).image.reshape(-1, 3)
     np.testing.assert_allclose(flat_image[~on_edge], flat[~on_edge], rtol=1e-4, atol=1e-6)  # either face on it
 
 
@@ -194,7 +189,7 @@ def test_a_pixel_that_sees_an_emitter_shows_its_radiance_on_its_front_side_only(
     """The left quad faces the camera (+z): its pixels show L_e = (3, 2, 1) exactly (its
     surface is black: it reflects nothing). The right one faces the floor: from above, its
     back is black."""
-    image = render(scene_file(tmp_path, EMITTERS), method, workers=1).image.reshape(-1, 3)
+    image = render(load_toml(tmp_path, EMITTERS), method, workers=1).image.reshape(-1, 3)
     origin, d = pixel_rays([0, 0, 5], [1, 0, 0], [0, 1, 0], [0, 0, -1], 50.0, 20, 20)
     x, y = (origin + ((1.0 - origin[:, 2]) / d[:, 2])[:, None] * d)[:, :2].T  # where rays cross z = 1
     inside = lambda x0, x1: (x > x0 + 0.05) & (x < x1 - 0.05) & (np.abs(y) < 0.45)  # noqa: E731

@@ -23,18 +23,13 @@ import re
 import numpy as np
 import pytest
 
-from coherent_lightcuts import load_scene, render
+from coherent_lightcuts import render
 from coherent_lightcuts.indirect import indirect_vpls
 from coherent_lightcuts.vpl import ORIENTED
 from closed_forms import corner_irradiance
+from scene_text import load_toml
 
 RHO = np.array([0.8, 0.4, 0.2])  # q = 0.8: roulette weights ρ/q = 1, 0.5, 0.25
-
-
-def scene_file(tmp_path, text: str, name: str = "scene"):
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    return load_scene(path)
 
 
 CAMERA = """
@@ -74,7 +69,7 @@ LIGHTS = {
 @pytest.mark.parametrize("kind", LIGHTS)
 def test_indirect_light_in_a_closed_room_sums_the_geometric_series(tmp_path, kind):
     light, flux = LIGHTS[kind]
-    scene = scene_file(tmp_path, ROOM + light)
+    scene = load_toml(tmp_path, ROOM + light)
     direct = scene.vpls(seed=0)
     assert np.isclose(direct.flux().sum(axis=0)[0], flux)
     count = 20000
@@ -100,7 +95,7 @@ def test_indirect_light_in_a_closed_room_sums_the_geometric_series(tmp_path, kin
 
 
 def test_a_scene_that_deposits_no_indirect_vpls_is_named_with_the_count(tmp_path):
-    scene = scene_file(tmp_path, ROOM.replace(f"diffuse = {RHO.tolist()}", "diffuse = 0") + LIGHTS["omni"][0])
+    scene = load_toml(tmp_path, ROOM.replace(f"diffuse = {RHO.tolist()}", "diffuse = 0") + LIGHTS["omni"][0])
     with pytest.raises(ValueError, match=rf"^{re.escape(str(scene.path))}: indirect_vpls = 4: particle tracing "
                                          "deposits no indirect VPLs"):
         scene.vpls(indirect_vpls=4)
@@ -124,7 +119,7 @@ def test_cosine_emitters_of_particles_reach_the_floor_by_the_form_factor(tmp_pat
     light = ('[[lights]]\ntype = "area"\nshape = "quad"\n'
              f'corners = [[-0.2, -0.1, {HEIGHT}], [-0.2, 0.1, {HEIGHT}], [0.2, 0.1, {HEIGHT}], [0.2, -0.1, {HEIGHT}]]\n'
              'radiance = 4.0\nvpls = 16\n')
-    scene = scene_file(tmp_path, FLOOR + light)
+    scene = load_toml(tmp_path, FLOOR + light)
     direct = scene.vpls(seed=0)
     assert np.allclose(direct.normal, [0, 0, -1])
     received = 0.0
@@ -137,7 +132,7 @@ def test_cosine_emitters_of_particles_reach_the_floor_by_the_form_factor(tmp_pat
 
 def test_directional_emitters_of_particles_reach_the_floor_by_its_projected_area(tmp_path):
     to_light = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
-    scene = scene_file(tmp_path, FLOOR + f'[[lights]]\ntype = "directional"\ndirection = {to_light.tolist()}\n'
+    scene = load_toml(tmp_path, FLOOR + f'[[lights]]\ntype = "directional"\ndirection = {to_light.tolist()}\n'
                                          'irradiance = 2.5\n')
     direct = scene.vpls(seed=0)
     received = 2.5 * (2 * HALF) ** 2 * to_light[2]
@@ -185,7 +180,7 @@ type = "point"
 position = [0, 0, 0]
 intensity = {intensity}
 """
-    scene = scene_file(tmp_path, text)
+    scene = load_toml(tmp_path, text)
     with_indirect = render(scene, "brute", workers=1).image.astype(np.float64)
     direct = dataclasses.replace(scene, render=dataclasses.replace(scene.render, indirect_vpls=0))  # fresh VPLs
     direct_only = render(direct, "brute", workers=1).image.astype(np.float64)

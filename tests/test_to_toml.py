@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import SceneError, SceneWarning, cli, data, load_scene
+from scene_text import load_toml
 
 
 def same_scene(a, b) -> None:
@@ -196,9 +197,7 @@ TRIANGLE = 'shape = "triangles"\nvertices = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]\nf
 
 
 def scene_of(tmp_path, text):
-    path = tmp_path / "s.toml"
-    path.write_text(CAMERA + text + LIGHT)
-    return load_scene(path)
+    return load_toml(tmp_path, CAMERA + text + LIGHT, "s")
 
 
 def test_matrix_transform_flip_normals_and_triangles(tmp_path):
