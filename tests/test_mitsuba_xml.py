@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import SceneError, SceneWarning, color, data, load_scene, render
-from coherent_lightcuts import mitsuba_xml
+from coherent_lightcuts import mitsuba_bsdf, mitsuba_xml
 from coherent_lightcuts.scene import MAX_VPLS
 from pipe_reads import load_beside
 
@@ -482,11 +482,11 @@ def test_conductor_and_plastic_mappings(tmp_path):
     # internal diffuse reflectance, by reciprocity 1 − (1 − r_ext)/η² (Mitsuba's fit of d'Eon
     # and Irving gives 0.5904 here); the external one of n = 1.5 is the textbook 0.0918
     eta = 1.49 / 1.000277
-    r_int = mitsuba_xml.diffuse_fresnel_reflectance(1 / eta)
-    assert r_int == pytest.approx(1 - (1 - mitsuba_xml.diffuse_fresnel_reflectance(eta)) / eta**2, abs=1e-5)
+    r_int = mitsuba_bsdf.diffuse_fresnel_reflectance(1 / eta)
+    assert r_int == pytest.approx(1 - (1 - mitsuba_bsdf.diffuse_fresnel_reflectance(eta)) / eta**2, abs=1e-5)
     assert r_int == pytest.approx(0.5904, abs=5e-4)
-    assert mitsuba_xml.diffuse_fresnel_reflectance(1.5) == pytest.approx(0.0918, abs=1e-4)
-    t = 1 - mitsuba_xml.diffuse_fresnel_reflectance(eta)  # mean transmittance into the coating
+    assert mitsuba_bsdf.diffuse_fresnel_reflectance(1.5) == pytest.approx(0.0918, abs=1e-4)
+    t = 1 - mitsuba_bsdf.diffuse_fresnel_reflectance(eta)  # mean transmittance into the coating
     np.testing.assert_allclose(plastic.diffuse, np.array([0.5, 0.2, 0.1]) * t**2 / (eta**2 * (1 - r_int)), rtol=1e-9)
 
 
