@@ -466,7 +466,9 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     }
     const bool incoherent = !b.deferred.empty() && b.cut < params_.max_cut;
     undefer(b);
-    if (b.cut >= block_cut_limit_ && b.cut < params_.max_cut) {
+    const bool limited = b.cut >= block_cut_limit_ && b.cut < params_.max_cut && !b.heap.empty() &&
+                         b.heap.front().error > threshold_min(b, b.L);  // (not finished at the limit)
+    if (limited) {
         hand_off(b, true);
     } else if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full
         hand_off(b, false);
@@ -643,8 +645,8 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
         if (first) hi[0] = L[0], hi[1] = L[1], hi[2] = L[2];
         const Vec3 mgv = b.mgv[r.parent.slot * n + k];
         const Vec3 est = mgv * p.intensity;
-        L[0] -= est.x, L[1] -= est.y, L[2] -= est.z;
-        hi[0] -= est.x, hi[1] -= est.y, hi[2] -= est.z;
+        subtract(L, est);
+        subtract(hi, est);
         Vec3 mg = lanes.mg_of(static_cast<int>(j));
         const Vec3 own = mg * other.intensity;
         ray[k] = -1;
@@ -694,11 +696,7 @@ void CoherentTile::consume(Block& b, const uint8_t* occluded) {
                 mgv[k] = {0.f, 0.f, 0.f};
                 return;
             }
-            const Vec3 est = mgv[k] * i_other;
-            double* L = &b.L[3 * k];
-            L[0] += est.x;
-            L[1] += est.y;
-            L[2] += est.z;
+            add(&b.L[3 * k], mgv[k] * i_other);
         };
         std::size_t k = 0;
 #ifdef CLC_SSE2
@@ -827,10 +825,7 @@ const ShadowRays& CoherentTile::advance(const uint8_t* occluded, std::size_t cou
                     Vec3& mgv = b.mgv[e.slot * n + k];
                     const int64_t ray = b.ray[r * n + k];
                     if (ray >= 0 && occluded[ray]) mgv = {0.f, 0.f, 0.f};
-                    const Vec3 est = mgv * intensity;
-                    b.L[3 * k] += est.x;
-                    b.L[3 * k + 1] += est.y;
-                    b.L[3 * k + 2] += est.z;
+                    add(&b.L[3 * k], mgv * intensity);
                 }
             }
         }

@@ -45,13 +45,6 @@ void heap_replace(std::vector<CutEntry>& h, const CutEntry& e) {
 void heap_remove_top(std::vector<CutEntry>& h) { dary_pop<kArity>(h, rank_of); }
 void heap_make(std::vector<CutEntry>& h) { dary_make<kArity>(h, rank_of); }
 
-
-void subtract(double* L, Vec3 v) {
-    L[0] -= v.x;
-    L[1] -= v.y;
-    L[2] -= v.z;
-}
-
 }  // namespace
 
 std::vector<Receiver> receivers(const GatherPoints& points, const Materials& materials, const CutParams& params) {
@@ -732,7 +725,7 @@ void LightcutsTile::common_refinements(const int32_t* px, const int32_t* py, con
 
 void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>& tree, std::vector<int32_t>& node,
                               std::vector<uint8_t>& from_block) const {
-    const auto add = [&](std::size_t i, int32_t id, bool shared) {
+    const auto append = [&](std::size_t i, int32_t id, bool shared) {
         point.push_back(static_cast<int32_t>(i));
         tree.push_back(forest_.tree_of(id));
         node.push_back(forest_.local(id));
@@ -740,8 +733,8 @@ void LightcutsTile::remaining(std::vector<int32_t>& point, std::vector<int32_t>&
     };
     for (std::size_t i = 0; i < state_.size(); ++i) {
         const PointState& st = state_[i];
-        for (const CutEntry& e : st.heap) add(i, e.node, false);
-        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) add(i, st.shared->clusters[k].node, true);
+        for (const CutEntry& e : st.heap) append(i, e.node, false);
+        for (std::size_t k = st.next; k < st.next + shared_left(st); ++k) append(i, st.shared->clusters[k].node, true);
     }
 }
 

@@ -45,11 +45,16 @@ struct CutParams {
 // the point waits for its answers and decides on its exact L.
 constexpr float kAheadMargin = 1.f + 1e-5f;
 
-// An estimate's running sum (double) plus a term.
+// An estimate's running sum (double) plus, or minus, a term.
 inline void add(double* L, Vec3 v) {
     L[0] += v.x;
     L[1] += v.y;
     L[2] += v.z;
+}
+inline void subtract(double* L, Vec3 v) {
+    L[0] -= v.x;
+    L[1] -= v.y;
+    L[2] -= v.z;
 }
 
 // A wave's shadow rays as embreex reads them: origins and directions (n, 3), tfar (n,). The

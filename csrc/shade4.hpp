@@ -110,7 +110,7 @@ inline void add_lobes(const Receiver* const r[4], const __m128 wi[3], const __m1
     const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f);
     const auto lanes = [&](auto field) { return _mm_setr_ps(field(*r[0]), field(*r[1]), field(*r[2]), field(*r[3])); };
     // hv = wi + wo, h = hv / |hv| where |hv| > 0; nh = fmin(1, fmax(0, n.h)), vh =
-    // fmax(1e-20, wo.h); term += ks * (D * masking / (4 nv)) at the glossy receivers.
+    // fmax(kMinViewHalfCos, wo.h); term += ks * (D * masking / (4 nv)) at the glossy receivers.
     const __m128 wo[3] = {lanes([](const Receiver& q) { return q.wo.x; }),
                           lanes([](const Receiver& q) { return q.wo.y; }),
                           lanes([](const Receiver& q) { return q.wo.z; })};

@@ -365,12 +365,13 @@ def _bounds_tile(rng, **settings):
     return tile, pairs, n
 
 
-# Busy tiles and the share of their rays occluded. In the first, many of Coherent's points
-# finish in their blocks (far VPLs, every ray unoccluded, a max_cut that stops no block); in
-# the last, blocks also finish with clusters of their own (glossy
+# Busy tiles and the share of their rays occluded. In the first two, many of Coherent's
+# points finish in their blocks (a max_cut that stops no block; far VPLs and every ray
+# unoccluded, or 16 VPLs); in the last, blocks also finish with clusters of their own (glossy
 # ones, whose E was tightened per point: a tilted view of a small tile, every ray unoccluded).
 ERROR_MAP_TILES = [
     (dict(seed=0, n=4096, k=500, heights=(1.0, 3.0), max_cut=500), 0.0),
+    (dict(seed=0, n=4096, k=16, heights=(0.01, 0.1), max_cut=16), 0.2),
     (dict(seed=0, n=1024, k=300, heights=(0.01, 0.1)), 0.2),
     (dict(seed=1, n=1024, k=300, heights=(0.01, 0.3)), 0.2),
     (dict(seed=2, n=1024, k=300, heights=(0.01, 3.0)), 0.2),

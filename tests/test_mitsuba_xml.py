@@ -348,14 +348,9 @@ def test_primitives_have_mitsubas_size_and_orientation(tmp_path, shape, area):
 
 
 def test_sphere_centre_radius_and_to_world(tmp_path):
-    v, scene = _placed(tmp_path, '<translate x="1"/>', "sphere",
-                       '<point name="center" x="0" y="2" z="0"/><float name="radius" value="0.5"/>')
-    distance = np.linalg.norm(v - [1, 2, 0], axis=1)  # an icosphere of the sphere's area
-    np.testing.assert_allclose(distance, distance[0], rtol=1e-12)
-    assert 0.5 < distance[0] < 0.5 * 1.001
-    tri = scene.geometry.vertices[scene.geometry.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    np.testing.assert_allclose(area, 4 * np.pi * 0.5**2, rtol=1e-9)
+    v, _ = _placed(tmp_path, '<translate x="1"/>', "sphere",
+                   '<point name="center" x="0" y="2" z="0"/><float name="radius" value="0.5"/>')
+    np.testing.assert_allclose(np.linalg.norm(v - [1, 2, 0], axis=1), 0.5, rtol=1e-12)
 
 
 @pytest.mark.parametrize("transform, flip, flipped", [("", "false", False), ("", "true", True),
@@ -526,6 +521,9 @@ def test_directions_of_any_magnitude(tmp_path):
     scene = load(tmp_path, body)
     assert scene.directional_lights[0].direction.tolist() == [0, 1, 0]
     np.testing.assert_array_equal(scene.camera.look_at - scene.camera.position, [0, 0, 1])
+    huge_up = mitsuba_xml.look_at(np.zeros(3), np.array([1.0, -1.0, 0.0]), np.array([1.7e308, 1.7e308, 0.0]))
+    np.testing.assert_allclose(huge_up, mitsuba_xml.look_at(np.zeros(3), np.array([1.0, -1.0, 0.0]),
+                                                          np.array([1.0, 1.0, 0.0])), rtol=0, atol=1e-15)
 
 
 def test_area_vpls_are_shared_by_power(tmp_path):

@@ -715,12 +715,7 @@ def test_sphere(tmp_path):
     g = _only(tmp_path, '[[meshes]]\nshape = "sphere"\ncenter = [1, 2, 3]\nradius = 0.5\nsubdivisions = 2\n'
                         'material = "white"\n')
     assert len(g.faces) == 320
-    distance = np.linalg.norm(g.vertices - [1, 2, 3], axis=1)  # an icosphere of the sphere's area
-    np.testing.assert_allclose(distance, distance[0], rtol=1e-12)
-    assert 0.5 < distance[0] < 0.5 * 1.01
-    tri = g.vertices[g.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    np.testing.assert_allclose(area, 4 * np.pi * 0.5**2, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(g.vertices - [1, 2, 3], axis=1), 0.5, rtol=1e-12)
     assert np.all(_outward(g, [1, 2, 3]) > 0)
 
 

@@ -45,13 +45,14 @@ def test_area_light_power_is_conserved(name, count):
     np.testing.assert_allclose(vpls.intensity, np.broadcast_to(RADIANCE * area / count, (count, 3)), rtol=1e-6)
 
 
-@pytest.mark.parametrize("subdivisions", [1, 3, 5])
-def test_a_sphere_light_emits_the_spheres_power(subdivisions):
-    """Φ = π L · 4πr²: its icosphere has the sphere's area. The inscribed one was 0.48% short
-    at 3 subdivisions (7.4% at 1)."""
+@pytest.mark.parametrize("subdivisions, short", [(1, 0.072), (3, 0.0048), (4, 0.0012), (5, 0.0003)])
+def test_a_sphere_lights_power_falls_short_of_the_spheres_as_documented(subdivisions, short):
+    """Φ = π L · A of its icosphere, whose vertices lie on the sphere: A is short of 4πr² by
+    the shares shapes.sphere and scenes/README.md state (to two digits)."""
     vertices, faces = sphere(np.array([1.0, -2.0, 0.5]), 0.3, subdivisions)
     vpls = area_light_vpls(_triangles(vertices, faces), RADIANCE, 500, np.random.default_rng(0))
-    np.testing.assert_allclose(vpls.flux().sum(axis=0), np.pi * RADIANCE * 4 * np.pi * 0.3**2, rtol=1e-6)
+    ratio = vpls.flux().sum(axis=0) / (np.pi * RADIANCE * 4 * np.pi * 0.3**2)
+    np.testing.assert_allclose(1 - ratio, short, rtol=0.05)
 
 
 @pytest.mark.parametrize("name", EMITTERS)

@@ -27,7 +27,7 @@ Conventions where the two renderers differ. Lengths are the file's units, read a
 metres (radiance does not depend on the unit). Every surface reflects on both sides here:
 Mitsuba's one-sided BSDFs are black from behind, which shows only where a back face is
 both seen and lit. Vertex normals of smooth meshes are computed (area-weighted), not read
-from the file. A sphere is an icosphere and a disk a polygon, each of the shape's area. The field of
+from the file. A sphere is an icosphere on it and a disk a polygon of its area. The field of
 view is kept as the vertical one of the film's aspect when another resolution is
 rendered. An environment map's rows are bands of θ here (pbrt's convention); Mitsuba 3.9
 takes them as samples at θ = πj/(H − 1), at most half a row away. Area lights become ``area_vpls`` VPLs in all, shared in proportion to their
@@ -67,7 +67,7 @@ SMOOTH_ALPHA = 0.01
 MAX_INCLUDE_DEPTH = 15
 
 #: A ``disk`` is a regular polygon of this many sides (scaled to the disk's area); a
-#: ``sphere`` an icosphere of this many subdivisions (5120 triangles), of the sphere's area.
+#: ``sphere`` an icosphere of this many subdivisions (5120 triangles: its area 0.12% short).
 DISK_SEGMENTS = 128
 SPHERE_SUBDIVISIONS = 4
 
@@ -608,7 +608,7 @@ def look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray, el: _Element
     direction = shapes.unit(target - origin)
     if not np.any(up):  # Mitsuba makes one up: coordinate_system(dir)
         up = shapes.tangents(direction)[0]
-    left = shapes.unit(np.cross(up, direction))
+    left = shapes.unit(np.cross(shapes.tame(up), direction))
     if not (np.any(direction) and np.any(left)):
         raise (el.error("invalid lookat: target equals origin, or up is along the view")
                if el else SceneError("invalid lookat"))

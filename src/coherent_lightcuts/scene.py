@@ -21,7 +21,7 @@ from . import tolerances
 from .data import builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
 from .derived import DerivedCache
 from .errors import SceneError
-from .shapes import row_times, unit
+from .shapes import row_times, tame, unit
 
 METHODS = ("brute", "lightcuts", "coherent")
 
@@ -116,8 +116,7 @@ class Camera:
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         forward = unit(self.look_at - self.position)
-        up = self.up if np.abs(self.up).max() < 1e150 else unit(self.up)  # (the cross product must not overflow)
-        right = unit(np.cross(forward, up))
+        right = unit(np.cross(forward, tame(self.up)))
         return forward, right, np.cross(right, forward)
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:

@@ -40,14 +40,13 @@ def box(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sphere(center: np.ndarray, radius: float, subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """An icosphere (trimesh's) of the sphere's area 4πr², outward normals: its vertices lie a
-    little outside the sphere (0.24% at 3 subdivisions), so that a sphere light emits the
-    sphere's power (the inscribed icosphere's area is 0.48% short at 3 subdivisions)."""
+    """Icosphere with outward normals (trimesh's), its vertices on the sphere: what rests on the
+    sphere touches it. Its area, and so a sphere light's power, falls short of the sphere's:
+    by 7.2%, 1.9%, 0.48%, 0.12%, 0.03% at 1 to 5 subdivisions."""
     import trimesh
 
-    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    scale = radius * math.sqrt(4 * math.pi / mesh.area)
-    return np.asarray(mesh.vertices) * scale + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(mesh.vertices) + np.asarray(center, dtype=np.float64), np.asarray(mesh.faces)
 
 
 def disk(segments: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,17 +60,29 @@ def disk(segments: int) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
+#: Vectors whose largest |component| lies within this range square, and take products with
+#: unit vectors, without overflow or underflow in float64.
+_SAFE_RANGE = (1e-150, 1e150)
+
+
 def unit(v) -> np.ndarray:
-    """The finite 3-vector ``v`` at unit length, zero if it is zero. Beyond ~1e150 (or below
-    ~1e-150) the norm's squares overflow (or underflow), where ``v / |v|`` would be zero or
-    NaN, so such a ``v`` is scaled by its largest component first."""
+    """The finite 3-vector ``v`` at unit length, zero if it is zero. Outside ``_SAFE_RANGE``
+    the norm's squares overflow (or underflow), where ``v / |v|`` would be zero or NaN, so
+    such a ``v`` is scaled by its largest component first."""
     v = np.asarray(v, dtype=np.float64)
     largest = np.abs(v).max()
     if not largest > 0:
         return np.zeros(3)
-    if not 1e-150 < largest < 1e150:
+    if not _SAFE_RANGE[0] < largest < _SAFE_RANGE[1]:
         v = v / largest
     return v / np.linalg.norm(v)
+
+
+def tame(v) -> np.ndarray:
+    """``v`` itself, or at unit length where it is too long for products (a cross product with
+    a unit vector) to stay finite: the direction is what such products need of it."""
+    v = np.asarray(v, dtype=np.float64)
+    return v if np.abs(v).max() < _SAFE_RANGE[1] else unit(v)
 
 
 def tangents(n) -> tuple[np.ndarray, np.ndarray]:

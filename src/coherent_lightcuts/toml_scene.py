@@ -231,11 +231,10 @@ class _SceneBuilder:
 
     # -- tables
     def _camera(self, t: _Table) -> Camera:
-        up = t.vector("up", [0.0, 1.0, 0.0])
         cam = Camera(
             position=t.vector("position", required=True),  # (bounded by the camera rules below)
             look_at=t.vector("look_at", required=True),
-            up=up / np.abs(up).max() if np.any(up) else up,  # any length (its squares must not overflow)
+            up=t.vector("up", [0.0, 1.0, 0.0]),
             fov_deg=float(t.number("fov_deg", 40.0)),
             width=t.number("width", 640, integer=True),
             height=t.number("height", 480, integer=True),
