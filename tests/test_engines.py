@@ -400,6 +400,15 @@ def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(engine, cas
         assert result[key].tobytes() == reference[key].tobytes(), key
 
 
+def test_a_block_finished_as_it_reaches_the_cut_limit_finishes_in_it():
+    """Below the VPLs' count, max_cut 144 lets blocks refine for all their points up to 72
+    clusters. Blocks of this tile finish at 70-79 (with no limit); those done at 72 finish
+    there rather than being handed on (all 4,096 points had been counted handed off)."""
+    tile = busy_tile("coherent", n=4096, k=500, heights=(1.0, 3.0), max_cut=144, min_points=10)
+    run_tile(tile)
+    assert tile.counters()["points_handed_off"] < 4096
+
+
 @pytest.mark.parametrize("engine", CUT_METHODS)
 def test_a_wave_held_by_the_caller_is_not_overwritten_by_the_next(engine):
     """The rays of a wave are NumPy views of the engine's buffers (no copy): every wave
