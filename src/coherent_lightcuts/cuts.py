@@ -93,15 +93,20 @@ def lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[L
     return radiance, per_point, counters
 
 
+#: The paper's rule: a block of fewer points hands them to per-point Lightcuts.
+MIN_BLOCK_POINTS = 10
+
+
 def coherent_lightcuts(points: GatherPoints, materials: dict, vpls: VPLSet, trees: list[LightTree],
                        tracer: Tracer, settings: CutSettings, width: int, block: int,
-                       min_points: int = 10, min_block: int = RenderSettings.min_block,
+                       min_points: int = MIN_BLOCK_POINTS, min_block: int = RenderSettings.min_block,
                        return_cuts: bool = False, cubemaps: bool = False,
                        stop: threading.Event | None = None) -> tuple[np.ndarray, dict, dict]:
     """Coherent Lightcuts over the points of a tile; blocks are ``block``-pixel squares. A
     block of fewer than ``min_points`` points, or whose quarters would be narrower than
     ``min_block`` pixels, hands its points to per-point Lightcuts instead of splitting
-    (``RenderSettings``).
+    (``RenderSettings``); so does a block whose cut reaches ``max_cut // 2`` where max_cut is
+    below the VPLs' count (the rest of a cut the cap stops goes to each point's own errors).
 
     Returns what ``lightcuts`` returns, plus per-point ``built_before_split`` (n, levels)
     int32: each point's cut size when it left its last block of side ≥ the level
