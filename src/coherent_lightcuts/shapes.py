@@ -1,6 +1,6 @@
 """Triangle meshes of the scene-file primitives, the placement transform, and unit vectors.
 
-Every function returns ``(vertices (v, 3) float64, faces (f, 3) int64)``. Faces wind
+The mesh functions return ``(vertices (v, 3) float64, faces (f, 3) int64)``. Faces wind
 counter-clockwise seen from the side their normal points to (right-hand rule).
 """
 
