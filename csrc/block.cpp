@@ -438,9 +438,8 @@ void CoherentTile::undefer(Block& b) {
 // true, it is on top; or none is left, or the deferral limit is reached: false. A loose
 // glossy E is first tightened to the largest per-point error, if that is within T(min L): the
 // cluster is then done for the block; a point above it makes the cluster incoherent as it is.
-bool CoherentTile::coherent_top(Block& b) {
+bool CoherentTile::coherent_top(Block& b, float t_min) {
     const Timed timed(*this, &select_split_.bounds);
-    const float t_min = threshold_min(b, b.L);
     while (!b.heap.empty() && b.cut < block_cut_limit_ && b.heap.front().error > t_min &&
            b.deferred.size() <= kMaxDeferred) {
         if (coherent(b, b.heap.front())) return true;
@@ -458,7 +457,8 @@ bool CoherentTile::coherent_top(Block& b) {
 }
 
 void CoherentTile::select(std::vector<Block>& out, Block&& b) {
-    if (coherent_top(b)) {
+    const float t_min = threshold_min(b, b.L);  // (nothing below changes L before the hand-off)
+    if (coherent_top(b, t_min)) {
         refine(b);
         while (surely_refines(b)) refine(b);
         out.push_back(std::move(b));
@@ -467,7 +467,7 @@ void CoherentTile::select(std::vector<Block>& out, Block&& b) {
     const bool incoherent = !b.deferred.empty() && b.cut < params_.max_cut;
     undefer(b);
     const bool limited = b.cut >= block_cut_limit_ && b.cut < params_.max_cut && !b.heap.empty() &&
-                         b.heap.front().error > threshold_min(b, b.L);  // (not finished at the limit)
+                         b.heap.front().error > t_min;  // (not finished at the limit)
     if (limited) {
         hand_off(b, true);
     } else if (!incoherent) {  // finished: every cluster within T(min L), or the cut is full

@@ -167,7 +167,7 @@ private:
     void block_uppers(Block& b, int32_t a, int32_t c, Vec3 out[2]);  // of two clusters at once
     float threshold_min(const Block& b, const std::vector<double>& L) const;
     bool coherent(Block& b, const Entry& e);
-    bool coherent_top(Block& b);  // defers clusters until the top one is coherent
+    bool coherent_top(Block& b, float t_min);  // defers clusters until the top one is coherent
     bool needs(Block& b, const Entry& e, uint32_t k, float threshold);
     bool surely_refines(Block& b);  // with refinements in flight: the next step is certain
     void refine(Block& b);
