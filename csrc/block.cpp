@@ -36,11 +36,12 @@ constexpr float kNormalConeSlack = 1e-6f;
 int64_t quarter_side(int64_t side) { return (side + 1) / 2; }
 
 #ifdef CLC_SSE2
-// A lambda GCC would otherwise make a function of (its calls' state through memory).
+// A block pass's helpers, which GCC would otherwise make functions of (their state through
+// memory).
 #if defined(__GNUC__) || defined(__clang__)
-#define CLC_INLINE_LAMBDA __attribute__((always_inline))
+#define CLC_INLINE inline __attribute__((always_inline))
 #else
-#define CLC_INLINE_LAMBDA
+#define CLC_INLINE inline
 #endif
 
 // Four points' RGB values, contiguous (x0 y0 z0 x1 | y1 z1 x2 y2 | z2 x3 y3 z3), as three
@@ -530,109 +531,193 @@ void CoherentTile::refine(Block& b) {
     ++cuts_.counters_mut().refinements;
 }
 
-// A refinement's pass over the block's points: the other child's M*G and shadow ray (into the
-// block's last n ray slots), and every point's estimate as in LightcutsTile::refine, in the
-// same order and in double: the parent's leaves it; the children join it left first, the
-// shared one now and the other when its ray is answered (consume()); L_hi as if every ray is
-// unoccluded (`first`: no refinement in flight, L_hi starts from L). Returns the other
-// child's largest visible estimate (luminance).
+namespace {
+
+// A refinement's pass over a block's n points (CoherentTile::shade): each point's estimate L
+// and L_hi (double, (n, 3)) as in LightcutsTile::refine, the other child's M*G (0 where no
+// ray) and its shadow ray (-1 for none).
+struct BlockPass {
+    std::size_t n;
+    bool first;       // no refinement in flight: L_hi starts from L
+    bool share_left;  // the children join the estimate left first
+    Vec3 i_parent, i_share, i_other, luminance;
+    const Vec3* mgv_parent;  // the parent's M*G*V at each point
+    Vec3* mgv_other;
+    double *L, *L_hi;
+    int64_t* ray;
+    ShadowRays& rays;
+    int64_t& shadow_rays;
+    float other_max = 0.f;  // the other child's largest visible estimate (luminance)
+
+    // Point k, the other child's M*G, ray direction and tfar in lane j of `s`; `o` its ray's
+    // origin.
+    void point(std::size_t k, const Shading4& s, int j, Vec3 o) {
+        double* l = &L[3 * k];
+        double* hi = &L_hi[3 * k];
+        if (first) hi[0] = l[0], hi[1] = l[1], hi[2] = l[2];
+        const Vec3 mgv = mgv_parent[k];
+        const Vec3 est = mgv * i_parent;
+        subtract(l, est);
+        subtract(hi, est);
+        Vec3 mg = s.mg_of(j);
+        const Vec3 own = mg * i_other;
+        ray[k] = -1;
+        if (max_component(own) > 0.f) {
+            ray[k] = rays.push(o, s.dir_of(j), s.tfar[j]);
+            ++shadow_rays;
+            other_max = fmax(other_max, dot(own, luminance));
+        } else {
+            mg = {0.f, 0.f, 0.f};
+        }
+        mgv_other[k] = mg;
+        const Vec3 shared = mgv * i_share;
+        if (share_left) add(l, shared), add(hi, shared);
+        if (ray[k] >= 0) add(hi, own);
+        if (!share_left) add(l, shared), add(hi, shared);
+    }
+};
+
+#ifdef CLC_SSE2
+// The same pass four points at a time: each value the scalar point()'s operations in the
+// same order, in lanes; their RGB values contiguous, so that no lane is packed.
+struct BlockPass4 {
+    BlockPass& p;
+    const float* origin;  // the rays' origins as rows (3, n), or null (read from the receivers)
+    Four3 i_parent, i_share, i_other;
+    __m128 y_max = _mm_setzero_ps();
+
+    BlockPass4(BlockPass& pass, const float* origin_rows)
+        : p(pass), origin(origin_rows), i_parent(repeat(pass.i_parent)), i_share(repeat(pass.i_share)),
+          i_other(repeat(pass.i_other)) {}
+
+    // Points k..k+3, the other child's M*G, ray directions and tfar in lanes (`s`, from lane
+    // j0 on); `four` their receivers where there are no rows of origins.
+    template <class S>
+    CLC_INLINE void group(std::size_t k, const S& s, int j0, const Receiver* const* four) {
+        // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
+        __m128 mg[3], own[3];
+        for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(s.mg[c] + j0);
+        own[0] = _mm_mul_ps(mg[0], _mm_set1_ps(p.i_other.x));
+        own[1] = _mm_mul_ps(mg[1], _mm_set1_ps(p.i_other.y));
+        own[2] = _mm_mul_ps(mg[2], _mm_set1_ps(p.i_other.z));
+        const __m128 sent = _mm_cmpgt_ps(_mm_max_ps(own[0], _mm_max_ps(own[1], own[2])), _mm_setzero_ps());
+        const Four3 mg_kept = interleave(_mm_and_ps(sent, mg[0]), _mm_and_ps(sent, mg[1]), _mm_and_ps(sent, mg[2]));
+        for (int c = 0; c < 3; ++c) _mm_storeu_ps(&p.mgv_other[k].x + 4 * c, mg_kept.v[c]);
+        estimates(k, mg_kept);
+        // dot(own, luminance) of the lit points, +0 elsewhere (all are >= +0: their largest is
+        // the scalar loop's, whatever the order).
+        const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(own[0], _mm_set1_ps(p.luminance.x)),
+                                               _mm_mul_ps(own[1], _mm_set1_ps(p.luminance.y))),
+                                    _mm_mul_ps(own[2], _mm_set1_ps(p.luminance.z)));
+        y_max = _mm_max_ps(y_max, _mm_and_ps(sent, y));
+        const int sent_bits = _mm_movemask_ps(sent);
+        if (sent_bits == 0xf && origin) return rays4(k, s, j0);  // the usual case
+        for (int j = 0; j < 4; ++j) {
+            p.ray[k + j] = -1;
+            if (!(sent_bits >> j & 1)) continue;
+            const std::size_t q = k + static_cast<std::size_t>(j);
+            const Vec3 o = origin ? Vec3{origin[q], origin[p.n + q], origin[2 * p.n + q]} : four[j]->origin;
+            p.ray[q] = p.rays.push(o, {s.dir[0][j0 + j], s.dir[1][j0 + j], s.dir[2][j0 + j]}, s.tfar[j0 + j]);
+            ++p.shadow_rays;
+        }
+    }
+
+    // L and L_hi of points k..k+3: the parent's estimate leaves, the shared child's joins, and
+    // the other's (`mg_kept`, 0 where no ray: x + 0 is x) joins L_hi.
+    CLC_INLINE void estimates(std::size_t k, const Four3& mg_kept) {
+        const Four3 parent_mgv = load_four(p.mgv_parent + k);
+        const Four3 est = parent_mgv * i_parent, shared = parent_mgv * i_share;
+        const Four3 own_sent = mg_kept * i_other;
+        double* L = &p.L[3 * k];
+        double* hi = &p.L_hi[3 * k];
+        for (int c = 0; c < 6; ++c) {
+            const __m128d e = wide(est, c), sh = wide(shared, c), o = wide(own_sent, c);
+            const __m128d l = _mm_loadu_pd(L + 2 * c);
+            __m128d h = p.first ? l : _mm_loadu_pd(hi + 2 * c);
+            h = _mm_sub_pd(h, e);
+            h = p.share_left ? _mm_add_pd(_mm_add_pd(h, sh), o) : _mm_add_pd(_mm_add_pd(h, o), sh);
+            _mm_storeu_pd(L + 2 * c, _mm_add_pd(_mm_sub_pd(l, e), sh));
+            _mm_storeu_pd(hi + 2 * c, h);
+        }
+    }
+
+    // Four lit points' rays, their origins from the rows: one store a field.
+    template <class S>
+    CLC_INLINE void rays4(std::size_t k, const S& s, int j0) {
+        const ShadowRays::Four to = p.rays.push4();
+        const Four3 o = interleave(_mm_loadu_ps(origin + k), _mm_loadu_ps(origin + p.n + k),
+                                   _mm_loadu_ps(origin + 2 * p.n + k));
+        const Four3 d = interleave(_mm_loadu_ps(s.dir[0] + j0), _mm_loadu_ps(s.dir[1] + j0), _mm_loadu_ps(s.dir[2] + j0));
+        for (int c = 0; c < 3; ++c) _mm_storeu_ps(to.origin + 4 * c, o.v[c]), _mm_storeu_ps(to.direction + 4 * c, d.v[c]);
+        _mm_storeu_ps(to.tfar, _mm_loadu_ps(s.tfar + j0));
+        for (int j = 0; j < 4; ++j) p.ray[k + j] = to.first + j;
+        p.shadow_rays += 4;
+    }
+
+    float max_estimate() const {
+        alignas(16) float y4[4];
+        _mm_store_ps(y4, y_max);
+        float m = 0.f;
+        for (float y : y4) m = fmax(m, y);
+        return m;
+    }
+};
+#endif
+
+}  // namespace
+
+// A refinement's pass over the block's points (BlockPass): the other child's M*G and shadow
+// ray (into the block's last n ray slots), and every point's estimate as in
+// LightcutsTile::refine, in the same order and in double: the parent's leaves it; the children
+// join it left first, the shared one now and the other when its ray is answered (consume());
+// L_hi as if every ray is unoccluded (`first`: no refinement in flight, L_hi starts from L).
+// Returns the other child's largest visible estimate (luminance).
 float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const Forest& forest = cuts_.forest();
     const Node& p = forest[r.parent.node];
-    const Node& share = forest[r.share];
     const Node& other = forest[r.other];
-    const bool share_left = r.share == p.left;
     const std::size_t n = b.pts.size();
-    int64_t* ray = b.ray.data() + b.ray.size() - n;
-    float other_max = 0.f;
+    BlockPass pass{n,
+                   first,
+                   r.share == p.left,
+                   p.intensity,
+                   forest[r.share].intensity,
+                   other.intensity,
+                   params_.luminance,
+                   &b.mgv[r.parent.slot * n],
+                   &b.mgv[r.other_slot * n],
+                   b.L.data(),
+                   b.L_hi.data(),
+                   b.ray.data() + b.ray.size() - n,
+                   rays_,
+                   cuts_.counters_mut().shadow_rays};
     Shading4 lanes;
     const Receiver* four[4];
     std::size_t k = 0;
 #ifdef CLC_SSE2
-    // Four points at a time: each value the scalar loop's operations in the same order (below),
-    // in lanes; their RGB values contiguous, so that no lane is packed.
-    const Four3 i_parent = repeat(p.intensity), i_share = repeat(share.intensity), i_other = repeat(other.intensity);
-    const Vec3* mgv_parent = &b.mgv[r.parent.slot * n];
-    Vec3* mgv_other = &b.mgv[r.other_slot * n];
-    __m128 y_max = _mm_setzero_ps();
-    const float* origin = b.fields.empty() ? nullptr : &b.fields[kOriginX * n];  // (3, n)
-    // Points k..k+3, their representative's M*G, ray directions and tfar in lanes (`s`, from
-    // lane j0 on).
-    const auto group = [&](std::size_t k, const auto& s, int j0) CLC_INLINE_LAMBDA {
-        // own = M*G * I_other; a ray where max_component(own) > 0, else M*G is 0.
-        __m128 mg[3], own[3];
-        for (int c = 0; c < 3; ++c) mg[c] = _mm_loadu_ps(s.mg[c] + j0);
-        own[0] = _mm_mul_ps(mg[0], _mm_set1_ps(other.intensity.x));
-        own[1] = _mm_mul_ps(mg[1], _mm_set1_ps(other.intensity.y));
-        own[2] = _mm_mul_ps(mg[2], _mm_set1_ps(other.intensity.z));
-        const __m128 sent = _mm_cmpgt_ps(_mm_max_ps(own[0], _mm_max_ps(own[1], own[2])), _mm_setzero_ps());
-        const int sent_bits = _mm_movemask_ps(sent);
-        const Four3 mg_kept = interleave(_mm_and_ps(sent, mg[0]), _mm_and_ps(sent, mg[1]), _mm_and_ps(sent, mg[2]));
-        for (int c = 0; c < 3; ++c) _mm_storeu_ps(&mgv_other[k].x + 4 * c, mg_kept.v[c]);
-        const Four3 parent_mgv = load_four(mgv_parent + k);
-        const Four3 est = parent_mgv * i_parent, shared = parent_mgv * i_share;
-        const Four3 own_sent = mg_kept * i_other;  // 0 where no ray: x + 0 is x
-        double* L = &b.L[3 * k];
-        double* hi = &b.L_hi[3 * k];
-        for (int c = 0; c < 6; ++c) {
-            const __m128d e = wide(est, c), sh = wide(shared, c), o = wide(own_sent, c);
-            const __m128d l = _mm_loadu_pd(L + 2 * c);
-            __m128d h = first ? l : _mm_loadu_pd(hi + 2 * c);
-            h = _mm_sub_pd(h, e);
-            h = share_left ? _mm_add_pd(_mm_add_pd(h, sh), o) : _mm_add_pd(_mm_add_pd(h, o), sh);
-            _mm_storeu_pd(L + 2 * c, _mm_add_pd(_mm_sub_pd(l, e), sh));
-            _mm_storeu_pd(hi + 2 * c, h);
-        }
-        // dot(own, luminance) of the lit points, +0 elsewhere (all are >= +0: their largest is
-        // the scalar loop's, whatever the order).
-        const __m128 y = _mm_add_ps(_mm_add_ps(_mm_mul_ps(own[0], _mm_set1_ps(params_.luminance.x)),
-                                               _mm_mul_ps(own[1], _mm_set1_ps(params_.luminance.y))),
-                                    _mm_mul_ps(own[2], _mm_set1_ps(params_.luminance.z)));
-        y_max = _mm_max_ps(y_max, _mm_and_ps(sent, y));
-        if (sent_bits == 0xf && origin) {  // four rays (the usual case), one store a field
-            const ShadowRays::Four to = rays_.push4();
-            const Four3 o = interleave(_mm_loadu_ps(origin + k), _mm_loadu_ps(origin + n + k),
-                                       _mm_loadu_ps(origin + 2 * n + k));
-            const Four3 d =
-                interleave(_mm_loadu_ps(s.dir[0] + j0), _mm_loadu_ps(s.dir[1] + j0), _mm_loadu_ps(s.dir[2] + j0));
-            for (int c = 0; c < 3; ++c) _mm_storeu_ps(to.origin + 4 * c, o.v[c]), _mm_storeu_ps(to.direction + 4 * c, d.v[c]);
-            _mm_storeu_ps(to.tfar, _mm_loadu_ps(s.tfar + j0));
-            for (int j = 0; j < 4; ++j) ray[k + j] = to.first + j;
-            cuts_.counters_mut().shadow_rays += 4;
-            return;
-        }
-        for (int j = 0; j < 4; ++j) {
-            ray[k + j] = -1;
-            if (!(sent_bits >> j & 1)) continue;
-            const std::size_t q = k + static_cast<std::size_t>(j);
-            const Vec3 o = origin ? Vec3{origin[q], origin[n + q], origin[2 * n + q]} : four[j]->origin;
-            ray[q] = rays_.push(o, {s.dir[0][j0 + j], s.dir[1][j0 + j], s.dir[2][j0 + j]}, s.tfar[j0 + j]);
-            ++cuts_.counters_mut().shadow_rays;
-        }
-    };
+    BlockPass4 pass4(pass, b.fields.empty() ? nullptr : &b.fields[kOriginX * n]);
+    if (pass4.origin) {  // a diffuse block: its points' fields as rows
 #ifdef __AVX__
-    if (origin) {  // eight points' shading in the x86-64-v3 build's lanes, then two groups
-        ShadingLanes<8> eight;
+        ShadingLanes<8> eight;  // eight points' shading in the x86-64-v3 build's lanes
         for (; k + 8 <= n; k += 8) {
             shade_lanes<Lanes8>(FieldLanes<Lanes8>{&b.fields[k], n}, other, params_.shading, params_.ray_offset,
                                 false, eight);
-            group(k, eight, 0);
-            group(k + 4, eight, 4);
+            pass4.group(k, eight, 0, four);
+            pass4.group(k + 4, eight, 4, four);
         }
-    }
 #endif
-    for (; k + 4 <= n; k += 4) {
-        if (origin) {
+        for (; k + 4 <= n; k += 4) {
             shade4_lanes(FieldLanes<Lanes4>{&b.fields[k], n}, other, params_.shading, params_.ray_offset, false, lanes);
-        } else {
+            pass4.group(k, lanes, 0, four);
+        }
+    } else {
+        for (; k + 4 <= n; k += 4) {
             for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[k + q]);
             shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
+            pass4.group(k, lanes, 0, four);
         }
-        group(k, lanes, 0);
     }
-    alignas(16) float y4[4];
-    _mm_store_ps(y4, y_max);
-    for (float y : y4) other_max = fmax(other_max, y);
+    pass.other_max = pass4.max_estimate();
 #endif
     for (; k < n; ++k) {
         const std::size_t j = k % 4;
@@ -640,30 +725,9 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
             for (std::size_t q = 0; q < 4; ++q) four[q] = &cuts_.receiver(b.pts[std::min(k + q, n - 1)]);
             shade4(four, other, params_.shading, params_.ray_offset, !b.geo.glossy, lanes);
         }
-        double* L = &b.L[3 * k];
-        double* hi = &b.L_hi[3 * k];
-        if (first) hi[0] = L[0], hi[1] = L[1], hi[2] = L[2];
-        const Vec3 mgv = b.mgv[r.parent.slot * n + k];
-        const Vec3 est = mgv * p.intensity;
-        subtract(L, est);
-        subtract(hi, est);
-        Vec3 mg = lanes.mg_of(static_cast<int>(j));
-        const Vec3 own = mg * other.intensity;
-        ray[k] = -1;
-        if (max_component(own) > 0.f) {
-            ray[k] = rays_.push(four[j]->origin, lanes.dir_of(static_cast<int>(j)), lanes.tfar[j]);
-            ++cuts_.counters_mut().shadow_rays;
-            other_max = fmax(other_max, dot(own, params_.luminance));
-        } else {
-            mg = {0.f, 0.f, 0.f};
-        }
-        b.mgv[r.other_slot * n + k] = mg;
-        const Vec3 shared = mgv * share.intensity;
-        if (share_left) add(L, shared), add(hi, shared);
-        if (ray[k] >= 0) add(hi, own);
-        if (!share_left) add(L, shared), add(hi, shared);
+        pass.point(k, lanes, static_cast<int>(j), four[j]->origin);
     }
-    return other_max;
+    return pass.other_max;
 }
 
 // With refinements in flight, is the block's next step to refine its top cluster whatever the
