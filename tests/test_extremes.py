@@ -495,6 +495,14 @@ def test_a_camera_changed_in_code_is_checked_by_render(cornell, field, value, me
         render(scene, "lightcuts", workers=1)
 
 
+@pytest.mark.parametrize("offset, usable", [(0.0, False), (9e-13, False), (1e-12, True)])
+def test_a_camera_must_look_away_from_its_position(cornell, offset, usable):
+    """The readers' rule for a direction (shapes.direction) holds for the viewing direction."""
+    camera = dataclasses.replace(cornell.camera, position=np.zeros(3), look_at=np.array([0.0, 0.0, offset]))
+    problem = camera.problem()
+    assert problem is None if usable else problem == ("look_at", "must differ from position")
+
+
 #: Cameras at the edges of the rules: (field, its value, the error's words or None: usable).
 CAMERA_EDGES = [("fov_deg", 179.5, None), ("fov_deg", 1e-4, None), ("fov_deg", 180.0, "must be in (0, 180) degrees"),
                 ("width", 65537, "must be an integer in [1, 65536]"),

@@ -526,6 +526,17 @@ def test_directions_of_any_magnitude(tmp_path):
                                                           np.array([1.0, 1.0, 0.0])), rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("y, usable", [(0.0, False), (-9e-13, False), (-1e-12, True)])
+def test_a_directional_light_needs_a_direction(tmp_path, y, usable):
+    """The readers' one rule (shapes.direction): its largest |component| at least ZERO_LENGTH."""
+    body = f'<emitter type="directional"><vector name="direction" x="0" y="{y!r}" z="0"/></emitter>'
+    if usable:
+        assert load(tmp_path, body).directional_lights[0].direction.tolist() == [0, 1, 0]
+    else:
+        with pytest.raises(SceneError, match=r"<emitter.*the direction must not be zero"):
+            load(tmp_path, body)
+
+
 def test_area_vpls_are_shared_by_power(tmp_path):
     body = """
     <shape type="rectangle"><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>

@@ -1058,9 +1058,10 @@ class _Builder:
             if direction is not None and m is not None:
                 raise obj.error("give direction or to_world, not both")
             direction = m[:3, 2] if m is not None else (np.array([0.0, 0.0, 1.0]) if direction is None else direction)
-            if not np.abs(direction).max() >= tolerances.ZERO_LENGTH:
+            along = shapes.direction(direction)  # Mitsuba's points along propagation
+            if along is None:
                 raise obj.error("the direction must not be zero")
-            toward = -shapes.unit(direction)  # Mitsuba's points along propagation
+            toward = -along
             self.lights["directional"].append(DirectionalLight(toward, self._colour(obj, "irradiance", 1.0, "emission")))
         elif kind in ("envmap", "constant"):
             self.lights["envmap"].append(self._environment(obj))

@@ -21,7 +21,7 @@ from . import tolerances
 from .data import builtin_scene_names, builtin_scenes_dir, data_dir as find_data_dir
 from .derived import DerivedCache
 from .errors import SceneError
-from .shapes import row_times, tame, unit
+from .shapes import direction, row_times, tame, unit, unit_rows
 
 METHODS = ("brute", "lightcuts", "coherent")
 
@@ -96,7 +96,7 @@ class Camera:
             if name == "position" and np.abs(vectors[name]).max() > tolerances.MAX_COORDINATE:  # (the rays' origin)
                 return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
         forward = vectors["look_at"] - vectors["position"]
-        if not np.abs(forward).max() >= tolerances.ZERO_LENGTH:  # (no norm: its squares may overflow)
+        if direction(forward) is None:
             return "look_at", "must differ from position"
         if not np.linalg.norm(np.cross(unit(forward), unit(vectors["up"]))) >= tolerances.ZERO_LENGTH:
             return "up", "must not be zero or parallel to the viewing direction"
@@ -553,7 +553,7 @@ class SceneParts:
         normals = np.zeros_like(v)
         for k in range(3):  # area-weighted vertex normals
             np.add.at(normals, f[keep, k], cross[keep])
-        normals = _unit_or_zero(normals)
+        normals = unit_rows(normals)
         return Geometry(v, f[keep], np.concatenate(mats)[keep], np.concatenate(smooth)[keep],
                         np.concatenate(emission)[keep].astype(np.float32), normals, box)
 
@@ -570,18 +570,6 @@ def coordinate_box(points: np.ndarray) -> np.ndarray:
 def triangle_normals(tri: np.ndarray) -> np.ndarray:
     """(n, 3) float64 unit normals of triangles ``tri`` (n, 3 corners, 3) by the right-hand
     rule (zero for a degenerate one)."""
-    return _unit_or_zero(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-
-
-def _unit_or_zero(v: np.ndarray) -> np.ndarray:
-    """Rows of ``v`` (n, 3) scaled to unit length; zero rows stay zero.
-
-    Cross products of edges have units of m², so no absolute floor on their length is
-    scale-free: a floor such as ZERO_LENGTH would shrink the normals of the fine triangles of a
-    millimetre-sized scene. Degenerate faces are dropped beforehand, relative to the scene
-    diagonal (DEGENERATE_AREA_RELATIVE); only exact zeros are guarded here.
-    """
-    length = np.linalg.norm(v, axis=1, keepdims=True)
-    return v / np.where(length > 0, length, 1.0)
+    return unit_rows(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
 
 

@@ -1,4 +1,5 @@
-"""Triangle meshes of the scene-file primitives, the placement transform, and unit vectors.
+"""Triangle meshes of the scene-file primitives, the placement transform, unit vectors and
+directions.
 
 The mesh functions return ``(vertices (v, 3) float64, faces (f, 3) int64)``. Faces wind
 counter-clockwise seen from the side their normal points to (right-hand rule).
@@ -76,6 +77,27 @@ def unit(v) -> np.ndarray:
     if not _SAFE_RANGE[0] < largest < _SAFE_RANGE[1]:
         v = v / largest
     return v / np.linalg.norm(v)
+
+
+def direction(v) -> np.ndarray | None:
+    """The direction of the finite 3-vector ``v`` (unit length), or None where it has none: its
+    largest |component| below tolerances.ZERO_LENGTH (a scene file's "non-zero", in metres or
+    unitless; no norm, whose squares may overflow)."""
+    v = np.asarray(v, dtype=np.float64)
+    return unit(v) if np.abs(v).max() >= tolerances.ZERO_LENGTH else None
+
+
+def unit_rows(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` (n, 3) scaled to unit length; zero rows stay zero. Unlike ``unit``, for
+    vectors of bounded size (edges' cross products of a scene within MAX_COORDINATE).
+
+    Cross products of edges have units of m², so no absolute floor on their length is
+    scale-free: a floor such as ZERO_LENGTH would shrink the normals of the fine triangles of a
+    millimetre-sized scene. Degenerate faces are dropped beforehand, relative to the scene
+    diagonal (DEGENERATE_AREA_RELATIVE); only exact zeros are guarded here.
+    """
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    return v / np.where(length > 0, length, 1.0)
 
 
 def tame(v) -> np.ndarray:

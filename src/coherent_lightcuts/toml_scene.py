@@ -133,9 +133,10 @@ class _Table:
         d = self.vector(key, default, required=required)
         if d is None:
             return None
-        if not np.abs(d).max() >= tolerances.ZERO_LENGTH:
+        unit = shapes.direction(d)
+        if unit is None:
             raise self.error(key, "must be non-zero")
-        return shapes.unit(d)
+        return unit
 
     def _array(self, key: str, value, shape) -> np.ndarray:
         if not isinstance(value, list) or not _all_numbers(value):
