@@ -101,7 +101,7 @@ CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t
 CoherentTile::CoherentTile(GatherPoints points, const int32_t* px, const int32_t* py, Materials materials,
                            std::shared_ptr<const Forest> forest, CutParams params, int32_t block, int32_t min_points,
                            bool cubemaps, int32_t min_block)
-    : points_(points), px_(px), py_(py), materials_(materials), params_(params),
+    : point_count_(points.count), px_(px), py_(py), params_(params),
       block_side_(block), min_points_(min_points), min_block_(min_block), cubemaps_(cubemaps),
       cuts_(points, materials, std::move(forest), params, /*roots=*/false) {
     // Where max_cut can stop a point short of its VPLs (a cut of every leaf cannot grow), a
@@ -129,19 +129,19 @@ void CoherentTile::init_geometry(Block& b) const {
     g.exponent_max = 0.f;
     g.cos_view_min = 1.f;
     for (uint32_t i : b.pts) {
-        const Vec3 x = load3(points_.position + 3 * i), n = load3(points_.normal + 3 * i);
+        const Receiver& r = cuts_.receiver(i);  // (the tile's copy: the caller's arrays may change)
+        const Vec3 x = r.x, n = r.n.axis();
         g.points = {{fmin(g.points.lo.x, x.x), fmin(g.points.lo.y, x.y), fmin(g.points.lo.z, x.z)},
                     {fmax(g.points.hi.x, x.x), fmax(g.points.hi.y, x.y), fmax(g.points.hi.z, x.z)}};
         sum = sum + n;
-        const int32_t m = points_.material[i];
-        const Vec3 kd = load3(materials_.diffuse + 3 * m), ks = load3(materials_.specular + 3 * m);
+        const Vec3 kd = r.mat.kd, ks = r.mat.ks;
         g.diffuse_max = {fmax(g.diffuse_max.x, kd.x), fmax(g.diffuse_max.y, kd.y), fmax(g.diffuse_max.z, kd.z)};
         if (max_component(ks) > 0.f) {
-            const Vec3 wo = load3(points_.wo + 3 * i);
+            const Vec3 wo = r.wo;
             g.glossy = true;
             g.specular_max = {fmax(g.specular_max.x, ks.x), fmax(g.specular_max.y, ks.y), fmax(g.specular_max.z, ks.z)};
-            g.exponent_min = fmin(g.exponent_min, materials_.exponent[m]);
-            g.exponent_max = fmax(g.exponent_max, materials_.exponent[m]);
+            g.exponent_min = fmin(g.exponent_min, r.mat.exponent);
+            g.exponent_max = fmax(g.exponent_max, r.mat.exponent);
             g.cos_view_min = fmin(g.cos_view_min, fmax(params_.shading.min_cos_view, dot(n, wo)));
             g.wo = {{fmin(g.wo.lo.x, wo.x), fmin(g.wo.lo.y, wo.y), fmin(g.wo.lo.z, wo.z)},
                     {fmax(g.wo.hi.x, wo.x), fmax(g.wo.hi.y, wo.y), fmax(g.wo.hi.z, wo.z)}};
@@ -165,7 +165,7 @@ void CoherentTile::init_geometry(Block& b) const {
     }
 #endif
     if (axis)
-        for (uint32_t i : b.pts) g.normal_cos = fmin(g.normal_cos, dot(g.normal_axis, load3(points_.normal + 3 * i)));
+        for (uint32_t i : b.pts) g.normal_cos = fmin(g.normal_cos, dot(g.normal_axis, cuts_.receiver(i).n.axis()));
     g.normal_cos = g.normal_cos >= 1.f ? 1.f - kNormalConeSlack : g.normal_cos - kNormalConeSlack;
     if (g.normal_cos <= 0.f) g.normal_cos = -1.f;
     b.cube.reset();
@@ -821,14 +821,14 @@ std::size_t CoherentTile::memory_bytes(const Block& b) const {
 const ShadowRays& CoherentTile::begin() {
     // The engine's own precondition (the binding checks it when the tile is made): blocks are
     // squares of non-negative pixel coordinates.
-    for (std::size_t i = 0; i < points_.count; ++i)
+    for (std::size_t i = 0; i < point_count_; ++i)
         if (px_[i] < 0 || py_[i] < 0)
             throw std::invalid_argument("pixel_x and pixel_y must be >= 0 (point " + std::to_string(i) + ")");
     cuts_.begin();  // clears rays_ (the per-point cuts' ray buffer)
     const auto t0 = Clock::now();
     // Initial blocks: aligned squares of side block_side_, in raster order.
     std::map<std::pair<int32_t, int32_t>, std::vector<uint32_t>> groups;
-    for (std::size_t i = 0; i < points_.count; ++i)
+    for (std::size_t i = 0; i < point_count_; ++i)
         groups[{py_[i] / block_side_, px_[i] / block_side_}].push_back(static_cast<uint32_t>(i));
     std::vector<Block> initial;
     for (auto& [key, pts] : groups) {

@@ -185,11 +185,12 @@ private:
     // Adds the ticks of its scope to one part of a sampled selection (see select_split_).
     struct Timed;
 
-
-    GatherPoints points_;
+    // The points' fields are read from cuts_' receivers, its copy made with the tile (the
+    // caller's arrays may change in place once it is made); the pixels are read where they
+    // are, and begin() checks them again.
+    std::size_t point_count_;
     const int32_t* px_;
     const int32_t* py_;
-    Materials materials_;
     CutParams params_;
     int32_t block_side_, min_points_, min_block_;
     bool cubemaps_;

@@ -13,6 +13,7 @@
 #include <array>
 #include <atomic>
 #include <cfloat>
+#include <climits>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -40,26 +41,38 @@ std::string describe(const py::array& a) {
     return s.str();
 }
 
+// A group's row count, bound by the first of its arrays read (which the others' errors name).
+struct Rows {
+    py::ssize_t n = -1;
+    std::string by;
+    operator py::ssize_t() const { return n; }
+};
+
 // Fetches `group[key]` and checks it is a C-contiguous array of T with the given shape; a -1
-// in `shape` is bound to `count` (the group's element count) on first use. An unaligned array
+// in `shape` is bound to `rows` (the group's element count) on first use. An unaligned array
 // is replaced in `group` by an aligned copy.
 template <typename T>
 const T* field(const py::dict& group, const char* group_name, const char* key,
-               std::vector<py::ssize_t> shape, py::ssize_t& count) {
-    const std::string name = std::string(group_name) + "['" + key + "']";
+               std::vector<py::ssize_t> shape, Rows& rows) {
+    // ("argument": an array passed alone, named by its parameter.)
+    const std::string name =
+        std::strcmp(group_name, "argument") == 0 ? std::string(key) : std::string(group_name) + "['" + key + "']";
     if (!group.contains(key)) throw std::invalid_argument(name + " is missing");
     py::object obj = group[key];
     if (!py::isinstance<py::array>(obj)) throw std::invalid_argument(name + " must be a NumPy array");
     py::array a = obj.cast<py::array>();
-    if (count < 0 && !shape.empty() && shape[0] == -1 && a.ndim() >= 1) count = a.shape(0);
-    for (auto& d : shape) if (d == -1) d = count;
+    const bool bound = !shape.empty() && shape[0] == -1;
+    if (bound && rows.n < 0 && a.ndim() >= 1) rows = {a.shape(0), name};
+    for (auto& d : shape) if (d == -1) d = rows.n;
     bool ok = py::isinstance<py::array_t<T>>(a) && a.ndim() == static_cast<py::ssize_t>(shape.size());
     for (std::size_t d = 0; ok && d < shape.size(); ++d) ok = a.shape(d) == shape[d];
     if (!ok) {
         std::ostringstream s;
         s << name << ": expected " << py::str(py::dtype::of<T>()).cast<std::string>() << " (";
-        for (std::size_t d = 0; d < shape.size(); ++d) s << (d ? ", " : "") << shape[d];
+        for (std::size_t d = 0; d < shape.size(); ++d) s << (d ? ", " : "") << (shape[d] < 0 ? "n" : std::to_string(shape[d]));
         s << (shape.size() == 1 ? ",)" : ")") << ", got " << describe(a);
+        if (bound && rows.n >= 0 && rows.by != name && a.ndim() >= 1 && a.shape(0) != rows.n)
+            s << " (as many rows as " << rows.by << ")";
         throw std::invalid_argument(s.str());
     }
     if (!(a.flags() & py::array::c_style))
@@ -74,6 +87,14 @@ const T* field(const py::dict& group, const char* group_name, const char* key,
         return copy.data();
     }
     return static_cast<const T*>(a.data());
+}
+
+// The same for a shape of fixed rows.
+template <typename T>
+const T* field(const py::dict& group, const char* group_name, const char* key, std::vector<py::ssize_t> shape,
+               py::ssize_t rows) {
+    Rows fixed{rows, ""};
+    return field<T>(group, group_name, key, std::move(shape), fixed);
 }
 
 // A shallow copy of a dict of arrays. The core keeps raw pointers into the arrays, so
@@ -100,6 +121,22 @@ void check_values(const float* p, std::size_t rows, std::size_t width, const std
                                         (non_negative ? ": must be finite and >= 0" : ": must be finite"));
 }
 
+// Unit vectors (rows of 3 floats, `rows` null: every row, else the rows where it is true):
+// the shading and the bounds take them as such, and a normal of length 2 would double a
+// point's radiance. The tolerance is many float32 roundings of a normalised vector.
+constexpr float kUnitSlack = 1e-4f;  // on the squared length
+void check_unit(const float* p, std::size_t count, const std::string& name, const uint8_t* rows = nullptr,
+                uint8_t row_kind = 0) {
+    for (std::size_t i = 0; i < count; ++i) {
+        if (rows && rows[i] != row_kind) continue;
+        const float x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];
+        const float length2 = x * x + y * y + z * z;
+        if (!(std::fabs(length2 - 1.f) <= kUnitSlack))
+            throw std::invalid_argument(name + "[" + std::to_string(i) + "] has length " +
+                                        std::to_string(std::sqrt(length2)) + ": must be a unit vector");
+    }
+}
+
 // Pixel coordinates: a block or square of them is found by division, which for negative
 // ones would fold x = -1 onto x = 1.
 void check_pixels(const int32_t* x, const int32_t* y, py::ssize_t n) {
@@ -107,8 +144,53 @@ void check_pixels(const int32_t* x, const int32_t* y, py::ssize_t n) {
         if (x[i] < 0 || y[i] < 0) throw std::invalid_argument("pixel_x and pixel_y must be >= 0");
 }
 
+// Scalar arguments: a TypeError or a ValueError naming the argument, where pybind11's own
+// conversion would print the whole signature (with every array's repr).
+std::string shown(const py::handle& value) {
+    return py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " + py::repr(value).cast<std::string>();
+}
+
+// An integer in [lo, hi] (Python and NumPy integers; not bool).
+long long integer_arg(const py::object& value, const char* name, long long lo, long long hi, const char* type = "") {
+    const auto not_an_integer = [&] { return py::type_error(std::string(name) + " must be an integer, got " + shown(value)); };
+    if (py::isinstance<py::bool_>(value) || py::isinstance<py::array>(value) || !PyIndex_Check(value.ptr()))
+        throw not_an_integer();
+    const py::int_ v = py::reinterpret_steal<py::int_>(PyNumber_Index(value.ptr()));
+    if (!v) {
+        PyErr_Clear();
+        throw not_an_integer();
+    }
+    int overflow = 0;
+    const long long x = PyLong_AsLongLongAndOverflow(v.ptr(), &overflow);
+    if (overflow == 0 && x >= lo && x <= hi) return x;
+    const std::string got = py::repr(v).cast<std::string>();
+    if (overflow < 0 || (overflow == 0 && x < lo))
+        throw std::invalid_argument(std::string(name) + " must be >= " + std::to_string(lo) + ", got " + got);
+    throw std::invalid_argument(std::string(name) + " must be <= " + std::to_string(hi) + type + ", got " + got);
+}
+
+// One held in int32 (the core's cut sizes and block sides).
+int32_t int32_arg(const py::object& value, const char* name, int32_t lo) {
+    return static_cast<int32_t>(integer_arg(value, name, lo, INT32_MAX, " (int32)"));
+}
+
+// A real number (Python and NumPy floats and integers; not bool, str or an array), as float32:
+// the callers check the ranges they need (a value beyond float32 is inf).
+float float_arg(const py::object& value, const char* name) {
+    if (py::isinstance<py::bool_>(value) || py::isinstance<py::array>(value) ||
+        !(PyFloat_Check(value.ptr()) || PyIndex_Check(value.ptr()) || py::hasattr(value, "__float__")) ||
+        py::isinstance<py::str>(value))
+        throw py::type_error(std::string(name) + " must be a number, got " + shown(value));
+    const double x = PyFloat_AsDouble(value.ptr());
+    if (x == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        throw py::type_error(std::string(name) + " must be a number, got " + shown(value));
+    }
+    return static_cast<float>(x);
+}
+
 GatherPoints gather_points(const py::dict& d) {
-    py::ssize_t n = -1;
+    Rows n;
     GatherPoints g{};
     g.position = field<float>(d, "points", "position", {-1, 3}, n);
     g.normal = field<float>(d, "points", "normal", {-1, 3}, n);
@@ -120,11 +202,14 @@ GatherPoints gather_points(const py::dict& d) {
     check_values(g.normal, g.count, 3, "points['normal']", false);
     check_values(g.geo_normal, g.count, 3, "points['geo_normal']", false);
     check_values(g.wo, g.count, 3, "points['wo']", false);
+    check_unit(g.normal, g.count, "points['normal']");
+    check_unit(g.geo_normal, g.count, "points['geo_normal']");
+    check_unit(g.wo, g.count, "points['wo']");
     return g;
 }
 
 Materials materials(const py::dict& d) {
-    py::ssize_t m = -1;
+    Rows m;
     Materials t{};
     t.diffuse = field<float>(d, "materials", "diffuse", {-1, 3}, m);
     t.specular = field<float>(d, "materials", "specular", {-1, 3}, m);
@@ -137,7 +222,7 @@ Materials materials(const py::dict& d) {
 }
 
 VPLs vpls(const py::dict& d) {
-    py::ssize_t k = -1;
+    Rows k;
     VPLs v{};
     v.kind = field<uint8_t>(d, "vpls", "kind", {-1}, k);
     v.position = field<float>(d, "vpls", "position", {-1, 3}, k);
@@ -151,6 +236,8 @@ VPLs vpls(const py::dict& d) {
     check_values(v.position, v.count, 3, "vpls['position']", false);
     check_values(v.normal, v.count, 3, "vpls['normal']", false);
     check_values(v.intensity, v.count, 3, "vpls['intensity']", true);
+    check_unit(v.normal, v.count, "vpls['normal'] (an oriented VPL's)", v.kind, kOriented);
+    check_unit(v.position, v.count, "vpls['position'] (a directional VPL's direction)", v.kind, kDirectional);
     return v;
 }
 
@@ -179,9 +266,14 @@ py::array_t<T> to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) {
     return py::array_t<T>(shape, data, owner);
 }
 
-py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights,
-                      py::ssize_t vpl_begin, py::ssize_t vpl_end, float min_cos_view,
-                      float min_distance2, float ray_offset) {
+py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights, const py::object& vpl_begin_arg,
+                      const py::object& vpl_end_arg, const py::object& min_cos_view_arg,
+                      const py::object& min_distance2_arg, const py::object& ray_offset_arg) {
+    const long long vpl_begin = integer_arg(vpl_begin_arg, "vpl_begin", LLONG_MIN, LLONG_MAX);
+    const long long vpl_end = integer_arg(vpl_end_arg, "vpl_end", LLONG_MIN, LLONG_MAX);
+    const float min_cos_view = float_arg(min_cos_view_arg, "min_cos_view");
+    const float min_distance2 = float_arg(min_distance2_arg, "min_distance2");
+    const float ray_offset = float_arg(ray_offset_arg, "ray_offset");
     points = own(points), mats = own(mats), lights = own(lights);
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
@@ -209,10 +301,10 @@ py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights,
     return out;
 }
 
-py::array_t<double> accumulate_visible_py(py::dict pairs, const py::array& occluded_arr,
+py::array_t<double> accumulate_visible_py(py::dict pairs, const py::object& occluded_arr,
                                           py::ssize_t n_points) {
     pairs = own(pairs);
-    py::ssize_t p = -1;
+    Rows p;
     const int32_t* point = field<int32_t>(pairs, "pairs", "point", {-1}, p);
     const float* contribution = field<float>(pairs, "pairs", "contribution", {-1, 3}, p);
     py::dict wrap;
@@ -305,7 +397,7 @@ void check_tree_bounds(const Tree& t, const VPLs& v, const std::string& name, st
 
 Tree tree(const py::dict& d, std::size_t index, const VPLs& v, std::vector<uint8_t>& seen) {
     const std::string name = "trees[" + std::to_string(index) + "]";
-    py::ssize_t m = -1;
+    Rows m;
     Tree t{};
     t.left = field<int32_t>(d, name.c_str(), "left", {-1}, m);
     t.right = field<int32_t>(d, name.c_str(), "right", {-1}, m);
@@ -379,7 +471,7 @@ py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     check_materials_in_range(g, m);
-    py::ssize_t c = -1;
+    Rows c;
     const uint8_t* kind = field<uint8_t>(clusters, "clusters", "kind", {-1}, c);
     const float* lo = field<float>(clusters, "clusters", "box_min", {-1, 3}, c);
     const float* hi = field<float>(clusters, "clusters", "box_max", {-1, 3}, c);
@@ -389,7 +481,7 @@ py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
         if (kind[k] > kDirectional) throw std::invalid_argument("clusters['kind'] must be 0, 1 or 2");
     const ShadingParams sp = shading_params(min_cos_view, min_distance2);
     const auto n = static_cast<py::ssize_t>(g.count);
-    py::array_t<float> material({n, c, py::ssize_t(3)}), geometric({n, c});
+    py::array_t<float> material({n, c.n, py::ssize_t(3)}), geometric({n, c.n});
     float* mo = material.mutable_data();
     float* go = geometric.mutable_data();
     {
@@ -411,13 +503,13 @@ py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
     return out;
 }
 
-py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& box_max, const py::array& axis,
+py::array_t<float> box_cos_bound_py(const py::object& box_min, const py::object& box_max, const py::object& axis,
                                     bool four) {
     py::dict d;
     d["box_min"] = box_min;
     d["box_max"] = box_max;
     d["axis"] = axis;
-    py::ssize_t c = -1;
+    Rows c;
     const float* lo = field<float>(d, "argument", "box_min", {-1, 3}, c);
     const float* hi = field<float>(d, "argument", "box_max", {-1, 3}, c);
     const float* ax = field<float>(d, "argument", "axis", {-1, 3}, c);
@@ -441,26 +533,8 @@ py::array_t<float> box_cos_bound_py(const py::array& box_min, const py::array& b
     return out;
 }
 
-// An integer argument held in int32 (the core's cut sizes and block sides): a TypeError or a
-// ValueError naming it, where pybind11's own conversion would print the whole signature.
-int32_t int32_arg(const py::object& value, const char* name, int32_t lo) {
-    if (py::isinstance<py::bool_>(value) || !PyIndex_Check(value.ptr()))  // (Python and NumPy integers)
-        throw py::type_error(std::string(name) + " must be an integer, got " +
-                             py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " +
-                             py::repr(value).cast<std::string>());
-    const py::int_ v = py::reinterpret_steal<py::int_>(PyNumber_Index(value.ptr()));
-    if (!v) throw py::error_already_set();
-    int overflow = 0;
-    const long long x = PyLong_AsLongLongAndOverflow(v.ptr(), &overflow);
-    if (overflow == 0 && x >= lo && x <= INT32_MAX) return static_cast<int32_t>(x);
-    const std::string got = py::repr(v).cast<std::string>();
-    if (overflow < 0 || (overflow == 0 && x < lo))
-        throw std::invalid_argument(std::string(name) + " must be >= " + std::to_string(lo) + ", got " + got);
-    throw std::invalid_argument(std::string(name) + " must be <= " + std::to_string(INT32_MAX) + " (int32), got " + got);
-}
-
 CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_view, float min_distance2,
-                     float ray_offset, const py::array& luminance) {
+                     float ray_offset, const py::object& luminance) {
     if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
     if (!(floor >= 0.f && std::isfinite(floor))) throw std::invalid_argument("floor must be finite and >= 0");
     if (max_cut < 1) throw std::invalid_argument("max_cut must be >= 1");
@@ -658,7 +732,7 @@ public:
     }
 
     // Fig. 1 and Table II (optimal) data of a Lightcuts tile; see common_refinements.
-    py::dict regions(const py::array& pixel_x, const py::array& pixel_y, std::vector<int32_t> sides) const {
+    py::dict regions(const py::object& pixel_x, const py::object& pixel_y, std::vector<int32_t> sides) const {
         static_assert(std::is_same_v<Engine, LightcutsTile>, "regions() is bound for Lightcuts tiles only");
         const Use use(*this);
         finished("regions()");
@@ -798,11 +872,13 @@ struct PyForest {
 
 constexpr const char* kVPLKeys[] = {"kind", "position", "normal", "intensity"};
 
-PyForest make_forest(py::dict lights, py::list trees) {
+PyForest make_forest(py::dict lights, const py::object& trees) {
+    if (!py::isinstance<py::list>(trees)) throw py::type_error("trees must be a list of dicts, got " +
+                             py::str(py::type::of(trees).attr("__name__")).cast<std::string>());
     lights = own(lights);
     const VPLs v = vpls(lights);
     py::list kept;
-    const std::vector<Tree> ts = trees_of(trees, v, kept);
+    const std::vector<Tree> ts = trees_of(trees.cast<py::list>(), v, kept);
     std::shared_ptr<const Forest> forest;
     {
         py::gil_scoped_release release;
@@ -859,30 +935,40 @@ TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
 }
 
 std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights,
-                                                           py::object trees, float error, float floor,
-                                                           const py::object& max_cut, float min_cos_view,
-                                                           float min_distance2, float ray_offset, py::array luminance,
+                                                           py::object trees, const py::object& error,
+                                                           const py::object& floor, const py::object& max_cut,
+                                                           const py::object& min_cos_view,
+                                                           const py::object& min_distance2,
+                                                           const py::object& ray_offset, const py::object& luminance,
                                                            bool track_refinements) {
     const int32_t cut = int32_arg(max_cut, "max_cut", 1);
+    const float settings[5] = {float_arg(error, "error"), float_arg(floor, "floor"),
+                               float_arg(min_cos_view, "min_cos_view"), float_arg(min_distance2, "min_distance2"),
+                               float_arg(ray_offset, "ray_offset")};
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
-    const CutParams params = cut_params(error, floor, cut, min_cos_view, min_distance2, ray_offset, luminance);
+    const CutParams params = cut_params(settings[0], settings[1], cut, settings[2], settings[3], settings[4], luminance);
     auto engine = std::make_unique<LightcutsTile>(in.g, in.m, std::move(forest), params);
     if (track_refinements) engine->track_refinements();
     return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights},
                                                    std::move(engine), static_cast<py::ssize_t>(in.g.count));
 }
 
-std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::array pixel_x, py::array pixel_y,
-                                                         py::dict mats, py::dict lights, py::object trees, float error,
-                                                         float floor, const py::object& max_cut_arg,
+std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, const py::object& pixel_x,
+                                                         const py::object& pixel_y, py::dict mats, py::dict lights,
+                                                         py::object trees, const py::object& error,
+                                                         const py::object& floor, const py::object& max_cut_arg,
                                                          const py::object& block_arg, const py::object& min_points_arg,
-                                                         float min_cos_view, float min_distance2, float ray_offset,
-                                                         py::array luminance, bool cubemaps,
-                                                         const py::object& min_block_arg) {
+                                                         const py::object& min_cos_view,
+                                                         const py::object& min_distance2,
+                                                         const py::object& ray_offset, const py::object& luminance,
+                                                         bool cubemaps, const py::object& min_block_arg) {
     const int32_t max_cut = int32_arg(max_cut_arg, "max_cut", 1), block = int32_arg(block_arg, "block", 1);
     const int32_t min_points = int32_arg(min_points_arg, "min_points", 1);
     const int32_t min_block = int32_arg(min_block_arg, "min_block", 1);
+    const float settings[5] = {float_arg(error, "error"), float_arg(floor, "floor"),
+                               float_arg(min_cos_view, "min_cos_view"), float_arg(min_distance2, "min_distance2"),
+                               float_arg(ray_offset, "ray_offset")};
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
     py::dict px;
@@ -894,7 +980,8 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, py::ar
     check_pixels(x, y, n);
     auto engine = std::make_unique<CoherentTile>(
         in.g, x, y, in.m, std::move(forest),
-        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
+        cut_params(settings[0], settings[1], max_cut, settings[2], settings[3], settings[4], luminance), block,
+        min_points,
         cubemaps, min_block);
     return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights},
                                                   std::move(engine), n);
@@ -963,8 +1050,9 @@ at a time, as the Lightcuts engine bounds a refinement's two children (the same 
 Usage: rays = tile.begin(); while tile.active: rays = tile.advance(occluded(rays));
 then tile.result(), tile.counters() and tile.remaining(). Rays are dicts of origin (p, 3),
 direction (p, 3) and tfar (p,) float32; `occluded` is (p,) bool for the last rays returned.
-The tile holds the arrays it was given (replacing entries of the caller's dicts is safe) and
-reads them until it is freed: they must not be modified in place meanwhile. One thread at a
+The tile copies the points, materials, VPLs and trees as it is made; it holds the arrays it
+was given (replacing entries of the caller's dicts is safe) and reads a coherent tile's pixel
+coordinates until it is freed: those must not be modified in place meanwhile. One thread at a
 time: a call while another thread is in begin() or advance() (which run without the GIL) is a
 RuntimeError, and so is every call once begin() or advance() has raised.)doc";
     py::class_<PyForest>(mod, "Forest", R"doc(Light trees packed once for every tile of a render (``forest``).

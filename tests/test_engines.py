@@ -177,6 +177,45 @@ def test_a_tile_that_failed_mid_wave_refuses_every_later_call():
             pytest.fail(name)
 
 
+@pytest.mark.parametrize("engine", CUT_METHODS)
+def test_a_tile_reads_its_own_copy_of_the_points_and_materials(engine):
+    """The block engine read its blocks' positions, normals, views and materials from the
+    caller's arrays in begin() and at every split: an index changed in place after the tile
+    was made (and checked) read outside the materials (a segfault at 10**6). Changed in place
+    to other valid values, they now change nothing."""
+    rng = np.random.default_rng(3)
+    n, k, side = 256, 120, 16
+    px, py = (np.arange(n) % side).astype(np.int32), (np.arange(n) // side).astype(np.int32)
+    up = np.tile([0, 0, 1.0], (n, 1))
+
+    def inputs():
+        points = {"position": f32(np.c_[px / side, py / side, np.zeros(n)]), "normal": f32(up), "geo_normal": f32(up),
+                  "wo": f32(np.tile([0.0, 0.6, 0.8], (n, 1))), "material": np.zeros(n, np.int32)}
+        materials = {"diffuse": f32([[0.5, 0.4, 0.3], [0.9, 0.9, 0.9]]), "specular": f32([[0.2, 0.2, 0.2], [0, 0, 0]]),
+                     "exponent": f32([40, 1])}
+        return points, materials
+
+    vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(0.05, 1.0, k)],
+                       intensity=rng.uniform(0.01, 0.1, (k, 3)))
+    trees = [t.as_core() for t in build_light_trees(vpls)]
+    results = []
+    for change in (False, True):
+        points, materials = inputs()
+        tile = make_tile(engine, points, materials, vpls.as_core(), trees, px, py, block=16, min_points=2,
+                         error=0.01, floor=0.0)
+        if change:
+            points["position"] += 5.0
+            points["normal"] *= -1.0
+            points["wo"][:] = [1.0, 0.0, 0.0]
+            points["material"][:] = 1
+            materials["diffuse"] *= 0.1
+            materials["exponent"][:] = 3.0
+        results.append(run_tile(tile))
+    assert results[0].keys() == results[1].keys()
+    for key in results[0]:
+        np.testing.assert_array_equal(results[0][key], results[1][key], err_msg=key)
+
+
 def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), exponent: float = 0,
               wo=(0, 0, 1), extent: float = 1.0, **settings):
     """A tile big enough that its waves take milliseconds: n points on z = 0, a square of side

@@ -807,14 +807,14 @@ def test_advance_with_wrong_answers_is_a_value_error_and_the_tile_goes_on(engine
     tile = make_tile(engine, *setup)
     rays = tile.begin()
     n = len(rays["tfar"])
-    for bad, message in [(np.zeros(n + 1, bool), rf"argument\['occluded'\]: expected bool \({n},\), got bool \({n + 1},\)"),
-                         (np.zeros(max(n - 1, 0), bool), r"argument\['occluded'\]: expected bool"),
-                         (np.zeros(n, np.int32), r"argument\['occluded'\]: expected bool .* got int32"),
-                         (np.zeros(n, np.uint8), r"argument\['occluded'\]: expected bool .* got uint8"),
-                         (np.zeros((n, 1), bool), r"argument\['occluded'\]: expected bool"),
-                         (np.zeros(2 * n, bool)[::2], r"argument\['occluded'\] must be C-contiguous"),
-                         (np.zeros(n, bool).tolist(), r"argument\['occluded'\] must be a NumPy array"),
-                         (None, r"argument\['occluded'\] must be a NumPy array")]:
+    for bad, message in [(np.zeros(n + 1, bool), rf"occluded: expected bool \({n},\), got bool \({n + 1},\)"),
+                         (np.zeros(max(n - 1, 0), bool), r"occluded: expected bool"),
+                         (np.zeros(n, np.int32), r"occluded: expected bool .* got int32"),
+                         (np.zeros(n, np.uint8), r"occluded: expected bool .* got uint8"),
+                         (np.zeros((n, 1), bool), r"occluded: expected bool"),
+                         (np.zeros(2 * n, bool)[::2], r"occluded must be C-contiguous"),
+                         (np.zeros(n, bool).tolist(), r"occluded must be a NumPy array"),
+                         (None, r"occluded must be a NumPy array")]:
         with pytest.raises((ValueError, TypeError), match=message):
             tile.advance(bad)
     while tile.active:  # the rejected answers changed nothing
@@ -1366,6 +1366,62 @@ def test_the_cores_integer_arguments_are_checked_by_name(name, value, error, wor
         make_tile(engine, points, materials, vpls, trees, px, py, **{name: value})
     run_tile(make_tile("lightcuts", points, materials, vpls, trees, max_cut=np.int64(5)))
     run_tile(make_tile("coherent", points, materials, vpls, trees, px, py, block=np.int32(2), min_block=np.uint8(1)))
+
+
+@pytest.mark.parametrize("name, value, words", [
+    ("error", "0.1", "error must be a number, got str '0.1'"),
+    ("floor", None, "floor must be a number, got NoneType None"),
+    ("ray_offset", True, "ray_offset must be a number, got bool True"),
+    ("min_cos_view", np.array([0.01]), "min_cos_view must be a number, got ndarray"),
+    ("max_cut", np.array([8]), "max_cut must be an integer, got ndarray"),
+    ("luminance", [0.2, 0.7, 0.1], "luminance must be a NumPy array"),
+    ("pixel_x", [0] * 12, "pixel_x must be a NumPy array"),
+])
+def test_the_cores_other_arguments_are_checked_by_name(name, value, words):
+    """pybind11 refused these with the whole signature and every array's repr (3–6 KB, naming
+    no argument), NumPy's words for max_cut (review 20a). NumPy floats are numbers."""
+    points, materials, vpls, trees, px, py = core_setup()
+    if name == "pixel_x":
+        px = value
+    settings = {} if name == "pixel_x" else {name: value}
+    with pytest.raises((TypeError, ValueError), match=f"^{re.escape(words)}"):
+        make_tile("coherent", points, materials, vpls, trees, px, py, **settings)
+    run_tile(make_tile("lightcuts", points, materials, vpls, trees, error=np.float32(0.02), floor=0))
+    with pytest.raises(TypeError, match=r"^trees must be a list of dicts, got tuple$"):
+        _core.forest(vpls, tuple(trees))
+    with pytest.raises(TypeError, match=r"^vpl_end must be an integer, got float 8\.0$"):
+        _core.all_pairs(points, materials, vpls, 0, 8.0, 0.01, 0.0, 1e-5)
+
+
+def test_a_groups_arrays_of_other_lengths_name_the_one_that_set_it():
+    """The group's length is the first array's: a short first array blamed the second, with
+    no word of the first (review 20a); a 0-d array printed an expected length of -1."""
+    points, materials, vpls, trees, px, py = core_setup()
+    short = {**points, "position": points["position"][:11].copy()}
+    with pytest.raises(ValueError, match=re.escape("points['normal']: expected float32 (11, 3), got float32 (12, 3) "
+                                                   "(as many rows as points['position'])")):
+        make_tile("lightcuts", short, materials, vpls, trees)
+    with pytest.raises(ValueError, match=re.escape("vpls['kind']: expected uint8 (n,), got uint8 ()")):
+        make_tile("lightcuts", points, materials, {**vpls, "kind": np.array(0, np.uint8)}, trees)
+
+
+@pytest.mark.parametrize("group, key, row, scale", [("points", "normal", 0, 2.0), ("points", "geo_normal", 3, 0.5),
+                                                    ("points", "wo", 5, 1.001), ("vpls", "normal", 1, 0.5),
+                                                    ("vpls", "position", 2, 1.1)])
+def test_vectors_the_core_takes_as_unit_must_be(group, key, row, scale):
+    """A normal of length 2 doubled the point's radiance, the bounds agreeing, with no word
+    (review 20a): the shading takes normals, views, an oriented VPL's normal and a directional
+    one's direction (its position) as unit vectors. Rows 1, 2 of the VPLs are oriented and
+    directional; an omni VPL's normal and position are not directions."""
+    points, materials, vpls, trees, px, py = core_setup()
+    arrays = {"points": points, "vpls": vpls}
+    arrays[group] = {**arrays[group], key: arrays[group][key].copy()}
+    arrays[group][key][row] *= scale
+    with pytest.raises(ValueError, match=rf"^{group}\['{key}'\]( \(.*\))?\[{row}\] has length [0-9.]+: must be a unit"):
+        make_tile("lightcuts", arrays["points"], materials, arrays["vpls"], trees)
+    loose = {**vpls, "position": vpls["position"].copy()}
+    loose["position"][0] *= 3.0  # omni
+    make_tile("lightcuts", points, materials, loose, [t.as_core() for t in build_light_trees(VPLSet(**loose))])
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
