@@ -132,6 +132,48 @@ def test_render_size_options_override_the_scene(tmp_path, scene_file):
     assert film.read_exr(out).shape == (10, 20, 3)
 
 
+def test_one_size_option_keeps_the_scenes_aspect(tmp_path, scene_file):
+    """--width alone kept the scene's height: a 160×480 image of a 4:3 camera (review 20b)."""
+    camera = load_scene(scene_file).camera
+    out = tmp_path / "wide.exr"
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "20", "--workers", "1", "--quiet"]) == 0
+    assert film.read_exr(out).shape == (round(20 * camera.height / camera.width), 20, 3)
+    scene = load_scene(scene_file)
+    assert scene.with_resolution(height=7).camera.width == round(7 * camera.width / camera.height)
+    assert (scene.with_resolution().camera.width, scene.with_resolution().camera.height) == (40, 30)
+    assert (camera.width, camera.height) == (40, 30)
+    with pytest.raises(ValueError, match="width"):  # the side made for the aspect obeys the limits too
+        scene.with_resolution(height=65536)
+
+
+def test_the_summary_counts_the_pixels_max_cut_stopped(tmp_path, scene_file, capsys):
+    """A render whose every pixel the cap stopped printed a normal summary (review 20b). The
+    count is checked against the maps: pixels whose largest error left is above threshold."""
+    out = tmp_path / "capped.exr"
+    assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "12", "--height", "9", "--workers", "1",
+                     "--error", "0.0001", "--max-cut", "3", "--quiet"]) == 0
+    result = render(load_scene(scene_file), width=12, height=9, workers=1, error=0.0001, max_cut=3)
+    stopped = int(np.count_nonzero(result.maps["largest_error"] > result.maps["threshold"]))
+    assert stopped > 0
+    assert f", {stopped:,} pixels stopped by max_cut above their threshold" in capsys.readouterr().out
+    assert "stopped" not in render(load_scene(scene_file), width=12, height=9, workers=1).summary()
+
+
+def test_an_error_of_1_or_more_is_warned_of(tmp_path, scene_file, capsys):
+    """--error 2 meant "2%" to many and rendered a = 200% without a word (review 20b)."""
+    assert cli.main(["render", str(scene_file), "--out", str(tmp_path / "a.exr"), "--width", "8", "--height", "6",
+                     "--workers", "1", "--error", "2", "--quiet"]) == 0
+    assert "warning: --error 2 is a = 200%" in capsys.readouterr().err
+
+
+def test_an_unknown_option_points_to_its_commands_help(scene_file, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["render", str(scene_file), "--out", "x.exr", "--widht", "64"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unrecognized arguments: --widht 64 (see `coherent-lightcuts render --help`)" in err
+
+
 def test_render_uppercase_exr_suffix(tmp_path, scene_file, capsys):
     out = tmp_path / "OUT.EXR"
     assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "8", "--height", "6",

@@ -967,8 +967,8 @@ def test_bad_resolutions_are_value_errors_naming_the_side(width, height, culprit
     scene = load_scene("cornell")
     with pytest.raises(ValueError, match=rf"^{culprit} must be an integer in \[1, 65536\], got "):
         scene.with_resolution(width, height)
-    kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera
-    assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 480)
+    kept = scene.with_resolution(None, None).camera, scene.with_resolution(8).camera  # (one side: the aspect kept)
+    assert (kept[0].width, kept[0].height, kept[1].width, kept[1].height) == (640, 480, 8, 6)
 
 
 @pytest.mark.parametrize("method", ["vpls", "light_trees"])

@@ -28,11 +28,24 @@ BENCHMARKS = {"table1": "paper_tables.py", "table2": "paper_tables.py", "tradeof
 PLOTTING = {"tradeoff.py", "scaling.py", "vpl_convergence.py", "peer.py"}
 
 
+SCENE_HELP = "a scene file (.toml, or Mitsuba 3 .xml) or a built-in name, e.g. cornell"
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr, like every other error (status 2)."""
 
     def error(self, message: str):
         self.exit(2, f"{PROG}: error: {message} (see `{self.prog} --help`)\n")
+
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an option no command knows (``render --widht``) points to that
+        command's help, where argparse's top-level parser would point to its own."""
+        parsed, extra = self.parse_known_args(args, namespace)
+        if extra:
+            command = getattr(parsed, "command", None)
+            where = f"{self.prog} {command}" if command else self.prog
+            self.exit(2, f"{PROG}: error: unrecognized arguments: {' '.join(extra)} (see `{where} --help`)\n")
+        return parsed
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -69,12 +82,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     i = sub.add_parser("info", help="polygons, VPLs per kind and materials of a scene")
-    i.add_argument("scene")
+    i.add_argument("scene", help=SCENE_HELP)
     _scene_options(i)
     i.add_argument("--json", action="store_true", help="print JSON")
 
     c = sub.add_parser("convert", help="write a scene (a Mitsuba 3 .xml, say) as this project's TOML scene file")
-    c.add_argument("scene")
+    c.add_argument("scene", help=SCENE_HELP)
     c.add_argument("out", help="the .toml file to write (its mesh files named relative to its folder where they "
                                "lie under it, else by absolute path)")
     _scene_options(c)
@@ -109,7 +122,7 @@ def _load(args):
 
 
 def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
-    p.add_argument("scene", help="a scene file (.toml, or Mitsuba 3 .xml) or a built-in name, e.g. cornell")
+    p.add_argument("scene", help=SCENE_HELP)
     if method:
         p.add_argument("--method", choices=["brute", "lightcuts", "coherent"],
                        help="default: the scene's [render] method")
@@ -119,8 +132,10 @@ def _render_options(p: argparse.ArgumentParser, method: bool) -> None:
     p.add_argument("--min-block", type=int,
                    help="narrowest block side a split makes, in pixels; narrower blocks hand off to per-pixel "
                         "Lightcuts (coherent; default 4, the paper's 2)")
-    p.add_argument("--width", type=int, help="image width in pixels (default: the scene's)")
-    p.add_argument("--height", type=int, help="image height in pixels (default: the scene's)")
+    p.add_argument("--width", type=int,
+                   help="image width in pixels (default: the scene's; given alone, the height keeps its aspect)")
+    p.add_argument("--height", type=int,
+                   help="image height in pixels (default: the scene's; given alone, the width keeps its aspect)")
     p.add_argument("--seed", type=int, help="seed of VPL generation and light trees")
     p.add_argument("--workers", type=int, help="threads rendering tiles (default: every core)")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -217,6 +232,9 @@ def _check_options(args) -> None:
         raise ValueError("pass --workers or --scheduler, not both: the cluster's workers render the tiles")
     names = ("error", "max_cut", "block", "min_block", "seed", "width", "height", "workers", "indirect_vpls", "verify")
     check_render_settings(**{name: getattr(args, name, None) for name in names})
+    if args.error is not None and args.error >= 1:  # (legal, but rarely what "--error 2" meant)
+        print(f"{PROG}: warning: --error {args.error:g} is a = {100 * args.error:g}%: the threshold is a fraction "
+              f"of each pixel's estimate (0.02 = 2%)", file=sys.stderr)
 
 
 @contextlib.contextmanager

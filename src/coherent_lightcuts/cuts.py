@@ -4,7 +4,7 @@ The core (``csrc/cut.cpp``) refines every active point of a tile by one cluster 
 and returns that wave's shadow rays; this module traces them through embree in one call
 and hands the answers back, until every point meets its threshold
 
-    T(L) = error · Y(L) + floor,   floor = f · L_a   (DESIGN.md §5),
+    T(L) = error · Y(L) + floor,   floor = f · L_a   (README: The three methods),
 
 or its cut holds ``max_cut`` clusters. No Python runs per point or per ray.
 """
@@ -40,7 +40,7 @@ class CutSettings:
     min_distance: float = 0.0
 
 
-#: f / a, the threshold's floor f·L_a as a share of the error when none is given (DESIGN.md §5).
+#: f / a, the threshold's floor f·L_a as a share of the error when none is given (README: The three methods).
 FLOOR_PER_ERROR = 0.1
 
 

@@ -52,8 +52,13 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
            progress: bool = False, verify: int = 0, min_distance: float | None = None) -> RenderResult:
     """Render ``scene`` with ``method`` (``brute``, ``lightcuts`` or ``coherent``).
 
-    Unset settings come from the scene's ``[render]`` table. The threshold of a point of
-    estimate L is ``error·Y(L) + floor_fraction·L_a`` (default floor_fraction = error/10),
+    Unset settings come from the scene's ``[render]`` table. ``width``, ``height``: the image
+    in pixels (default: the camera's; one alone keeps its aspect ratio). ``seed``: of the VPLs
+    and light trees, so that the same scene, settings and seed give the same image bit for
+    bit. ``progress``: a progress bar over the tiles (tqdm, on stderr).
+
+    The threshold of a point of estimate L is ``error·Y(L) + floor_fraction·L_a`` (``error``
+    a fraction: 0.02 = 2%; default floor_fraction = error/10),
     with L_a the adaptation luminance (default: the log-average luminance of a sparse
     stochastic pre-pass). Tiles run on ``workers`` threads of this process (default: every
     core; 1 renders in the calling thread), or on ``executor``, any
@@ -247,7 +252,7 @@ def _prepare_cuts(scene: Scene, settings: RenderSettings, points, materials, vpl
 
 
 def _statistics(method, scene, vpls, points, per_point, counters, total, max_cut) -> dict:
-    """The DESIGN §7 statistics. Times: total is wall-clock; the split estimate / error /
+    """The statistics (README: Statistics). Times: total is wall-clock; the split estimate / error /
     rest is of the core-seconds spent (summed over the threads or workers that ran tiles)."""
     cut_size = per_point.get("cut_size", np.zeros(0))
     busy = counters["time_tile_s"] + (total - counters["time_tiles_wall_s"])

@@ -13,23 +13,38 @@ import numpy as np
 
 @dataclass(repr=False)
 class RenderResult:
-    """``image`` (h, w, 3) float32 linear RGB radiance, ``stats`` (see README, DESIGN §7),
-    ``maps``: (h, w) arrays, at least ``cut_size`` (VPLs or clusters summed per pixel)."""
+    """What ``render`` returns.
+
+    ``image``: (h, w, 3) float32 linear RGB radiance, W m⁻² sr⁻¹ (the scene's units).
+    ``stats``: a dict; among others ``method``, ``cut_size_mean``, ``shadow_rays``,
+    ``time_total_s`` (s) and ``max_cut_pixels`` (pixels whose cut reached ``max_cut`` with an
+    error bound still above their threshold: no criterion holds there), ``verify`` with
+    ``verify=``; every key in the README's Statistics section.
+    ``maps``: per-pixel (h, w) arrays. ``cut_size`` (clusters, or VPLs for brute force); for
+    the cut methods also ``threshold`` and ``largest_error`` (luminance, in the image's units:
+    the pixel's T(L) and the largest error bound left on its cut), ``error_bound`` (h, w, 3:
+    the sum of the cut's error bounds, so |L − L_exact| ≤ it per channel) and, for Coherent
+    Lightcuts, ``fig3_share`` (the share of the pixel's cut built in blocks of 2×2 or more).
+    A pixel without a gather point holds 0 in every map.
+    """
 
     image: np.ndarray
     stats: dict
     maps: dict = field(default_factory=dict)
 
     def summary(self) -> str:
-        """One line: method, size, VPLs, mean cut, shadow rays, time."""
+        """One line: method, size, VPLs, mean cut, shadow rays, time, and the pixels max_cut
+        stopped short of their criterion, if any."""
         s = self.stats
         vpls = s.get("vpls", {})
         count = sum(v for k, v in vpls.items() if k != "indirect")
         indirect = f" ({vpls['indirect']:,} indirect)" if vpls.get("indirect") else ""
         cut = f", mean cut {s['cut_size_mean']:.1f}" if s.get("method") != "brute" and "cut_size_mean" in s else ""
+        capped = s.get("max_cut_pixels", 0)
+        stopped = f", {capped:,} pixels stopped by max_cut above their threshold" if capped else ""
         return (f"{s.get('method', '?')} {s.get('width', self.image.shape[1])}x{s.get('height', self.image.shape[0])}: "
                 f"{count:,} VPLs{indirect}{cut}, {s.get('shadow_rays', 0):,} shadow rays, "
-                f"{s.get('time_total_s', 0.0):.2f} s")
+                f"{s.get('time_total_s', 0.0):.2f} s{stopped}")
 
     def __repr__(self) -> str:
         return f"<RenderResult {self.summary()}>"

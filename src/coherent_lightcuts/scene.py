@@ -231,6 +231,10 @@ def _map_to_latlong(d, layout):
 class RenderSettings:
     """The ``[render]`` table. ``error`` is the relative threshold a (0.02 = 2%).
 
+    ``max_cut``: a pixel's refinement stops once its cut holds this many clusters. Every cut
+    starts from the root of each light tree (one a VPL kind the scene has: up to 3), so a
+    ``max_cut`` below their number leaves the cuts at the roots.
+
     ``min_distance`` (metres) clamps the VPL singularity: a VPL nearer a point than this
     lights it as from this distance (G ≤ 1/min_distance²), in every method and bound alike,
     so that indirect VPLs near a surface light it smoothly instead of in splotches; 0: exact.
@@ -368,11 +372,17 @@ class Scene:
         return tolerances.RAY_OFFSET_RELATIVE * self.diagonal
 
     def with_resolution(self, width: int | None = None, height: int | None = None) -> Scene:
-        """The same scene seen at another resolution (None: the camera's); it shares what
-        renders derived."""
+        """The same scene seen at another resolution; it shares what renders derived. Both
+        None: the camera's; one alone keeps the camera's aspect ratio (the other side rounded,
+        at least 1 pixel; the vertical field of view is the camera's either way)."""
         check_render_settings(width=width, height=height)
-        cam = replace(self.camera, width=self.camera.width if width is None else int(width),
-                      height=self.camera.height if height is None else int(height))
+        w, h = self.camera.width, self.camera.height
+        if width is not None and height is None:
+            height = max(1, round(int(width) * h / w))
+        elif height is not None and width is None:
+            width = max(1, round(int(height) * w / h))
+        check_render_settings(width=width, height=height)  # (the side made for the aspect too)
+        cam = replace(self.camera, width=w if width is None else int(width), height=h if height is None else int(height))
         other = replace(self, camera=cam)
         other._derived = self._derived
         return other
