@@ -247,9 +247,10 @@ def test_maps_options_reach_the_renderer(tmp_path, scene_file):
     assert {int(k): v for k, v in s["table2_detected"].items()} == expected.stats["table2_detected"]
 
 
-def test_png_exposure_is_the_given_stops_and_otherwise_automatic(tmp_path, scene_file):
+def test_png_exposure_is_the_given_stops_and_otherwise_automatic(tmp_path, scene_file, capsys):
     """The PNG's pixels against the sRGB standard applied to the EXR's radiance, with the
-    exposure given (two stops above the automatic one, so that dropping it shows) and without."""
+    exposure given (two stops above the automatic one, so that dropping it shows) and without;
+    the automatic one is printed (two renders' PNGs compare only at one exposure)."""
     exr, png, auto_png = tmp_path / "out.exr", tmp_path / "out.png", tmp_path / "auto.png"
     base = ["render", str(scene_file), "--out", str(exr), "--width", "16", "--height", "12", "--workers", "1",
             "--quiet", "--method", "lightcuts"]
@@ -258,7 +259,9 @@ def test_png_exposure_is_the_given_stops_and_otherwise_automatic(tmp_path, scene
     y = image.astype(np.float64) @ [0.2126, 0.7152, 0.0722]  # Rec. 709 luminance
     auto = float(np.log2(0.18 / np.exp(np.mean(np.log(y[y > 0])))))  # log-average to 0.18
     stops = round(auto) + 2.0
+    assert f"{auto_png}: sRGB preview at {auto:+.2f} stops, automatic" in capsys.readouterr().out
     assert cli.main([*base, "--png", str(png), "--exposure", str(stops)]) == 0
+    assert "stops, automatic" not in capsys.readouterr().out
     for path, ev in ((png, stops), (auto_png, auto)):
         got = film.read_png(path).astype(np.int64)
         assert np.abs(got - _srgb_8bit(image, ev)).max() <= 1, path  # rounding at .5 may differ

@@ -191,11 +191,15 @@ def _render(args) -> None:
                         min_block=args.min_block, seed=args.seed, width=args.width, height=args.height,
                         workers=args.workers, executor=executor, progress=not args.quiet, verify=args.verify)
     film.write_exr(args.out, result.image)
+    exposure = args.exposure
     if args.png:
-        film.write_png(args.png, result.image, args.exposure)
+        exposure = film.auto_exposure(result.image) if exposure is None else exposure
+        film.write_png(args.png, result.image, exposure)
     if args.stats:
         film.write_stats(args.stats, result.stats)
     print(f"{args.out}: {result.summary()}")
+    if args.png and args.exposure is None:  # (per image: two renders' PNGs compare at one --exposure)
+        print(f"{args.png}: sRGB preview at {exposure:+.2f} stops, automatic (--exposure sets it)")
     if "verify" in result.stats:
         from .verify import summary_line
 
