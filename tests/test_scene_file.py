@@ -481,6 +481,15 @@ def test_zero_direction(tmp_path):
     scene_error(tmp_path, scene_text(lights=light), "lights[0].direction", "non-zero")
 
 
+@pytest.mark.parametrize("value", ['"ten"', "true"])
+def test_a_colour_that_is_no_colour_says_what_one_is(tmp_path, value):
+    """``intensity = "ten"`` was told "must be a list of numbers of shape (3,)", though one
+    number is a colour too (review 20b)."""
+    light = LIGHT.replace("intensity = 1.0", f"intensity = {value}")
+    scene_error(tmp_path, scene_text(lights=light), "lights[0].intensity",
+                "must be a number, a list of 3 numbers (RGB) or a spectrum table")
+
+
 def _envmap(file: str, extra: str = "") -> str:
     return f'[[lights]]\ntype = "envmap"\nfile = "{file}"\n{extra}\n'
 

@@ -171,8 +171,10 @@ class _Table:
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             self._float_sized(key, value)
             rgb = np.full(3, float(value))
-        else:
+        elif isinstance(value, list):
             rgb = self._array(key, value, (3,))
+        else:
+            raise self.error(key, f"must be a number, a list of 3 numbers (RGB) or a spectrum table, got {value!r}")
         if not np.all(np.isfinite(rgb)):
             raise self.error(key, "must be finite")
         if np.any(np.abs(rgb) > tolerances.FLOAT32_MAX):  # stored as float32: it would become inf
