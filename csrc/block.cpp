@@ -537,16 +537,16 @@ namespace {
 // and L_hi (double, (n, 3)) as in LightcutsTile::refine, the other child's M*G (0 where no
 // ray) and its shadow ray (-1 for none).
 struct BlockPass {
-    std::size_t n;
-    bool first;       // no refinement in flight: L_hi starts from L
-    bool share_left;  // the children join the estimate left first
-    Vec3 i_parent, i_share, i_other, luminance;
-    const Vec3* mgv_parent;  // the parent's M*G*V at each point
-    Vec3* mgv_other;
-    double *L, *L_hi;
-    int64_t* ray;
     ShadowRays& rays;
-    int64_t& shadow_rays;
+    int64_t& shadow_rays;  // the count of the rays set up
+    std::size_t n = 0;
+    bool first = false;       // no refinement in flight: L_hi starts from L
+    bool share_left = false;  // the children join the estimate left first
+    Vec3 i_parent{}, i_share{}, i_other{}, luminance{};
+    const Vec3* mgv_parent = nullptr;  // the parent's M*G*V at each point
+    Vec3* mgv_other = nullptr;
+    double *L = nullptr, *L_hi = nullptr;
+    int64_t* ray = nullptr;
     float other_max = 0.f;  // the other child's largest visible estimate (luminance)
 
     // Point k, the other child's M*G, ray direction and tfar in lane j of `s`; `o` its ray's
@@ -677,20 +677,19 @@ float CoherentTile::shade(Block& b, const InFlight& r, bool first) {
     const Node& p = forest[r.parent.node];
     const Node& other = forest[r.other];
     const std::size_t n = b.pts.size();
-    BlockPass pass{n,
-                   first,
-                   r.share == p.left,
-                   p.intensity,
-                   forest[r.share].intensity,
-                   other.intensity,
-                   params_.luminance,
-                   &b.mgv[r.parent.slot * n],
-                   &b.mgv[r.other_slot * n],
-                   b.L.data(),
-                   b.L_hi.data(),
-                   b.ray.data() + b.ray.size() - n,
-                   rays_,
-                   cuts_.counters_mut().shadow_rays};
+    BlockPass pass{rays_, cuts_.counters_mut().shadow_rays};
+    pass.n = n;
+    pass.first = first;
+    pass.share_left = r.share == p.left;
+    pass.i_parent = p.intensity;
+    pass.i_share = forest[r.share].intensity;
+    pass.i_other = other.intensity;
+    pass.luminance = params_.luminance;
+    pass.mgv_parent = &b.mgv[r.parent.slot * n];
+    pass.mgv_other = &b.mgv[r.other_slot * n];
+    pass.L = b.L.data();
+    pass.L_hi = b.L_hi.data();
+    pass.ray = b.ray.data() + b.ray.size() - n;
     Shading4 lanes;
     const Receiver* four[4];
     std::size_t k = 0;

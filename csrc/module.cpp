@@ -121,14 +121,16 @@ void check_values(const float* p, std::size_t rows, std::size_t width, const std
                                         (non_negative ? ": must be finite and >= 0" : ": must be finite"));
 }
 
-// Unit vectors (rows of 3 floats, `rows` null: every row, else the rows where it is true):
-// the shading and the bounds take them as such, and a normal of length 2 would double a
-// point's radiance. The tolerance is many float32 roundings of a normalised vector.
-constexpr float kUnitSlack = 1e-4f;  // on the squared length
-void check_unit(const float* p, std::size_t count, const std::string& name, const uint8_t* rows = nullptr,
-                uint8_t row_kind = 0) {
+// Unit vectors (rows of 3 floats: every row, or those whose `kinds` entry is `kind`): the
+// shading and the bounds take them as such, and a normal of length 2 would double a
+// point's radiance. The slack on the squared length, 1e-4 (|v| within 1 ± 5e-5), is ~1,000
+// times the error of a vector normalised in float64 and stored in float32 (~6e-8), and far
+// below a scale that would show in an image.
+constexpr float kUnitSlack = 1e-4f;
+void check_unit(const float* p, std::size_t count, const std::string& name, const uint8_t* kinds = nullptr,
+                uint8_t kind = 0) {
     for (std::size_t i = 0; i < count; ++i) {
-        if (rows && rows[i] != row_kind) continue;
+        if (kinds && kinds[i] != kind) continue;
         const float x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];
         const float length2 = x * x + y * y + z * z;
         if (!(std::fabs(length2 - 1.f) <= kUnitSlack))
@@ -147,7 +149,9 @@ void check_pixels(const int32_t* x, const int32_t* y, py::ssize_t n) {
 // Scalar arguments: a TypeError or a ValueError naming the argument, where pybind11's own
 // conversion would print the whole signature (with every array's repr).
 std::string shown(const py::handle& value) {
-    return py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " + py::repr(value).cast<std::string>();
+    std::string repr = py::repr(value).cast<std::string>();
+    if (repr.size() > 60) repr = repr.substr(0, 57) + "...";
+    return py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " + repr;
 }
 
 // An integer in [lo, hi] (Python and NumPy integers; not bool).
@@ -177,13 +181,16 @@ int32_t int32_arg(const py::object& value, const char* name, int32_t lo) {
 // A real number (Python and NumPy floats and integers; not bool, str or an array), as float32:
 // the callers check the ranges they need (a value beyond float32 is inf).
 float float_arg(const py::object& value, const char* name) {
-    if (py::isinstance<py::bool_>(value) || py::isinstance<py::array>(value) ||
-        !(PyFloat_Check(value.ptr()) || PyIndex_Check(value.ptr()) || py::hasattr(value, "__float__")) ||
-        py::isinstance<py::str>(value))
+    const bool a_bool = py::isinstance<py::bool_>(value) ||
+                        py::str(py::type::of(value).attr("__name__")).cast<std::string>() == "bool";  // (NumPy's)
+    if (a_bool || py::isinstance<py::array>(value) || py::isinstance<py::str>(value) ||
+        !(PyFloat_Check(value.ptr()) || PyIndex_Check(value.ptr()) || py::hasattr(value, "__float__")))
         throw py::type_error(std::string(name) + " must be a number, got " + shown(value));
     const double x = PyFloat_AsDouble(value.ptr());
     if (x == -1.0 && PyErr_Occurred()) {
+        const bool overflow = PyErr_ExceptionMatches(PyExc_OverflowError);
         PyErr_Clear();
+        if (overflow) throw std::invalid_argument(std::string(name) + " is beyond float64, got " + shown(value));
         throw py::type_error(std::string(name) + " must be a number, got " + shown(value));
     }
     return static_cast<float>(x);
@@ -533,8 +540,14 @@ py::array_t<float> box_cos_bound_py(const py::object& box_min, const py::object&
     return out;
 }
 
-CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_view, float min_distance2,
-                     float ray_offset, const py::object& luminance) {
+// The tiles' settings, each checked by name.
+CutParams cut_params(const py::object& error_arg, const py::object& floor_arg, int32_t max_cut,
+                     const py::object& min_cos_view, const py::object& min_distance2,
+                     const py::object& ray_offset_arg, const py::object& luminance) {
+    const float error = float_arg(error_arg, "error"), floor = float_arg(floor_arg, "floor");
+    const float ray_offset = float_arg(ray_offset_arg, "ray_offset");
+    const ShadingParams shading =
+        shading_params(float_arg(min_cos_view, "min_cos_view"), float_arg(min_distance2, "min_distance2"));
     if (!(error >= 0.f && std::isfinite(error))) throw std::invalid_argument("error must be finite and >= 0");
     if (!(floor >= 0.f && std::isfinite(floor))) throw std::invalid_argument("floor must be finite and >= 0");
     if (max_cut < 1) throw std::invalid_argument("max_cut must be >= 1");
@@ -547,7 +560,7 @@ CutParams cut_params(float error, float floor, int32_t max_cut, float min_cos_vi
     check_values(w, 1, 3, "luminance", true);
     if (!(w[0] > 0.f || w[1] > 0.f || w[2] > 0.f))  // (every error would be 0: each cut its roots)
         throw std::invalid_argument("luminance: at least one weight must be > 0, got 0, 0, 0");
-    return {error, floor, max_cut, shading_params(min_cos_view, min_distance2), ray_offset, {w[0], w[1], w[2]}};
+    return {error, floor, max_cut, shading, ray_offset, {w[0], w[1], w[2]}};
 }
 
 const LightcutsTile& per_point(const LightcutsTile& t) { return t; }
@@ -942,12 +955,9 @@ std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::
                                                            const py::object& ray_offset, const py::object& luminance,
                                                            bool track_refinements) {
     const int32_t cut = int32_arg(max_cut, "max_cut", 1);
-    const float settings[5] = {float_arg(error, "error"), float_arg(floor, "floor"),
-                               float_arg(min_cos_view, "min_cos_view"), float_arg(min_distance2, "min_distance2"),
-                               float_arg(ray_offset, "ray_offset")};
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
-    const CutParams params = cut_params(settings[0], settings[1], cut, settings[2], settings[3], settings[4], luminance);
+    const CutParams params = cut_params(error, floor, cut, min_cos_view, min_distance2, ray_offset, luminance);
     auto engine = std::make_unique<LightcutsTile>(in.g, in.m, std::move(forest), params);
     if (track_refinements) engine->track_refinements();
     return std::make_unique<PyTile<LightcutsTile>>(std::vector<py::object>{in.points, in.mats, in.lights},
@@ -966,9 +976,6 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, const 
     const int32_t max_cut = int32_arg(max_cut_arg, "max_cut", 1), block = int32_arg(block_arg, "block", 1);
     const int32_t min_points = int32_arg(min_points_arg, "min_points", 1);
     const int32_t min_block = int32_arg(min_block_arg, "min_block", 1);
-    const float settings[5] = {float_arg(error, "error"), float_arg(floor, "floor"),
-                               float_arg(min_cos_view, "min_cos_view"), float_arg(min_distance2, "min_distance2"),
-                               float_arg(ray_offset, "ray_offset")};
     const TileInputs in = tile_inputs(points, mats, lights);
     std::shared_ptr<const Forest> forest = forest_of(trees, in.lights, in.v);
     py::dict px;
@@ -980,8 +987,7 @@ std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, const 
     check_pixels(x, y, n);
     auto engine = std::make_unique<CoherentTile>(
         in.g, x, y, in.m, std::move(forest),
-        cut_params(settings[0], settings[1], max_cut, settings[2], settings[3], settings[4], luminance), block,
-        min_points,
+        cut_params(error, floor, max_cut, min_cos_view, min_distance2, ray_offset, luminance), block, min_points,
         cubemaps, min_block);
     return std::make_unique<PyTile<CoherentTile>>(std::vector<py::object>{in.points, px, in.mats, in.lights},
                                                   std::move(engine), n);

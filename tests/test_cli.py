@@ -142,8 +142,9 @@ def test_one_size_option_keeps_the_scenes_aspect(tmp_path, scene_file):
     assert scene.with_resolution(height=7).camera.width == round(7 * camera.width / camera.height)
     assert (scene.with_resolution().camera.width, scene.with_resolution().camera.height) == (40, 30)
     assert (camera.width, camera.height) == (40, 30)
-    with pytest.raises(ValueError, match="width"):  # the side made for the aspect obeys the limits too
-        scene.with_resolution(height=65536)
+    assert scene.with_resolution(width=6).camera.height == 5  # 4.5: halves up
+    with pytest.raises(ValueError, match=r"^height 65536 keeps the camera's 40x30 aspect at width 87381, beyond 65536"):
+        scene.with_resolution(height=65536)  # the side made for the aspect obeys the limits too
 
 
 def test_the_summary_counts_the_pixels_max_cut_stopped(tmp_path, scene_file, capsys):
@@ -172,6 +173,9 @@ def test_an_unknown_option_points_to_its_commands_help(scene_file, capsys):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unrecognized arguments: --widht 64 (see `coherent-lightcuts render --help`)" in err
+    with pytest.raises(SystemExit):
+        cli.main(["--bogus", "render", str(scene_file), "--out", "x.exr"])
+    assert "unrecognized arguments: --bogus (see `coherent-lightcuts --help`)" in capsys.readouterr().err
 
 
 def test_render_uppercase_exr_suffix(tmp_path, scene_file, capsys):

@@ -1373,6 +1373,8 @@ def test_the_cores_integer_arguments_are_checked_by_name(name, value, error, wor
     ("floor", None, "floor must be a number, got NoneType None"),
     ("ray_offset", True, "ray_offset must be a number, got bool True"),
     ("min_cos_view", np.array([0.01]), "min_cos_view must be a number, got ndarray"),
+    ("error", np.True_, "error must be a number, got bool"),
+    ("floor", 10**400, "floor is beyond float64, got int 1" + "0" * 56 + "..."),
     ("max_cut", np.array([8]), "max_cut must be an integer, got ndarray"),
     ("luminance", [0.2, 0.7, 0.1], "luminance must be a NumPy array"),
     ("pixel_x", [0] * 12, "pixel_x must be a NumPy array"),

@@ -481,6 +481,16 @@ def test_zero_direction(tmp_path):
     scene_error(tmp_path, scene_text(lights=light), "lights[0].direction", "non-zero")
 
 
+@pytest.mark.parametrize("y, usable", [(9e-13, False), (1e-12, True)])
+def test_a_direction_at_the_edge_of_zero(tmp_path, y, usable):
+    """The readers' one rule (shapes.direction): the largest |component| at least ZERO_LENGTH."""
+    light = f'[[lights]]\ntype = "directional"\ndirection = [0, {y!r}, 0]\nirradiance = 1\n'
+    if usable:
+        assert load_scene(write(tmp_path, scene_text(lights=light))).directional_lights[0].direction.tolist() == [0, 1, 0]
+    else:
+        scene_error(tmp_path, scene_text(lights=light), "lights[0].direction", "non-zero")
+
+
 @pytest.mark.parametrize("value", ['"ten"', "true"])
 def test_a_colour_that_is_no_colour_says_what_one_is(tmp_path, value):
     """``intensity = "ten"`` was told "must be a list of numbers of shape (3,)", though one

@@ -40,10 +40,12 @@ class _Parser(argparse.ArgumentParser):
     def parse_args(self, args=None, namespace=None):
         """As argparse's, but an option no command knows (``render --widht``) points to that
         command's help, where argparse's top-level parser would point to its own."""
-        parsed, extra = self.parse_known_args(args, namespace)
+        argv = sys.argv[1:] if args is None else list(args)
+        parsed, extra = self.parse_known_args(argv, namespace)
         if extra:
             command = getattr(parsed, "command", None)
-            where = f"{self.prog} {command}" if command else self.prog
+            after = command in argv and extra[0] in argv[argv.index(command) + 1:]  # (one of the command's)
+            where = f"{self.prog} {command}" if after else self.prog
             self.exit(2, f"{PROG}: error: unrecognized arguments: {' '.join(extra)} (see `{where} --help`)\n")
         return parsed
 

@@ -41,7 +41,8 @@ class RenderResult:
         indirect = f" ({vpls['indirect']:,} indirect)" if vpls.get("indirect") else ""
         cut = f", mean cut {s['cut_size_mean']:.1f}" if s.get("method") != "brute" and "cut_size_mean" in s else ""
         capped = s.get("max_cut_pixels", 0)
-        stopped = f", {capped:,} pixels stopped by max_cut above their threshold" if capped else ""
+        stopped = (f", {capped:,} pixel{'s' if capped != 1 else ''} stopped by max_cut above "
+                   f"{'their' if capped != 1 else 'its'} threshold") if capped else ""
         return (f"{s.get('method', '?')} {s.get('width', self.image.shape[1])}x{s.get('height', self.image.shape[0])}: "
                 f"{count:,} VPLs{indirect}{cut}, {s.get('shadow_rays', 0):,} shadow rays, "
                 f"{s.get('time_total_s', 0.0):.2f} s{stopped}")

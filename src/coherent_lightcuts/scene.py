@@ -373,15 +373,19 @@ class Scene:
 
     def with_resolution(self, width: int | None = None, height: int | None = None) -> Scene:
         """The same scene seen at another resolution; it shares what renders derived. Both
-        None: the camera's; one alone keeps the camera's aspect ratio (the other side rounded,
-        at least 1 pixel; the vertical field of view is the camera's either way)."""
+        None: the camera's; one alone keeps the camera's aspect ratio (the other side rounded
+        to the nearest pixel, halves up, at least 1; the vertical field of view is the
+        camera's either way)."""
         check_render_settings(width=width, height=height)
         w, h = self.camera.width, self.camera.height
-        if width is not None and height is None:
-            height = max(1, round(int(width) * h / w))
-        elif height is not None and width is None:
-            width = max(1, round(int(height) * w / h))
-        check_render_settings(width=width, height=height)  # (the side made for the aspect too)
+        if (width is None) != (height is None):
+            given, made = ("width", "height") if height is None else ("height", "width")
+            value = int(width if height is None else height)
+            side = max(1, math.floor(value * (h / w if height is None else w / h) + 0.5))
+            if side > MAX_IMAGE_SIDE:
+                raise ValueError(f"{given} {value} keeps the camera's {w}x{h} aspect at {made} {side}, beyond "
+                                 f"{MAX_IMAGE_SIDE}: give both sides")
+            width, height = (value, side) if height is None else (side, value)
         cam = replace(self.camera, width=w if width is None else int(width), height=h if height is None else int(height))
         other = replace(self, camera=cam)
         other._derived = self._derived
