@@ -100,8 +100,11 @@ const T* field(const py::dict& group, const char* group_name, const char* key, s
 // A shallow copy of a dict of arrays. The core keeps raw pointers into the arrays, so
 // every entry point reads them from, and tiles keep, a dict of their own: replacing an
 // entry of the caller's dict (while the GIL is released, or while a tile lives) would
-// otherwise free an array still in use.
-py::dict own(const py::dict& d) {
+// otherwise free an array still in use. Not a dict: a TypeError naming the argument.
+py::dict own(const py::object& d, const std::string& name) {
+    if (!py::isinstance<py::dict>(d))
+        throw py::type_error(name + " must be a dict of arrays, got " +
+                             py::str(py::type::of(d).attr("__name__")).cast<std::string>());
     PyObject* copy = PyDict_Copy(d.ptr());
     if (!copy) throw py::error_already_set();
     return py::reinterpret_steal<py::dict>(copy);
@@ -273,7 +276,8 @@ py::array_t<T> to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) {
     return py::array_t<T>(shape, data, owner);
 }
 
-py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights, const py::object& vpl_begin_arg,
+py::dict all_pairs_py(const py::object& points_arg, const py::object& mats_arg, const py::object& lights_arg,
+                      const py::object& vpl_begin_arg,
                       const py::object& vpl_end_arg, const py::object& min_cos_view_arg,
                       const py::object& min_distance2_arg, const py::object& ray_offset_arg) {
     const long long vpl_begin = integer_arg(vpl_begin_arg, "vpl_begin", LLONG_MIN, LLONG_MAX);
@@ -281,7 +285,8 @@ py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights, const py:
     const float min_cos_view = float_arg(min_cos_view_arg, "min_cos_view");
     const float min_distance2 = float_arg(min_distance2_arg, "min_distance2");
     const float ray_offset = float_arg(ray_offset_arg, "ray_offset");
-    points = own(points), mats = own(mats), lights = own(lights);
+    const py::dict points = own(points_arg, "points"), mats = own(mats_arg, "materials");
+    const py::dict lights = own(lights_arg, "vpls");
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     const VPLs v = vpls(lights);
@@ -308,9 +313,9 @@ py::dict all_pairs_py(py::dict points, py::dict mats, py::dict lights, const py:
     return out;
 }
 
-py::array_t<double> accumulate_visible_py(py::dict pairs, const py::object& occluded_arr,
+py::array_t<double> accumulate_visible_py(const py::object& pairs_arg, const py::object& occluded_arr,
                                           py::ssize_t n_points) {
-    pairs = own(pairs);
+    const py::dict pairs = own(pairs_arg, "pairs");
     Rows p;
     const int32_t* point = field<int32_t>(pairs, "pairs", "point", {-1}, p);
     const float* contribution = field<float>(pairs, "pairs", "contribution", {-1, 3}, p);
@@ -472,9 +477,10 @@ Tree tree(const py::dict& d, std::size_t index, const VPLs& v, std::vector<uint8
 }
 
 // Bounds of every (point, cluster) pair, for tests against their NumPy twins.
-py::dict bound_terms_py(py::dict points, py::dict mats, py::dict clusters,
+py::dict bound_terms_py(const py::object& points_arg, const py::object& mats_arg, const py::object& clusters_arg,
                         float min_cos_view, float min_distance2) {
-    points = own(points), mats = own(mats), clusters = own(clusters);
+    const py::dict points = own(points_arg, "points"), mats = own(mats_arg, "materials");
+    const py::dict clusters = own(clusters_arg, "clusters");
     const GatherPoints g = gather_points(points);
     const Materials m = materials(mats);
     check_materials_in_range(g, m);
@@ -866,7 +872,7 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
         if (!py::isinstance<py::dict>(item))
             throw std::invalid_argument("trees[" + std::to_string(k) + "] must be a dict of arrays, got " +
                                         py::str(py::type::of(item).attr("__name__")).cast<std::string>());
-        kept.append(own(item.cast<py::dict>()));
+        kept.append(own(item, "trees[" + std::to_string(k) + "]"));
         ts.push_back(tree(kept[k].cast<py::dict>(), k, v, seen));
     }
     if (ts.empty()) throw std::invalid_argument("trees: at least one light tree is needed");
@@ -885,10 +891,10 @@ struct PyForest {
 
 constexpr const char* kVPLKeys[] = {"kind", "position", "normal", "intensity"};
 
-PyForest make_forest(py::dict lights, const py::object& trees) {
+PyForest make_forest(const py::object& lights_arg, const py::object& trees) {
     if (!py::isinstance<py::list>(trees)) throw py::type_error("trees must be a list of dicts, got " +
                              py::str(py::type::of(trees).attr("__name__")).cast<std::string>());
-    lights = own(lights);
+    const py::dict lights = own(lights_arg, "vpls");
     const VPLs v = vpls(lights);
     py::list kept;
     const std::vector<Tree> ts = trees_of(trees.cast<py::list>(), v, kept);
@@ -938,8 +944,8 @@ struct TileInputs {
     VPLs v;
 };
 
-TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
-    TileInputs in{own(points), own(mats), own(lights), {}, {}, {}};
+TileInputs tile_inputs(const py::object& points, const py::object& mats, const py::object& lights) {
+    TileInputs in{own(points, "points"), own(mats, "materials"), own(lights, "vpls"), {}, {}, {}};
     in.g = gather_points(in.points);
     in.m = materials(in.mats);
     in.v = vpls(in.lights);
@@ -947,7 +953,8 @@ TileInputs tile_inputs(py::dict points, py::dict mats, py::dict lights) {
     return in;
 }
 
-std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::dict mats, py::dict lights,
+std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(const py::object& points, const py::object& mats,
+                                                           const py::object& lights,
                                                            py::object trees, const py::object& error,
                                                            const py::object& floor, const py::object& max_cut,
                                                            const py::object& min_cos_view,
@@ -964,8 +971,9 @@ std::unique_ptr<PyTile<LightcutsTile>> make_lightcuts_tile(py::dict points, py::
                                                    std::move(engine), static_cast<py::ssize_t>(in.g.count));
 }
 
-std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(py::dict points, const py::object& pixel_x,
-                                                         const py::object& pixel_y, py::dict mats, py::dict lights,
+std::unique_ptr<PyTile<CoherentTile>> make_coherent_tile(const py::object& points, const py::object& pixel_x,
+                                                         const py::object& pixel_y, const py::object& mats,
+                                                         const py::object& lights,
                                                          py::object trees, const py::object& error,
                                                          const py::object& floor, const py::object& max_cut_arg,
                                                          const py::object& block_arg, const py::object& min_points_arg,

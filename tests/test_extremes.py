@@ -1391,6 +1391,10 @@ def test_the_cores_other_arguments_are_checked_by_name(name, value, words):
     run_tile(make_tile("lightcuts", points, materials, vpls, trees, error=np.float32(0.02), floor=0))
     with pytest.raises(TypeError, match=r"^trees must be a list of dicts, got tuple$"):
         _core.forest(vpls, tuple(trees))
+    with pytest.raises(TypeError, match=r"^points must be a dict of arrays, got list$"):
+        make_tile("coherent", list(points), materials, vpls, trees, px, py)
+    with pytest.raises(TypeError, match=r"^vpls must be a dict of arrays, got NoneType$"):
+        _core.forest(None, trees)
     with pytest.raises(TypeError, match=r"^vpl_end must be an integer, got float 8\.0$"):
         _core.all_pairs(points, materials, vpls, 0, 8.0, 0.01, 0.0, 1e-5)
 
