@@ -178,6 +178,18 @@ def test_an_unknown_option_points_to_its_commands_help(scene_file, capsys):
     assert "unrecognized arguments: --bogus (see `coherent-lightcuts --help`)" in capsys.readouterr().err
 
 
+def test_progress_covers_the_set_up_and_the_tiles(scene_file, capsys):
+    """The bar started with the tiles: seconds of silence before it on large scenes (the BVH,
+    indirect VPLs, trees; review 20b). Without progress, nothing."""
+    scene = load_scene(scene_file)
+    render(scene, width=12, height=9, workers=1, progress=True)
+    err = capsys.readouterr().err
+    steps = [s for s in ("BVH", "VPLs", "camera rays, light trees, L_a") if s in err]
+    assert steps == ["BVH", "VPLs", "camera rays, light trees, L_a"] and "set-up" in err and "tile" in err
+    render(scene, width=12, height=9, workers=1)
+    assert capsys.readouterr().err == ""
+
+
 def test_render_uppercase_exr_suffix(tmp_path, scene_file, capsys):
     out = tmp_path / "OUT.EXR"
     assert cli.main(["render", str(scene_file), "--out", str(out), "--width", "8", "--height", "6",

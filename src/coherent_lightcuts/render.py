@@ -8,6 +8,7 @@ light trees, gather points, adaptation luminance) is kept on the scene for its n
 
 from __future__ import annotations
 
+import contextlib
 import os
 import reprlib
 import time
@@ -91,14 +92,17 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     # The tracer first: indirect VPLs are traced through it, and its build is the render's
     # (the VPLs' generation is not: as loading, it is outside the times).
     reused, extra = {}, {}
-    t_tracer = time.perf_counter()
-    tracer, reused["tracer"] = scene._tracer()
-    extra["time_tracer_build_s"] = tracer_s = time.perf_counter() - t_tracer
-    vpls = scene.vpls(seed=settings.seed)
-
-    t_start = time.perf_counter()
-    shared, points, direct = _prepare(scene, tracer, settings, vpls, floor_fraction, adaptation_luminance,
-                                      reused, extra, regions=optimal and method == "lightcuts")
+    with _setup_bar(progress, f"{method} {scene.name}") as step:
+        step("BVH")
+        t_tracer = time.perf_counter()
+        tracer, reused["tracer"] = scene._tracer()
+        extra["time_tracer_build_s"] = tracer_s = time.perf_counter() - t_tracer
+        step("VPLs")
+        vpls = scene.vpls(seed=settings.seed)
+        step("camera rays, light trees, L_a")
+        t_start = time.perf_counter()
+        shared, points, direct = _prepare(scene, tracer, settings, vpls, floor_fraction, adaptation_luminance,
+                                          reused, extra, regions=optimal and method == "lightcuts")
     radiance, per_point, counters = _run_tiles(shared, scene, points, workers or default_workers(), executor,
                                                progress)
     image = _image(scene.camera, direct, points, radiance)
@@ -113,6 +117,26 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
         _add_lightcuts_optimum(result, scene, settings, workers=workers, executor=executor,
                                floor_fraction=floor_fraction, progress=progress)
     return result
+
+
+@contextlib.contextmanager
+def _setup_bar(progress: bool, name: str):
+    """With ``progress``, a bar over the set-up's steps (seconds on large scenes before the
+    tiles' bar starts): ``step(what)`` enters the next one."""
+    from tqdm.auto import tqdm
+
+    with tqdm(total=3, desc=f"{name}: set-up", unit="step", disable=not progress, leave=False) as bar:
+        started = False
+
+        def step(what: str) -> None:
+            nonlocal started
+            if started:  # the step before is done
+                bar.update()
+            started = True
+            bar.set_postfix_str(what)
+
+        yield step
+        bar.update()
 
 
 def _check_arguments(method: str, executor, **settings) -> None:
