@@ -751,7 +751,7 @@ public:
     }
 
     // Fig. 1 and Table II (optimal) data of a Lightcuts tile; see common_refinements.
-    py::dict regions(const py::object& pixel_x, const py::object& pixel_y, std::vector<int32_t> sides) const {
+    py::dict regions(const py::object& pixel_x, const py::object& pixel_y, const py::object& sides_arg) const {
         static_assert(std::is_same_v<Engine, LightcutsTile>, "regions() is bound for Lightcuts tiles only");
         const Use use(*this);
         finished("regions()");
@@ -764,8 +764,11 @@ public:
         const int32_t* x = field<int32_t>(px, "argument", "pixel_x", {n}, n);
         const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
         check_pixels(x, y, n);
-        for (int32_t side : sides)
-            if (side < 1) throw std::invalid_argument("sides must be >= 1");
+        if (!py::isinstance<py::list>(sides_arg) && !py::isinstance<py::tuple>(sides_arg))
+            throw py::type_error("sides must be a list of block sides, got " +
+                                 py::str(py::type::of(sides_arg).attr("__name__")).cast<std::string>());
+        std::vector<int32_t> sides;
+        for (const py::handle side : sides_arg) sides.push_back(int32_arg(py::reinterpret_borrow<py::object>(side), "sides", 1));
         const auto l = static_cast<py::ssize_t>(sides.size());
         py::array_t<int32_t> common({n_, l});
         py::array_t<uint64_t> hash(n_);

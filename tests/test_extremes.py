@@ -846,6 +846,12 @@ def test_a_tile_answers_only_in_order(engine):
         with pytest.raises(ValueError, match=r"pixel_x and pixel_y must be >= 0"):
             tracked.regions(pixels - 1, pixels, [2])
         assert tracked.regions(pixels, pixels, [2])["common"].shape == (n, 1)
+        for sides, error, words in [([2**31], ValueError, "sides must be <= 2147483647 (int32), got 2147483648"),
+                                    ([0], ValueError, "sides must be >= 1, got 0"),
+                                    ("16", TypeError, "sides must be a list of block sides, got str")]:
+            with pytest.raises(error, match=f"^{re.escape(words)}$"):  # (pybind11 printed its signature)
+                tracked.regions(pixels, pixels, sides)
+        assert tracked.regions(pixels, pixels, (np.int64(4), 2))["common"].shape == (n, 2)
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
