@@ -24,7 +24,9 @@ class RenderResult:
     the cut methods also ``threshold`` and ``largest_error`` (luminance, in the image's units:
     the pixel's T(L) and the largest error bound left on its cut), ``error_bound`` (h, w, 3:
     the sum of the cut's error bounds, so |L − L_exact| ≤ it per channel) and, for Coherent
-    Lightcuts, ``fig3_share`` (the share of the pixel's cut built in blocks of 2×2 or more).
+    Lightcuts, ``fig3_share`` (the share of the pixel's cut built before its narrowest block
+    split: 2×2, or ``min_block``'s side); with ``optimal=True``, ``fig1_regions`` (labels
+    equal where the Lightcuts cuts are).
     A pixel without a gather point holds 0 in every map.
     """
 
