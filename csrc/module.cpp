@@ -97,14 +97,18 @@ const T* field(const py::dict& group, const char* group_name, const char* key, s
     return field<T>(group, group_name, key, std::move(shape), fixed);
 }
 
+// The name of `value`'s type, for messages ("list", "NoneType").
+std::string type_name(const py::handle& value) {
+    return py::str(py::type::of(value).attr("__name__")).cast<std::string>();
+}
+
 // A shallow copy of a dict of arrays. The core keeps raw pointers into the arrays, so
 // every entry point reads them from, and tiles keep, a dict of their own: replacing an
 // entry of the caller's dict (while the GIL is released, or while a tile lives) would
 // otherwise free an array still in use. Not a dict: a TypeError naming the argument.
 py::dict own(const py::object& d, const std::string& name) {
     if (!py::isinstance<py::dict>(d))
-        throw py::type_error(name + " must be a dict of arrays, got " +
-                             py::str(py::type::of(d).attr("__name__")).cast<std::string>());
+        throw py::type_error(name + " must be a dict of arrays, got " + type_name(d));
     PyObject* copy = PyDict_Copy(d.ptr());
     if (!copy) throw py::error_already_set();
     return py::reinterpret_steal<py::dict>(copy);
@@ -154,7 +158,7 @@ void check_pixels(const int32_t* x, const int32_t* y, py::ssize_t n) {
 std::string shown(const py::handle& value) {
     std::string repr = py::repr(value).cast<std::string>();
     if (repr.size() > 60) repr = repr.substr(0, 57) + "...";
-    return py::str(py::type::of(value).attr("__name__")).cast<std::string>() + " " + repr;
+    return type_name(value) + " " + repr;
 }
 
 // An integer in [lo, hi] (Python and NumPy integers; not bool).
@@ -184,8 +188,7 @@ int32_t int32_arg(const py::object& value, const char* name, int32_t lo) {
 // A real number (Python and NumPy floats and integers; not bool, str or an array), as float32:
 // the callers check the ranges they need (a value beyond float32 is inf).
 float float_arg(const py::object& value, const char* name) {
-    const bool a_bool = py::isinstance<py::bool_>(value) ||
-                        py::str(py::type::of(value).attr("__name__")).cast<std::string>() == "bool";  // (NumPy's)
+    const bool a_bool = py::isinstance<py::bool_>(value) || type_name(value) == "bool";  // (NumPy's)
     if (a_bool || py::isinstance<py::array>(value) || py::isinstance<py::str>(value) ||
         !(PyFloat_Check(value.ptr()) || PyIndex_Check(value.ptr()) || py::hasattr(value, "__float__")))
         throw py::type_error(std::string(name) + " must be a number, got " + shown(value));
@@ -765,8 +768,7 @@ public:
         const int32_t* y = field<int32_t>(px, "argument", "pixel_y", {n}, n);
         check_pixels(x, y, n);
         if (!py::isinstance<py::list>(sides_arg) && !py::isinstance<py::tuple>(sides_arg))
-            throw py::type_error("sides must be a list of block sides, got " +
-                                 py::str(py::type::of(sides_arg).attr("__name__")).cast<std::string>());
+            throw py::type_error("sides must be a list of block sides, got " + type_name(sides_arg));
         std::vector<int32_t> sides;
         for (const py::handle side : sides_arg) sides.push_back(int32_arg(py::reinterpret_borrow<py::object>(side), "sides", 1));
         const auto l = static_cast<py::ssize_t>(sides.size());
@@ -874,7 +876,7 @@ std::vector<Tree> trees_of(const py::list& trees, const VPLs& v, py::list& kept)
         py::object item = trees[k];
         if (!py::isinstance<py::dict>(item))
             throw std::invalid_argument("trees[" + std::to_string(k) + "] must be a dict of arrays, got " +
-                                        py::str(py::type::of(item).attr("__name__")).cast<std::string>());
+                                        type_name(item));
         kept.append(own(item, "trees[" + std::to_string(k) + "]"));
         ts.push_back(tree(kept[k].cast<py::dict>(), k, v, seen));
     }
@@ -895,8 +897,7 @@ struct PyForest {
 constexpr const char* kVPLKeys[] = {"kind", "position", "normal", "intensity"};
 
 PyForest make_forest(const py::object& lights_arg, const py::object& trees) {
-    if (!py::isinstance<py::list>(trees)) throw py::type_error("trees must be a list of dicts, got " +
-                             py::str(py::type::of(trees).attr("__name__")).cast<std::string>());
+    if (!py::isinstance<py::list>(trees)) throw py::type_error("trees must be a list of dicts, got " + type_name(trees));
     const py::dict lights = own(lights_arg, "vpls");
     const VPLs v = vpls(lights);
     py::list kept;
@@ -932,8 +933,7 @@ std::shared_ptr<const Forest> forest_of(const py::object& trees, const py::dict&
         return f.forest;
     }
     if (!py::isinstance<py::list>(trees))
-        throw std::invalid_argument("trees must be a list of dicts of arrays or a Forest, got " +
-                                    py::str(py::type::of(trees).attr("__name__")).cast<std::string>());
+        throw std::invalid_argument("trees must be a list of dicts of arrays or a Forest, got " + type_name(trees));
     py::list kept;
     return std::make_shared<const Forest>(trees_of(trees.cast<py::list>(), v, kept), v);
 }
