@@ -56,7 +56,7 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     Unset settings come from the scene's ``[render]`` table. ``width``, ``height``: the image
     in pixels (default: the camera's; one alone keeps its aspect ratio). ``seed``: of the VPLs
     and light trees, so that the same scene, settings and seed give the same image bit for
-    bit. ``progress``: a progress bar over the tiles (tqdm, on stderr).
+    bit. ``progress``: progress bars over the set-up and the tiles (tqdm, on stderr).
 
     The threshold of a point of estimate L is ``error·Y(L) + floor_fraction·L_a`` (``error``
     a fraction: 0.02 = 2%; default floor_fraction = error/10),

@@ -379,13 +379,13 @@ class Scene:
         check_render_settings(width=width, height=height)
         w, h = self.camera.width, self.camera.height
         if (width is None) != (height is None):
-            given, made = ("width", "height") if height is None else ("height", "width")
-            value = int(width if height is None else height)
-            side = max(1, math.floor(value * (h / w if height is None else w / h) + 0.5))
+            given, value, made, ratio = (("width", int(width), "height", h / w) if height is None else
+                                         ("height", int(height), "width", w / h))
+            side = max(1, math.floor(value * ratio + 0.5))
             if side > MAX_IMAGE_SIDE:
                 raise ValueError(f"{given} {value} keeps the camera's {w}x{h} aspect at {made} {side}, beyond "
                                  f"{MAX_IMAGE_SIDE}: give both sides")
-            width, height = (value, side) if height is None else (side, value)
+            width, height = (value, side) if given == "width" else (side, value)
         cam = replace(self.camera, width=w if width is None else int(width), height=h if height is None else int(height))
         other = replace(self, camera=cam)
         other._derived = self._derived
