@@ -778,7 +778,12 @@ void add_error(double* e, Vec3 est, Vec3 upper) {
 }  // namespace
 
 void LightcutsTile::settle(std::size_t i) {
-    const PointState& st = state_[i];
+    PointState& st = state_[i];
+    // A point max_cut stopped reports its own bounds, as a Lightcuts point does: the E and U_B
+    // of the shared clusters it did not take bound it too, but loosely, and would report it
+    // as stopped above its threshold where its own bounds are within it.
+    if (st.cut >= params_.max_cut)
+        while (shared_left(st) > 0) take_shared(i, st);
     double* e = &settled_bound_[3 * i];
     e[0] = e[1] = e[2] = 0.0;
     for (const CutEntry& h : st.heap) add_error(e, h.mgv * forest_[h.node].intensity, h.upper);

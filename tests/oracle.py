@@ -21,8 +21,9 @@ max(L̂, Y(U*) − L̂) ≤ T(L_p) — its error under the renderer's bound is a
 also under the NumPy bound twins (``bounds.py``); the true contribution and the estimate
 both lie in [0, U]; |L_p − L_ref| ≤ Σ_C max(L̂_C, U_C − L̂_C). The reported maps are then
 checked against these recomputations (``threshold`` always; ``error_bound`` and
-``largest_error`` of Lightcuts, whose bounds are the per-point twins; of Coherent Lightcuts,
-that neither is below what U* allows).
+``largest_error`` of Lightcuts, whose bounds are the per-point twins, and of Coherent
+Lightcuts' points that max_cut stopped, which report their own bounds too; of its other
+points, that neither is below what U* allows).
 """
 
 from __future__ import annotations
@@ -329,12 +330,16 @@ def check_cuts(pipe: Pipeline, cuts: Cuts) -> dict:
     e_twin = np.maximum(y_est, _lum(u) - y_est)
     own = ~_from_block(pipe, cuts, point, gid)
     assert cuts.coherent or own.all(), "a Lightcuts cut holds a cluster read from a block"
+    # A point max_cut stopped reports its own bounds (as a Lightcuts point does), not its block's.
+    capped = pp["cut_size"] >= s.max_cut
+    read = np.flatnonzero(capped[point] & ~own)
+    assert not len(read), (f"{len(read)} clusters of capped cuts are read from a block, e.g. at point "
+                           f"{point[read[0]]}: its maps hold the block's bounds, not its own")
     for name, e, which in (("error", e_star, open_), ("per-point twin error", e_twin, open_ & own)):
         over = np.flatnonzero(which & (e > limit))
         assert not len(over), (f"{len(over)} clusters left on cuts exceed T, e.g. at point {point[over[0]]}: "
                                f"{name} {e[over[0]]:.6g} > T = {threshold[point[over[0]]]:.6g}")
     # The map's contract: the largest error left is within T wherever the cut was not capped.
-    capped = pp["cut_size"] >= s.max_cut
     over = np.flatnonzero(~capped & (pp["largest_error"] > threshold * (1 + rel) + 1e-30))
     assert not len(over), (f"{len(over)} uncapped points report a largest_error above T, e.g. point {over[0]}: "
                            f"{pp['largest_error'][over[0]]:.6g} > {threshold[over[0]]:.6g}")
@@ -357,16 +362,20 @@ def check_cuts(pipe: Pipeline, cuts: Cuts) -> dict:
                             f"below the least possible bound of a cluster left, {least[under[0]]:.6g}")
     np.testing.assert_allclose(pp["threshold"], threshold, rtol=1e-5, atol=1e-30,
                                err_msg="the threshold map is not a·Y(L) + f·L_a")
-    if not cuts.coherent:  # Lightcuts' bounds are the per-point ones: its maps are the twins'
-        # (the twins agree with the core's float32 bounds to ~1e-6, or ~e·ulp for glossy points)
+    # Lightcuts' bounds are the per-point ones, and those of Coherent Lightcuts' capped points:
+    # their maps are the twins' (which agree with the core's float32 bounds to ~1e-6, or ~e·ulp
+    # for glossy points).
+    twins = capped if cuts.coherent else np.ones(n, bool)
+    if twins.any():
         tol = 10 * rel
-        off = ~(np.abs(pp["error_bound"] - bound) <= tol[:, None] * bound + 1e-30) & np.isfinite(bound)
+        off = (~(np.abs(pp["error_bound"] - bound) <= tol[:, None] * bound + 1e-30) & np.isfinite(bound)
+               & twins[:, None])
         assert not off.any(), (f"{int(off.any(axis=1).sum())} points: the error_bound map is not the sum of "
                                f"max(L̂, U − L̂) over the cut, e.g. {pp['error_bound'][off][0]:.6g} against "
                                f"{bound[off][0]:.6g}")
         largest = np.zeros(n)
         np.maximum.at(largest, point, e_twin)
-        off = ~(np.abs(pp["largest_error"] - largest) <= tol * largest + 1e-30) & np.isfinite(largest)
+        off = ~(np.abs(pp["largest_error"] - largest) <= tol * largest + 1e-30) & np.isfinite(largest) & twins
         assert not off.any(), (f"{int(off.sum())} points: the largest_error map is not the largest cluster "
                                f"error left, e.g. {pp['largest_error'][off][0]:.6g} against {largest[off][0]:.6g}")
     return {"points": n, "clusters": len(gid), "worst_error_over_threshold": float(ratio.max(initial=0.0))}
