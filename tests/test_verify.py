@@ -29,8 +29,9 @@ def _full_image_errors(scene, result, brute) -> tuple[np.ndarray, np.ndarray]:
     s = result.stats
     a, f, la = s["error"], s["floor_fraction"], s["adaptation_luminance"]
     exact = y(brute.image)
-    # e <= a exactly when |Y - Y_exact| <= a Y_exact + f L_a, the threshold at the exact value.
-    return points.pixel, np.abs(y(result.image) - exact) / (exact + f / a * la)
+    # e <= a exactly when |Y - Y_exact| <= a Y_exact + f L_a, the threshold at the exact value
+    # (at a = 0 the floor is L_a / 10, the default f's).
+    return points.pixel, np.abs(y(result.image) - exact) / (exact + (f / a if a > 0 else 0.1) * la)
 
 
 @pytest.fixture(scope="module")
@@ -140,6 +141,22 @@ def test_report_of_every_pixel_is_the_full_image(method):
         assert report[key] == pytest.approx(value, **tol), key
         assert report[f"{key}_ci"] == pytest.approx([value, value], **tol) if f"{key}_ci" in report else True
     assert report["over_error"] > 0
+
+
+@pytest.mark.parametrize("method", ["lightcuts", "coherent"])
+def test_an_exact_render_has_no_pixel_over_a(method):
+    """At a = 0 the cuts refine until every bound left is 0: the image is brute force's up to
+    float32 rounding, which is not error (review 21b: 98% of the pixels counted over a = 0).
+    But a render off by more than rounding still counts."""
+    scene = load_scene("cornell-direct").with_resolution(24, 18)
+    brute = render(scene, "brute", workers=1)
+    result = render(scene, method, error=0.0, max_cut=10**6, verify=10**6, workers=1)
+    _, e = _full_image_errors(scene, result, brute)
+    assert 0 < e.max() < verify.ROUNDING / 10  # the images differ, by rounding only
+    report = result.stats["verify"]
+    assert report["pixels"] == len(e) and report["over_error"] == 0
+    off = verify.summarise(e + 3 * verify.ROUNDING, 0.0, len(e), np.random.default_rng(0))
+    assert off["over_error"] == 1
 
 
 def test_verify_changes_nothing_else_and_is_deterministic(cornell):

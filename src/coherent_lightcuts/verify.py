@@ -11,7 +11,10 @@ The threshold of the renderer at the exact value is T = a·Y_exact + f·L_a, so
 
     e ≤ a   ⟺   |Y − Y_exact| ≤ T(Y_exact):
 
-the pixel is within the render's threshold of the exact value. With the default f = a/10
+the pixel is within the render's threshold of the exact value. A pixel counts as over a when
+e > a + ``ROUNDING``: the core shades in float32, and brute force sums the same terms rounded
+another way, so an exact render (a = 0) still differs from it by ~1e-8 to 1e-7 in e (the
+float32 power of a glossy lobe can add ~exponent · 6e-8). With the default f = a/10
 the floor term (f/a)·L_a is L_a/10. (At a = 0 the ratio f/a is undefined; the floor is then
 L_a/10, and e ≤ a means exact.) Y and Y_exact are the luminance of the VPLs' light only:
 what a pixel shows directly (an emitter's front face, the environment) is the same in both
@@ -51,6 +54,8 @@ from .reference import brute_force
 from .visibility import Tracer
 from .vpl import VPLSet
 
+#: e within this of a is float32 rounding, not error: a pixel is over a when e > a + ROUNDING.
+ROUNDING = 1e-6
 #: Confidence level of every interval of the report.
 CONFIDENCE = 0.95
 #: Resamples of the mean's bootstrap interval (scipy's default; ~0.1 s at 512 pixels).
@@ -110,7 +115,7 @@ def summarise(e: np.ndarray, error: float, population: int, rng: np.random.Gener
     if k == 0:  # no gather point (no camera ray hits the scene): nothing measured, no figure
         return {**out, "mean": None, "mean_ci": [None, None], "p50": None, "p99": None, "p99_ci": [None, None],
                 "max": None, "over_error": None, "over_error_ci": [None, None]}
-    over = int(np.count_nonzero(e > error))
+    over = int(np.count_nonzero(e > error + ROUNDING))
     mean, p99 = float(np.mean(e)), float(np.percentile(e, 99))
     out.update(mean=mean, p50=float(np.percentile(e, 50)), p99=p99, max=float(np.max(e)), over_error=over / k)
     if k >= population:  # the whole image: exact figures
