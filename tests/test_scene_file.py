@@ -466,8 +466,9 @@ def test_negative_emission(tmp_path, lights, culprit):
 
 @pytest.mark.parametrize("value", ["inf", "-inf", "nan", "[1, nan, 1]", "[1, 1, inf]"])
 def test_non_finite_intensity(tmp_path, value):
+    """(inf had been \"must be a finite number, got an integer beyond float64 (about 10^2)\".)"""
     scene_error(tmp_path, scene_text(lights=LIGHT.replace("intensity = 1.0", f"intensity = {value}")),
-                "lights[0].intensity", "finite")
+                "lights[0].intensity", f"must be finite, got {value}")
 
 
 @pytest.mark.parametrize("key, value", [("radiance", "inf"), ("vpls", "0"), ("vpls", "-5")])

@@ -114,8 +114,8 @@ class _Table:
         return value
 
     def _float_sized(self, key: str, value) -> None:
-        """A number a float can hold (TOML's integers have no limit)."""
-        if abs(value) > tolerances.FLOAT64_MAX:
+        """A number a float can hold (TOML's integers have no limit; its inf is a float)."""
+        if isinstance(value, int) and abs(value) > tolerances.FLOAT64_MAX:
             raise self.error(key, f"must be a finite number, got an integer beyond float64 (about 10^{len(str(abs(value))) - 1})")
 
     def vector(self, key: str, default=None, *, required=False, shape=(3,), point=False) -> np.ndarray | None:
@@ -150,7 +150,7 @@ class _Table:
         if array.shape != tuple(shape) and not (shape[0] == -1 and array.shape[1:] == tuple(shape[1:])):
             raise self.error(key, f"must have shape {shape}, got {array.shape}")
         if not np.all(np.isfinite(array)):
-            raise self.error(key, "must be finite")
+            raise self.error(key, f"must be finite, got {value!r}")
         return array
 
     def colour(self, key: str, default=None, *, required=False, emission=False, lo=0.0, hi=None):
@@ -176,7 +176,7 @@ class _Table:
         else:
             raise self.error(key, f"must be a number, a list of 3 numbers (RGB) or a spectrum table, got {value!r}")
         if not np.all(np.isfinite(rgb)):
-            raise self.error(key, "must be finite")
+            raise self.error(key, f"must be finite, got {value!r}")
         if np.any(np.abs(rgb) > tolerances.FLOAT32_MAX):  # stored as float32: it would become inf
             raise self.error(key, f"must be <= {tolerances.FLOAT32_MAX:.7g} (float32) in every channel, got {rgb.tolist()}")
         if lo is not None and np.any(rgb < lo):
