@@ -334,6 +334,20 @@ def test_intensities_from_1e_minus20_to_1e20(tmp_path, method):
     assert lit.max() / lit.min() > 1e25
 
 
+def test_lights_whose_summed_intensity_exceeds_float32_are_refused_by_the_cut_methods(tmp_path):
+    """Two point lights of 2e38 W/sr each pass the reader's float32 check one by one, but a
+    light tree's root holds their sum (float32): the cut methods name the scene and the sum
+    (review 21b: inf in the tree, then a tile's ValueError), where brute force renders them."""
+    scene = load_toml(tmp_path, camera(width=8, height=6) + FLOOR + point((1, -1, 1), 2e38) + point((-1, 1, 1), 2e38))
+    assert np.isfinite(render(scene, "brute", workers=1).image).all()
+    for method in CUT_METHODS:
+        with pytest.raises(SceneError, match=r"omni VPLs' summed intensity reaches 4e\+38, beyond float32") as info:
+            render(scene, method, workers=1)
+        assert str(scene.path) in str(info.value)
+    render(load_toml(tmp_path, camera(width=8, height=6) + FLOOR + point((1, -1, 1), 1.7e38)
+                     + point((-1, 1, 1), 1.7e38)), "lightcuts", workers=1)  # 3.4e38: within float32
+
+
 @pytest.mark.parametrize("method", CUT_METHODS)
 @pytest.mark.parametrize("why", ["occluded", "facing away", "zero intensity"])
 def test_a_scene_whose_pixels_are_all_black(tmp_path, method, why):

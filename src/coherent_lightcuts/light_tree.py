@@ -336,6 +336,13 @@ def _check_vpls(vpls) -> None:
     if neg.any():
         raise ValueError(f"vpls.intensity: {int(neg.sum())} VPLs have a negative channel "
                          f"(first: VPL {int(np.argmax(neg))}); intensities must be >= 0")
+    # A cluster's intensity is its VPLs' sum, stored as float32: the root's must not overflow.
+    for kind, name in KIND_NAMES.items():
+        total = vpls.intensity[vpls.kind == kind].astype(np.float64).sum(axis=0)
+        if np.any(total > tolerances.FLOAT32_MAX):
+            raise ValueError(f"vpls.intensity: the {name} VPLs' summed intensity reaches {total.max():.3g}, beyond "
+                             f"float32's {tolerances.FLOAT32_MAX:.4g}, which the light tree's clusters store: "
+                             f"scale the lights down (their units)")
 
 
 def _check_index(vpls: VPLSet, index) -> np.ndarray:

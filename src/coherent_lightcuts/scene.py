@@ -432,7 +432,15 @@ class Scene:
         from .light_tree import build_light_trees
 
         key = self._vpl_key(seed, indirect_vpls)
-        return self._derived.get("trees", key, lambda: build_light_trees(self.vpls(*key), seed=key[0]))
+
+        def build() -> list:
+            vpls = self.vpls(*key)
+            try:
+                return build_light_trees(vpls, seed=key[0])
+            except ValueError as e:  # the lights' VPLs no tree can hold (their summed intensity)
+                raise SceneError(f"{self.path or self.name}: {e}") from None
+
+        return self._derived.get("trees", key, build)
 
     def _vpl_key(self, seed: int | None, indirect_vpls: int | None) -> tuple[int, int]:
         """(seed, indirect VPLs): those given, else the scene's [render]; checked as render() checks them."""
