@@ -514,7 +514,7 @@ def test_a_camera_must_look_away_from_its_position(cornell, offset, usable):
     """The readers' rule for a direction (shapes.direction) holds for the viewing direction."""
     camera = dataclasses.replace(cornell.camera, position=np.zeros(3), look_at=np.array([0.0, 0.0, offset]))
     problem = camera.problem()
-    assert problem is None if usable else problem == ("look_at", "must differ from position")
+    assert problem is None if usable else problem == ("look_at", "must lie at least 1e-12 m from position")
 
 
 #: Cameras at the edges of the rules: (field, its value, the error's words or None: usable).
@@ -694,7 +694,8 @@ def unit_renders(tmp_path_factory):
     return scene, {m: render(scene, m, workers=1) for m in ("brute", "lightcuts", "coherent")}
 
 
-@pytest.mark.parametrize("s", [2.0**-10, 2.0**13, 2.0**-20, 1e-3, 1e4], ids=["2^-10", "2^13", "2^-20", "1e-3", "1e4"])
+@pytest.mark.parametrize("s", [2.0**-10, 2.0**13, 2.0**-20, 1e-3, 1e4, 1e-8, 1e-9],
+                         ids=["2^-10", "2^13", "2^-20", "1e-3", "1e4", "1e-8", "1e-9"])
 def test_the_same_scene_scaled_gives_the_same_image(tmp_path, unit_renders, s):
     """A 4 m room scaled to 4 mm and 40 km (and to 4 µm), for all three methods: ray offsets
     and every tolerance are relative to the scene diagonal. By powers of two every float
@@ -702,7 +703,9 @@ def test_the_same_scene_scaled_gives_the_same_image(tmp_path, unit_renders, s):
     float tolerance, and a cut decision that flips stays within the two renders' bounds.
     At 2^-20 the sphere's 20480 triangles have cross products of ~3e-16 m²: an absolute
     floor of 1e-12 on their length (ZERO_LENGTH) used to shrink their normals, and the shading
-    with them (pixels off by 0.24)."""
+    with them (pixels off by 0.24). At 1e-8 and below embree's float32 barycentrics of the
+    camera's hits went wrong (review 21b): gather points off the surface by up to 0.1 of the
+    scene."""
     base, expected = unit_renders
     path = tmp_path / "scaled.toml"
     path.write_text(scaled_scene(s))

@@ -14,6 +14,10 @@ import numpy as np
 from .scene import triangle_normals
 from .visibility import Tracer
 
+#: Largest distance, as a fraction of the hit distance t, between the point embree's
+#: barycentrics give and the point at t along the ray: float32 rounding of either is ~1e-7.
+RAY_AGREEMENT = 1e-4
+
 
 @dataclass(frozen=True)
 class GatherPoints:
@@ -63,6 +67,16 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
     u, v = hits.u[hit].astype(np.float64), hits.v[hit].astype(np.float64)
     bary = np.stack([1 - u - v, u, v], axis=1)
     position = np.einsum("ij,ijk->ik", bary, tri)  # on the triangle, in float64
+    # Embree's u, v are float32 and go wrong on triangles with edges below ~1e-8 m (review
+    # 21b: pixels off by up to 0.1 of the scene at 1e-8, everywhere at 1e-10), where its t
+    # stays right: where the two disagree, the hit is recomputed in float64.
+    along = origins[hit] + hits.t[hit, None].astype(np.float64) * directions[hit]
+    off = np.flatnonzero(np.sum((position - along) ** 2, axis=1) > (RAY_AGREEMENT * hits.t[hit]) ** 2)
+    if len(off):
+        k = hit[off]
+        u[off], v[off] = _barycentrics(origins[k], directions[k], tri[off].astype(np.float64), u[off], v[off])
+        bary[off] = np.stack([1 - u[off] - v[off], u[off], v[off]], axis=1)
+        position[off] = np.einsum("ij,ijk->ik", bary[off], tri[off])
     geo_n = triangle_normals(tri)  # as Geometry.face_normals, for the faces seen only
     shading = geo_n.copy()
     smooth = geo.face_smooth[f]
@@ -86,3 +100,28 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
         material=np.ascontiguousarray(geo.face_material[f], dtype=np.int32),
     )
     return points, direct
+
+
+def _barycentrics(origin, direction, tri, u32, v32) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) float64 of each ray's hit on its triangle (k, 3, 3), by Möller–Trumbore in
+    float64, clamped onto the triangle; ``u32``, ``v32`` (embree's) stand in where the
+    determinant is 0 (a degenerate triangle embree still hit)."""
+    # Component columns (3, k): NumPy's cross and einsum cost 3x as much on (k, 3) rows.
+    e1, e2 = (tri[:, 1] - tri[:, 0]).T, (tri[:, 2] - tri[:, 0]).T
+    d, s = direction.T, (origin - tri[:, 0]).T
+
+    def cross(a, b):
+        return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    p, q = cross(d, e2), cross(s, e1)
+    det = dot(e1, p)
+    ok = det != 0
+    inverse = 1.0 / np.where(ok, det, 1.0)
+    u = np.where(ok, dot(s, p) * inverse, u32)
+    v = np.where(ok, dot(d, q) * inverse, v32)
+    u, v = np.clip(u, 0.0, 1.0), np.clip(v, 0.0, 1.0)
+    total = np.maximum(u + v, 1.0)  # beyond the third edge: onto it, in proportion
+    return u / total, v / total

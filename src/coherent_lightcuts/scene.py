@@ -97,7 +97,7 @@ class Camera:
                 return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
         forward = vectors["look_at"] - vectors["position"]
         if direction(forward) is None:
-            return "look_at", "must differ from position"
+            return "look_at", f"must lie at least {tolerances.ZERO_LENGTH:g} m from position"
         if not np.linalg.norm(np.cross(unit(forward), unit(vectors["up"]))) >= tolerances.ZERO_LENGTH:
             return "up", "must not be zero or parallel to the viewing direction"
         return None

@@ -33,10 +33,12 @@ ZERO_LENGTH = 1e-12
 CONE_MARGIN = 1e-6
 
 #: Largest coordinate magnitude of a scene, metres (camera, vertices, point lights). Geometry
-#: is float32 (embree, the core): a 4 m scene scaled by any factor in [1e-7, 1e12] rendered the
-#: same image (measured; tests/test_extremes.py checks 2^-20 to 1e4); from ~2e12 m embree starts
-#: to miss hits (a 1e13 m triangle seen from 1e13 m away), below ~1e-8 m it reports wrong hit
-#: points, and from ~1e19 m squared distances overflow float32.
+#: is float32 (embree, the core): a 4 m scene scaled by any factor in [1e-9, 1e12] rendered the
+#: same image (measured; tests/test_extremes.py checks 1e-9 to 1e4; 1e-12 is within 1e-3, as
+#: float32 products of lengths near its smallest normal lose digits); from ~2e12 m embree starts
+#: to miss hits (a 1e13 m triangle seen from 1e13 m away), and from ~1e19 m squared distances
+#: overflow float32. (Embree's own hit points go wrong below ~1e-8 m: gather points are
+#: recomputed in float64, gather._barycentrics.)
 MAX_COORDINATE = 1e12
 
 #: A 3x3 matrix is taken as a rotation when each entry of RᵀR is within this of the identity's:
