@@ -1497,7 +1497,8 @@ def test_a_forest_is_used_only_with_the_vpls_it_was_built_over(engine, change):
         make_tile(engine, points, materials, other, forest, px, py)
 
 
+@pytest.mark.parametrize("name", ["optimal", "progress"])
 @pytest.mark.parametrize("value", ["no", 1, 0.0])
-def test_optimal_must_be_a_bool(cornell, value):
-    with pytest.raises(TypeError, match=r"optimal must be True or False"):
-        render(cornell, "coherent", width=4, height=3, workers=1, optimal=value)
+def test_flags_must_be_bools(cornell, name, value):
+    with pytest.raises(TypeError, match=rf"{name} must be True or False"):
+        render(cornell, "coherent", width=4, height=3, workers=1, **{name: value})

@@ -305,6 +305,17 @@ def test_a_projective_transform_is_an_error(tmp_path, where):
         load(tmp_path, body)
 
 
+@pytest.mark.parametrize("where", ["sensor", "shape"])
+@pytest.mark.parametrize("op", ['<scale value="0"/>', '<scale y="0"/>', '<matrix value="1 0 0  0 1 0  1 1 0"/>'])
+def test_a_singular_transform_is_an_error(tmp_path, where, op):
+    """A shape scaled to no area had vanished without a word (review 21b); TOML's scale 0 is
+    an error too."""
+    body = (_sensor(40, "x", 8, 8, op) if where == "sensor" else
+            f'<shape type="cube"><transform name="to_world">{op}</transform></shape>')
+    with pytest.raises(SceneError, match=r"<transform.*the transform is singular"):
+        load(tmp_path, body)
+
+
 def test_transform_operations_compose_in_document_order(tmp_path):
     v, _ = _placed(tmp_path, '<translate x="1"/><scale value="2"/>')  # p -> 2 (p + (1, 0, 0))
     np.testing.assert_allclose([v.min(axis=0), v.max(axis=0)], [[0, -2, -2], [4, 2, 2]], atol=1e-12)

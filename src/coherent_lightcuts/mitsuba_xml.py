@@ -584,6 +584,8 @@ def _parse_transform(el: _Element) -> np.ndarray:
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):  # (else its last row was ignored)
         raise el.error(f"a projective transform is not supported (its last row must be 0 0 0 1, got "
                        f"{' '.join(f'{x:g}' for x in m[3])})")
+    if np.linalg.det(m[:3, :3]) == 0:  # (a shape flattened to no area would vanish unsaid)
+        raise el.error("the transform is singular (a scale of 0, or a matrix of rank < 3)")
     return m
 
 

@@ -75,9 +75,10 @@ def render(scene: Scene, method: str | None = None, *, error: float | None = Non
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a Scene (from load_scene), got {type(scene).__name__} {reprlib.repr(scene)}")
-    if not (optimal is None or isinstance(optimal, (bool, np.bool_))):  # optimal="no" would be true
-        raise TypeError(f"optimal must be True or False (None: False), got {optimal!r}")
-    optimal = bool(optimal)
+    for name, flag in (("optimal", optimal), ("progress", progress)):
+        if not (flag is None or isinstance(flag, (bool, np.bool_))):  # "no" would be true
+            raise TypeError(f"{name} must be True or False (None: False), got {flag!r}")
+    optimal, progress = bool(optimal), bool(progress)
     method = method or scene.render.method
     _check_arguments(method, executor, error=error, max_cut=max_cut, block=block, min_block=min_block, seed=seed,
                      width=width, height=height, workers=workers, floor_fraction=floor_fraction,
