@@ -43,7 +43,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import color, tolerances
-from .vpl import DIRECTIONAL, KIND_NAMES, OMNI, ORIENTED, VPLSet
+from .vpl import DIRECTIONAL, KIND_NAMES, OMNI, ORIENTED, Float32Overflow, VPLSet
 
 #: The k of the k-nearest-neighbour candidate graph. Its edges are used in both
 #: directions, so a cluster has at least this many candidates. (k = 2..8 all gave mean
@@ -336,13 +336,18 @@ def _check_vpls(vpls) -> None:
     if neg.any():
         raise ValueError(f"vpls.intensity: {int(neg.sum())} VPLs have a negative channel "
                          f"(first: VPL {int(np.argmax(neg))}); intensities must be >= 0")
-    # A cluster's intensity is its VPLs' sum, stored as float32: the root's must not overflow.
+    check_summed_intensity(vpls)
+
+
+def check_summed_intensity(vpls: VPLSet) -> None:
+    """A cluster's intensity is its VPLs' sum, stored as float32: Float32Overflow where a
+    tree's root would overflow (a light may fit float32 alone, not with the others)."""
     for kind, name in KIND_NAMES.items():
         total = vpls.intensity[vpls.kind == kind].astype(np.float64).sum(axis=0)
         if np.any(total > tolerances.FLOAT32_MAX):
-            raise ValueError(f"vpls.intensity: the {name} VPLs' summed intensity reaches {total.max():.3g}, beyond "
-                             f"float32's {tolerances.FLOAT32_MAX:.4g}, which the light tree's clusters store: "
-                             f"scale the lights down (their units)")
+            raise Float32Overflow(f"vpls.intensity: the {name} VPLs' summed intensity reaches {total.max():.7g}, "
+                                  f"beyond float32's {tolerances.FLOAT32_MAX:.7g}, which the light tree's clusters "
+                                  f"store: scale the lights down (their units)")
 
 
 def _check_index(vpls: VPLSet, index) -> np.ndarray:

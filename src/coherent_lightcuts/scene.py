@@ -97,7 +97,7 @@ class Camera:
                 return name, f"must lie within ±{tolerances.MAX_COORDINATE:g} m, got {shown!r}"
         forward = vectors["look_at"] - vectors["position"]
         if direction(forward) is None:
-            return "look_at", f"must lie at least {tolerances.ZERO_LENGTH:g} m from position"
+            return "look_at", f"must differ from position by at least {tolerances.ZERO_LENGTH:g} m in some coordinate"
         if not np.linalg.norm(np.cross(unit(forward), unit(vectors["up"]))) >= tolerances.ZERO_LENGTH:
             return "up", "must not be zero or parallel to the viewing direction"
         return None
@@ -429,16 +429,18 @@ class Scene:
 
     def _light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> tuple[list, bool]:
         """(trees, reused): reused is True if an earlier call built them."""
-        from .light_tree import build_light_trees
+        from .light_tree import build_light_trees, check_summed_intensity
+        from .vpl import Float32Overflow
 
         key = self._vpl_key(seed, indirect_vpls)
 
         def build() -> list:
             vpls = self.vpls(*key)
             try:
-                return build_light_trees(vpls, seed=key[0])
-            except ValueError as e:  # the lights' VPLs no tree can hold (their summed intensity)
-                raise SceneError(f"{self.path or self.name}: {e}") from None
+                check_summed_intensity(vpls)  # (lights that fit float32 one by one, not together)
+            except Float32Overflow as e:
+                raise SceneError(f"{self.path or self.name}: {e}") from e
+            return build_light_trees(vpls, seed=key[0])
 
         return self._derived.get("trees", key, build)
 

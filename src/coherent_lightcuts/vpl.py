@@ -14,11 +14,13 @@ an environment map gives VPLs whose irradiances sum to Σ_texels L·Ω.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import color
+from . import color, tolerances
+from .errors import SceneError
 
 OMNI, ORIENTED, DIRECTIONAL = 0, 1, 2
 KIND_NAMES = {OMNI: "omni", ORIENTED: "oriented", DIRECTIONAL: "directional"}
@@ -66,9 +68,12 @@ class VPLSet:
         n = len(position)
         kind = np.broadcast_to(np.asarray(kind, dtype=np.uint8), (n,))
         normal = np.zeros((n, 3), np.float32) if normal is None else normal
+        wide = np.asarray(intensity, dtype=np.float64)
+        if np.any(wide > tolerances.FLOAT32_MAX):  # (the cast would make it inf)
+            raise Float32Overflow(f"a VPL intensity of {wide.max():.7g} is beyond float32's {tolerances.FLOAT32_MAX:.7g}")
         return cls(np.ascontiguousarray(kind), np.ascontiguousarray(position),
                    np.ascontiguousarray(normal, dtype=np.float32).reshape(n, 3),
-                   np.ascontiguousarray(intensity, dtype=np.float32).reshape(n, 3), indirect)
+                   np.ascontiguousarray(wide, dtype=np.float32).reshape(n, 3), indirect)
 
     @classmethod
     def concatenate(cls, sets: list[VPLSet]) -> VPLSet:
@@ -115,13 +120,15 @@ def generate_vpls(scene, seed: int = 0, indirect_vpls: int = 0, max_bounces: int
     if scene.point_lights:
         sets.append(VPLSet.make(OMNI, [p.position for p in scene.point_lights],
                                 intensity=[p.intensity for p in scene.point_lights]))
-    for light, stream in zip(scene.area_lights, streams[2:]):
-        sets.append(area_light_vpls(light.triangles, light.radiance, light.vpls, np.random.default_rng(stream)))
+    for i, (light, stream) in enumerate(zip(scene.area_lights, streams[2:])):
+        with _named(scene, f"area light {i} (radiance {light.radiance.tolist()} W m^-2 sr^-1, {light.vpls} VPLs)"):
+            sets.append(area_light_vpls(light.triangles, light.radiance, light.vpls, np.random.default_rng(stream)))
     if scene.directional_lights:
         sets.append(VPLSet.make(DIRECTIONAL, [d.direction for d in scene.directional_lights],
                                 intensity=[d.irradiance for d in scene.directional_lights]))
     for env in scene.envmaps:
-        sets.append(envmap_vpls(env, env.vpls))
+        with _named(scene, f"environment map {env.name!r} ({env.vpls} VPLs)"):
+            sets.append(envmap_vpls(env, env.vpls))
     direct = VPLSet.concatenate(sets)
     if indirect_vpls <= 0:
         return direct
@@ -129,6 +136,19 @@ def generate_vpls(scene, seed: int = 0, indirect_vpls: int = 0, max_bounces: int
 
     extra = trace_indirect(scene, direct, indirect_vpls, np.random.default_rng(streams[0]), max_bounces)
     return VPLSet.concatenate([direct, extra])
+
+
+class Float32Overflow(ValueError):
+    """A VPL's intensity, or a light tree cluster's summed intensity, is beyond float32."""
+
+
+@contextmanager
+def _named(scene, light: str):
+    """A light's VPL intensity beyond float32 as a SceneError naming the scene and the light."""
+    try:
+        yield
+    except Float32Overflow as e:
+        raise SceneError(f"{scene.path or scene.name}: {light}: {e}: lower its radiance or give it more VPLs") from e
 
 
 def area_light_vpls(triangles: np.ndarray, radiance: np.ndarray, count: int, rng: np.random.Generator) -> VPLSet:
