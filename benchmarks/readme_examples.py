@@ -32,6 +32,7 @@ import numpy as np
 
 from coherent_lightcuts import color, load_scene, render
 from coherent_lightcuts.gather import camera_hits
+from coherent_lightcuts.verify import ROUNDING
 
 RESULTS = Path(__file__).parent / "results"
 FULL = {"cornell": (640, 480), "verify_scene": "conference-diffuse", "verify_size": (320, 240), "verify": 512}
@@ -91,7 +92,7 @@ def verify(name: str, size: tuple[int, int], pixels: int) -> dict:
             "report": {k: report[k] for k in keys},
             "report_share_of_render": report["time_s"] / result.stats["time_total_s"],
             "image": {"pixels": int(e.size), "mean": float(e.mean()), "p99": float(np.percentile(e, 99)),
-                      "over_error": float(np.mean(e > 0.02))}}
+                      "over_error": float(np.mean(e > 0.02 + ROUNDING))}}
 
 
 def _pct(x) -> str:

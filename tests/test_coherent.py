@@ -207,6 +207,20 @@ def test_pixels_the_cap_stops_are_about_as_accurate_as_lightcuts(tmp_path, seed)
     assert p99["coherent"] <= 1.6 * p99["lightcuts"]
 
 
+def test_pixels_the_cap_stops_report_their_own_bounds(tmp_path):
+    """Points max_cut stops after their blocks (most of them here) report their own bounds in
+    both maps, as Lightcuts' do, not their block's (review 21b: 876 pixels counted as stopped
+    above their threshold against Lightcuts' 873 on the same cuts): the oracle checks that no
+    capped cut reads a cluster from its block and that their maps are the per-point twins'."""
+    from oracle import Pipeline, check_cuts
+
+    pipe = Pipeline.of(_near_lights_scene(tmp_path, 0), width=32, height=24, error=0.001, max_cut=100)
+    for block in (16, 8):
+        cuts = pipe.coherent(block)
+        assert np.mean(cuts.per_point["cut_size"] >= 100) > 0.5
+        check_cuts(pipe, cuts)
+
+
 def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
     path = tmp_path / "plane.toml"
     path.write_text("""

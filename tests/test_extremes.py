@@ -348,6 +348,22 @@ def test_lights_whose_summed_intensity_exceeds_float32_are_refused_by_the_cut_me
                      + point((-1, 1, 1), 1.7e38)), "lightcuts", workers=1)  # 3.4e38: within float32
 
 
+@pytest.mark.parametrize("light, culprit", [
+    (area([[-2, -2, 2], [-2, 2, 2], [2, 2, 2], [2, -2, 2]], radiance=3e38, vpls=4),
+     r"area light 0 \(radiance \[3e\+38, 3e\+38, 3e\+38\] W m\^-2 sr\^-1, 4 VPLs\)"),
+])
+def test_a_light_whose_vpls_exceed_float32_one_by_one_is_named(tmp_path, light, culprit):
+    """Radiance 3e38 over 16 m² in 4 VPLs: each I = L·A/N = 1.2e39 (review 21c: NumPy's cast
+    warning, then 'vpls.intensity: 4 rows are not finite' from the cut methods and a tile's
+    error from brute force). Every method names the scene, the light and what to change."""
+    scene = load_toml(tmp_path, camera(width=8, height=6) + FLOOR + light)
+    for method in ["brute", *CUT_METHODS]:
+        with pytest.raises(SceneError, match=rf"{culprit}: a VPL intensity of 1.2e\+39 is beyond float32's "
+                                             rf"3.402823e\+38: lower its radiance or give it more VPLs") as info:
+            render(scene, method, workers=1)
+        assert str(scene.path) in str(info.value)
+
+
 @pytest.mark.parametrize("method", CUT_METHODS)
 @pytest.mark.parametrize("why", ["occluded", "facing away", "zero intensity"])
 def test_a_scene_whose_pixels_are_all_black(tmp_path, method, why):
@@ -514,7 +530,7 @@ def test_a_camera_must_look_away_from_its_position(cornell, offset, usable):
     """The readers' rule for a direction (shapes.direction) holds for the viewing direction."""
     camera = dataclasses.replace(cornell.camera, position=np.zeros(3), look_at=np.array([0.0, 0.0, offset]))
     problem = camera.problem()
-    assert problem is None if usable else problem == ("look_at", "must lie at least 1e-12 m from position")
+    assert problem is None if usable else problem == ("look_at", "must differ from position by at least 1e-12 m in some coordinate")
 
 
 #: Cameras at the edges of the rules: (field, its value, the error's words or None: usable).

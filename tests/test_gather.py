@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import render
-from coherent_lightcuts.gather import camera_hits
+from coherent_lightcuts.gather import _barycentrics, camera_hits
 from coherent_lightcuts.visibility import Tracer
 from scene_text import load_toml
 
@@ -199,3 +199,60 @@ def test_a_pixel_that_sees_an_emitter_shows_its_radiance_on_its_front_side_only(
     np.testing.assert_array_equal(image[back], 0.0)
     floor = ~(inside(-1.6, -0.4) | inside(0.4, 1.6)) & (np.abs(y) > 0.6)
     assert image[floor].min() > 0  # the floor is lit by both
+
+
+# ----------------------------------------------------------------------------- hits in float64
+@pytest.mark.parametrize("scale", [1.0, 1e-10, 1e10])
+def test_the_float64_hit_is_the_point_aimed_at(scale):
+    """Rays aimed at known barycentric points of random triangles, from either side: the
+    recomputed (u, v) are those points (review 21b: embree's float32 u, v went wrong on
+    triangles of 1e-8 m); points beyond an edge land on it, and a triangle of no area (a
+    zero determinant) keeps the u, v given."""
+    rng = np.random.default_rng(3)
+    k = 200
+    tri = rng.normal(size=(k, 3, 3)) * scale
+    w = rng.dirichlet([1, 1, 1], size=k)
+    target = np.einsum("ij,ijk->ik", w, tri)
+    origin = target + rng.normal(size=(k, 3)) * 3 * scale
+    direction = (target - origin) / np.linalg.norm(target - origin, axis=1, keepdims=True)
+    u, v = _barycentrics(origin, direction, tri, np.zeros(k, np.float32), np.zeros(k, np.float32))
+    np.testing.assert_allclose(np.c_[u, v], w[:, 1:], atol=1e-9)
+    # Aimed beyond the edge from vertex 1 to vertex 2 (u + v = 1.2 on its plane): onto that edge.
+    outside = np.einsum("ij,ijk->ik", np.c_[-0.2 * np.ones(k), 0.6 * np.ones(k), 0.6 * np.ones(k)], tri)
+    d = (outside - origin) / np.linalg.norm(outside - origin, axis=1, keepdims=True)
+    u, v = _barycentrics(origin, d, tri, np.zeros(k, np.float32), np.zeros(k, np.float32))
+    np.testing.assert_allclose(np.c_[u, v], 0.5, atol=1e-9)
+    flat = np.repeat(tri[:1, :1], 3, axis=1)  # three equal vertices
+    assert _barycentrics(origin[:1], direction[:1], flat, np.float32([0.25]), np.float32([0.5])) == (0.25, 0.5)
+
+
+def test_gather_points_of_a_tiny_scene_lie_on_its_surface(tmp_path):
+    """A floor at z = 0 of a scene 4e-10 m across, seen obliquely: every gather point is on the
+    floor where its pixel's ray meets it (embree's own barycentrics put them off it by up to
+    a tenth of the scene at 1e-10: review 21b)."""
+    s = 1e-10
+    scene = load_toml(tmp_path, f"""
+[camera]
+position = [0.0, {-3 * s}, {2 * s}]
+look_at = [0.0, 0.0, 0.0]
+up = [0.0, 0.0, 1.0]
+fov_deg = 40
+width = 16
+height = 12
+[materials.white]
+diffuse = 0.5
+[[meshes]]
+shape = "quad"
+corners = [[{-2 * s}, {-2 * s}, 0.0], [{2 * s}, {-2 * s}, 0.0], [{2 * s}, {2 * s}, 0.0], [{-2 * s}, {2 * s}, 0.0]]
+material = "white"
+[[lights]]
+type = "point"
+position = [0.0, 0.0, {s}]
+intensity = 1e-20
+""")
+    points, _ = camera_hits(scene, Tracer(scene.geometry.vertices, scene.geometry.faces))
+    origin, direction = scene.camera.rays()
+    o, d = origin[points.pixel], direction[points.pixel]
+    expected = o - (o[:, 2] / d[:, 2])[:, None] * d  # the ray meets z = 0
+    assert len(points) > 100
+    np.testing.assert_allclose(points.position, expected, rtol=0, atol=1e-6 * s)

@@ -306,7 +306,8 @@ def test_a_projective_transform_is_an_error(tmp_path, where):
 
 
 @pytest.mark.parametrize("where", ["sensor", "shape"])
-@pytest.mark.parametrize("op", ['<scale value="0"/>', '<scale y="0"/>', '<matrix value="1 0 0  0 1 0  1 1 0"/>'])
+@pytest.mark.parametrize("op", ['<scale value="0"/>', '<scale y="0"/>', '<matrix value="1 0 0  0 1 0  1 1 0"/>',
+                                '<matrix value="0.1 0.2 0.3  0.4 0.5 0.6  0.7 0.8 0.9"/>', '<scale z="1e-17"/>'])
 def test_a_singular_transform_is_an_error(tmp_path, where, op):
     """A shape scaled to no area had vanished without a word (review 21b); TOML's scale 0 is
     an error too."""
@@ -314,6 +315,11 @@ def test_a_singular_transform_is_an_error(tmp_path, where, op):
             f'<shape type="cube"><transform name="to_world">{op}</transform></shape>')
     with pytest.raises(SceneError, match=r"<transform.*the transform is singular"):
         load(tmp_path, body)
+
+
+def test_a_tiny_uniform_scale_is_not_singular(tmp_path):
+    v, _ = _placed(tmp_path, '<scale value="1e-6"/>')
+    np.testing.assert_allclose([v.min(axis=0), v.max(axis=0)], [[-1e-6] * 3, [1e-6] * 3], rtol=1e-6)
 
 
 def test_transform_operations_compose_in_document_order(tmp_path):

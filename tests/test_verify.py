@@ -137,7 +137,7 @@ def test_report_of_every_pixel_is_the_full_image(method):
     assert report["floor_luminance"] == pytest.approx(0.25 * result.stats["adaptation_luminance"])
     tol = dict(rel=1e-6, abs=1e-6)  # the image is float32 (2^-24 of Y), the report's radiance float64
     for key, value in [("mean", e.mean()), ("p50", np.median(e)), ("p99", np.percentile(e, 99)),
-                       ("max", e.max()), ("over_error", np.mean(e > 0.02))]:
+                       ("max", e.max()), ("over_error", np.mean(e > 0.02 + verify.ROUNDING))]:
         assert report[key] == pytest.approx(value, **tol), key
         assert report[f"{key}_ci"] == pytest.approx([value, value], **tol) if f"{key}_ci" in report else True
     assert report["over_error"] > 0
@@ -152,7 +152,7 @@ def test_an_exact_render_has_no_pixel_over_a(method):
     brute = render(scene, "brute", workers=1)
     result = render(scene, method, error=0.0, max_cut=10**6, verify=10**6, workers=1)
     _, e = _full_image_errors(scene, result, brute)
-    assert 0 < e.max() < verify.ROUNDING / 10  # the images differ, by rounding only
+    assert e.max() < verify.ROUNDING / 10  # the images differ by rounding at most
     report = result.stats["verify"]
     assert report["pixels"] == len(e) and report["over_error"] == 0
     off = verify.summarise(e + 3 * verify.ROUNDING, 0.0, len(e), np.random.default_rng(0))

@@ -15,7 +15,8 @@ from .scene import triangle_normals
 from .visibility import Tracer
 
 #: Largest distance, as a fraction of the hit distance t, between the point embree's
-#: barycentrics give and the point at t along the ray: float32 rounding of either is ~1e-7.
+#: barycentrics give and the point at t along the ray: float32 rounding of either is ~1e-7
+#: (at grazing angles t's error grows, and most such hits are recomputed: by rounding only).
 RAY_AGREEMENT = 1e-4
 
 

@@ -78,6 +78,10 @@ ENVMAP_VPLS = 4000
 _OBJECT_TAGS = {"scene", "sensor", "film", "sampler", "integrator", "rfilter", "shape", "bsdf", "emitter",
                 "texture", "medium", "phase", "volume"}
 _VALUE_TAGS = {"float", "integer", "boolean", "string", "point", "vector", "rgb", "spectrum"}
+#: A transform whose smallest singular value is below this fraction of its largest is singular
+#: up to the rounding of its entries (a rank-2 matrix written in decimals has ~1e-17).
+SINGULAR = 1e-12
+
 _TRANSFORM_OPS = {"translate", "rotate", "scale", "lookat", "matrix"}
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
@@ -584,8 +588,10 @@ def _parse_transform(el: _Element) -> np.ndarray:
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):  # (else its last row was ignored)
         raise el.error(f"a projective transform is not supported (its last row must be 0 0 0 1, got "
                        f"{' '.join(f'{x:g}' for x in m[3])})")
-    if np.linalg.det(m[:3, :3]) == 0:  # (a shape flattened to no area would vanish unsaid)
-        raise el.error("the transform is singular (a scale of 0, or a matrix of rank < 3)")
+    sv = np.linalg.svd(m[:3, :3], compute_uv=False)  # (a shape flattened to no area would vanish unsaid)
+    if not sv[2] > SINGULAR * sv[0]:
+        raise el.error(f"the transform is singular (a scale of 0, or a matrix of rank < 3: singular values "
+                       f"{' '.join(f'{x:.3g}' for x in sv)})")
     return m
 
 
