@@ -94,6 +94,20 @@ def test_indirect_light_in_a_closed_room_sums_the_geometric_series(tmp_path, kin
         assert np.max(np.abs(wrong / expected - 1)) > 10 * sigma
 
 
+def test_each_indirect_vpl_carries_its_paths_share_of_the_flux_exactly(tmp_path):
+    """The normalisation by the paths started, exactly: with one bounce in the closed room
+    every path deposits one VPL at its first hit, so ``count`` VPLs come from exactly
+    ``count`` paths, each with the light's whole flux Φ (one light: p = 1), and every VPL's
+    intensity is ρΦ/(π·count) to float32 rounding. A count of paths off by one is off by
+    1/count (0.3% here), which the statistical tests above cannot see."""
+    light, flux = LIGHTS["omni"]
+    scene = load_toml(tmp_path, ROOM + light)
+    count = 300
+    vpls = indirect_vpls(scene, scene.vpls(seed=0), count, np.random.default_rng(7), max_bounces=1)
+    expected = RHO * flux / (np.pi * count)
+    np.testing.assert_allclose(vpls.intensity, np.broadcast_to(expected, (count, 3)), rtol=1e-6)
+
+
 def test_a_scene_that_deposits_no_indirect_vpls_is_named_with_the_count(tmp_path):
     scene = load_toml(tmp_path, ROOM.replace(f"diffuse = {RHO.tolist()}", "diffuse = 0") + LIGHTS["omni"][0])
     with pytest.raises(ValueError, match=rf"^{re.escape(str(scene.path))}: indirect_vpls = 4: particle tracing "
@@ -128,6 +142,24 @@ def test_cosine_emitters_of_particles_reach_the_floor_by_the_form_factor(tmp_pat
                             for dx in (HALF - x, HALF + x) for dy in (HALF - y, HALF + y))
     flux = np.pi * direct.intensity[:, 0].astype(np.float64).sum()
     _check_first_bounce(scene, direct, received, flux)
+
+
+def test_cosine_emitted_particles_spread_evenly_about_the_emitters_normal(tmp_path):
+    """A tiny area light facing the centre of the floor, the set-up symmetric about both
+    axes: the deposits' centroid lies under the light (a cosine-distributed direction is as
+    likely as its mirror image about the normal). The totals above cannot see the azimuth:
+    particles sent into half of the azimuths put the centroid ~0.4 m to one side."""
+    light = ('[[lights]]\ntype = "area"\nshape = "quad"\n'
+             f'corners = [[-0.01, -0.01, {HEIGHT}], [-0.01, 0.01, {HEIGHT}], [0.01, 0.01, {HEIGHT}], '
+             f'[0.01, -0.01, {HEIGHT}]]\nradiance = 4.0\nvpls = 4\n')
+    scene = load_toml(tmp_path, FLOOR + light)
+    count = 20000
+    vpls = indirect_vpls(scene, scene.vpls(seed=0), count, np.random.default_rng(11))
+    np.testing.assert_allclose(vpls.position[:, 2], 0.0, atol=1e-6)  # one bounce each: all on the floor
+    xy = vpls.position[:, :2].astype(np.float64)
+    # Standard error of the centroid: the deposits' spread (~0.5 m) / √count ≈ 0.004 m.
+    assert np.all(np.abs(xy.mean(axis=0)) < 0.02), xy.mean(axis=0)
+    assert np.all(np.abs(np.median(xy, axis=0)) < 0.02), np.median(xy, axis=0)
 
 
 def test_directional_emitters_of_particles_reach_the_floor_by_its_projected_area(tmp_path):
