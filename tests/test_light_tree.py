@@ -185,6 +185,57 @@ def _contains(axis, theta, a, t, samples=64):
     return np.all(rim @ axis >= np.cos(theta) - 1e-9)
 
 
+@pytest.mark.parametrize("build", [build_tree, exact_greedy_tree])
+def test_the_size_metric_weighs_the_cone_by_the_square_of_one_minus_its_cosine(build):
+    """Three oriented VPLs of unit luminance, c = 1: B at A's place with its normal turned by
+    φ = 2 arccos 0.9 (the merged cone's half-angle φ/2, so 1 − cos β = 0.1), C 0.2 m from A
+    with A's normal. By I·(α² + c²(1 − cos β)²) merging A with B costs 2·0.01 and A with C
+    2·0.04, so A and B merge first; a cone term of (1 − cos β) (2·0.1) would merge A with C."""
+    phi = 2 * np.arccos(0.9)
+    normal = [[0, 0, 1], [np.sin(phi), 0, np.cos(phi)], [0, 0, 1]]
+    vpls = VPLSet.make(ORIENTED, [[0, 0, 0], [0, 0, 0], [0.2, 0, 0]], normal, np.ones((3, 3)))
+    tree = build(vpls, np.arange(3), c=1.0)
+    first = [int(child) for child in (tree.left[tree.root], tree.right[tree.root]) if tree.left[child] >= 0]
+    assert len(first) == 1
+    assert sorted(tree.rep[leaves_below(tree, first[0])].tolist()) == [0, 1]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_stored_cones_hold_every_normal_below_in_exact_arithmetic(seed):
+    """The cone a node stores (float32 axis, cos rounded down) holds the stored normal of
+    every VPL below it, in exact arithmetic: no slack (test_invariants allows 1e-6 in cos,
+    more than the float32 roundings at stake). The widening by tolerances.CONE_MARGIN is what
+    covers the axis's rounding to float32; without it some normal lies ~2e-8 rad outside its
+    cone and the cone bound can fall below the light it bounds. (Leaves are never bounded.)"""
+    rng = np.random.default_rng(seed)
+    n = 3000
+    nrm = rng.normal(size=(n, 3))
+    nrm[:, 2] = 3 * np.abs(nrm[:, 2])  # mostly up: narrow cones, where the rounding matters most
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    vpls = VPLSet.make(ORIENTED, rng.uniform(-1, 1, (n, 3)), nrm, rng.uniform(0.1, 1, (n, 3)))
+    tree = build_tree(vpls, np.arange(n), seed=seed)
+    inner = np.flatnonzero(tree.left >= 0)
+    parent = np.full(len(tree.left), -1)
+    parent[tree.left[inner]] = inner
+    parent[tree.right[inner]] = inner
+    leaves = np.flatnonzero(tree.left < 0)
+    normal = vpls.normal[tree.rep[leaves]].astype(np.float64)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    node, pairs = parent[leaves], 0
+    while np.any(node >= 0):  # each leaf's normal against every ancestor's cone
+        up = node >= 0
+        axis = tree.cone_axis[node[up]].astype(np.float64)
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        angle = np.arctan2(np.linalg.norm(np.cross(axis, normal[up]), axis=1),
+                           np.einsum("ij,ij->i", axis, normal[up]))
+        cone_cos = tree.cone_cos[node[up]].astype(np.float64)
+        outside = (cone_cos > -1) & (angle > np.arccos(cone_cos))
+        assert not outside.any(), (np.max(angle - np.arccos(cone_cos)), node[up][outside][:5])
+        pairs += int(up.sum())
+        node[up] = parent[node[up]]
+    assert pairs > 10 * n  # every leaf against ~its depth of ancestors
+
+
 @pytest.mark.parametrize("case", [
     ((0, 0, 1), 0.0, (0, 0, -1), 0.0),                 # antiparallel leaves: half-angle π/2
     ((0, 0, 1), 0.3, (0, 0, -1), 0.2),                 # antiparallel cones
