@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import load_scene, render
-from oracle import Pipeline, check_cuts, final_cuts, shadow_rays_per_point
+from oracle import Pipeline, check_cuts, final_cuts, refined_sets, shadow_rays_per_point, tree_arrays
 
 SCENE = """
 [camera]
@@ -97,6 +97,40 @@ def test_lightcuts_statistics_are_the_counts_of_its_cuts(scene, pipe):
     refinements = int(np.sum(cuts.per_point["cut_size"] - len(pipe.trees)))
     assert result.stats["bound_evals"] == refinements + len(cuts.counters["remaining"]["point"])
     assert refinements > 10 * len(pipe.points)  # the cuts did refine
+
+
+#: Point lights in pairs just above and below the floor, far from the box: a pair's cluster
+#: merges first, and below the floor its light reaches no floor point (M = 0 behind it).
+UNSEEN = SCENE + "".join(f"""
+[[lights]]
+type = "point"
+position = [{x}, {y}, {z}]
+intensity = 0.3
+""" for x, y in ((-1.5, 1.2), (1.2, 1.5), (-1.8, -1.0)) for z in (0.3, -0.3))
+
+
+@pytest.mark.parametrize("method", ["lightcuts", "coherent"])
+def test_no_shadow_ray_is_traced_for_a_child_whose_estimate_is_zero(tmp_path, method):
+    """Refining a pair's cluster leaves, at most floor points, a child below the floor whose
+    M·G·I is 0: it needs no shadow ray, and ``shadow_rays`` is still the count from the cuts,
+    exactly (SCENE has no such child: every light reaches every point it could refine for)."""
+    path = tmp_path / "scene.toml"
+    path.write_text(UNSEEN)
+    scene = load_scene(path)
+    pipe = Pipeline.of(scene)
+    if method == "lightcuts":
+        result, cuts = render(scene, method, workers=1), pipe.lightcuts()
+    else:
+        result, cuts = render(scene, method, block=8, min_block=4, workers=1), pipe.coherent(8, min_block=4)
+    assert result.image.tobytes() == pipe.image(cuts.radiance).tobytes()
+    assert result.stats["shadow_rays"] == int(shadow_rays_per_point(pipe, cuts).sum())
+    # The teeth: refined clusters whose other child (not sharing the representative) is unseen.
+    arrays, refined = tree_arrays(pipe), refined_sets(pipe, cuts)
+    point, node = np.nonzero(refined)
+    left, right = arrays["left"][node], arrays["right"][node]
+    other = np.where(arrays["rep"][left] == arrays["rep"][node], right, left)
+    unseen = (pipe.mg[point, arrays["rep"][other]] * arrays["intensity"][other]).max(axis=1) <= 0
+    assert unseen.sum() > len(pipe.points)
 
 
 @pytest.mark.parametrize("block, min_block", [(4, 2), (8, 4), (16, 4)])  # (4, 4): blocks that never split
