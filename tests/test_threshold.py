@@ -123,6 +123,21 @@ def test_the_adaptation_luminance_is_the_log_average_of_brute_force(scene):
     assert render(scene, "lightcuts", workers=1, **SIZE).stats["adaptation_luminance"] == sparse
 
 
+def test_the_pre_pass_scales_its_sample_of_vpls_to_all_of_them(scene):
+    """The pre-pass sums ``samples`` of the N VPLs, scaled by N/samples, an unbiased estimate
+    of each point's radiance: with 48 of this scene's 201 VPLs, its log-average is that of
+    brute force within the sampling noise, over every seed (the default 256 samples take every
+    VPL of this scene, so the test above cannot see the scale; without it L_a is 48/201 of it)."""
+    points, materials, vpls, tracer, offset, _ = _prepass(scene)
+    y = Pipeline.of(scene, **SIZE).brute @ color.luminance_weights().astype(np.float64)
+    exact = float(np.exp(np.mean(np.log(y[y > 0]))))
+    assert len(vpls) == 201
+    ratio = np.array([estimate_adaptation_luminance(points, materials, vpls, tracer, offset, seed, stride=1,
+                                                    samples=48) / exact for seed in range(8)])
+    assert np.all((ratio > 0.5) & (ratio < 2)), ratio
+    assert 0.8 < np.exp(np.mean(np.log(ratio))) < 1.25, ratio
+
+
 def test_the_pre_pass_stops_growing_with_the_image(scene, monkeypatch):
     """One point in ``stride``, but at most ``max_points``: the pre-pass traces at most
     max_points x samples rays, whatever the image's size."""
