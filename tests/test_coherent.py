@@ -221,6 +221,54 @@ def test_pixels_the_cap_stops_report_their_own_bounds(tmp_path):
         check_cuts(pipe, cuts)
 
 
+#: A glossy floor seen at grazing angles (n·v from 0.06 at the top row to 0.26 at the bottom)
+#: and two point lights beyond it: one in the mirror direction of the top rows (intensity 1),
+#: the other 23° above it (3, so most likely the representative).
+GRAZING = """
+[camera]
+position = [0, -3, 0.5]
+look_at = [0, 0, 0]
+up = [0, 0, 1]
+fov_deg = 12
+width = 32
+height = 32
+[materials.gloss]
+diffuse = 0.05
+specular = 0.8
+exponent = 60
+[[meshes]]
+shape = "quad"
+corners = [[-10, -10, 0], [10, -10, 0], [10, 10, 0], [-10, 10, 0]]
+material = "gloss"
+[[lights]]
+type = "point"
+position = [0, 8.3, 0.18]
+intensity = 1
+[[lights]]
+type = "point"
+position = [0, 7.95, 1.34]
+intensity = 3
+"""
+
+
+def test_a_blocks_glossy_bound_holds_at_its_most_grazing_view(tmp_path):
+    """At a huge error the one 32×32 block stops at the root (its only cluster) and every
+    point keeps it under the block's bound U_B, which its error_bound map then reads
+    (max(L̂, U_B − L̂)). The oracle checks that against U* = I·max_j M_j·G_j, brute force per
+    VPL: U_B must bound the glossy lobe's 1/(4 n·v) at the block's smallest n·v, not at some
+    other point's (4× smaller here, where the light in the mirror direction dominates U*)."""
+    from oracle import Pipeline, check_cuts
+
+    path = tmp_path / "grazing.toml"
+    path.write_text(GRAZING)
+    pipe = Pipeline.of(load_scene(path), error=1e6)
+    nv = np.einsum("ij,ij->i", pipe.points.normal.astype(np.float64), pipe.points.wo)
+    assert len(pipe.points) == 32 * 32 and nv.max() > 4 * nv.min()
+    cuts = pipe.coherent(32)
+    assert np.all(cuts.per_point["cut_size"] == 1)  # the root, read from the block
+    check_cuts(pipe, cuts)
+
+
 def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
     path = tmp_path / "plane.toml"
     path.write_text("""
