@@ -216,6 +216,14 @@ Vec3 CoherentTile::block_upper(Block& b, int32_t node) {
     return cluster_upper(m, g, d.intensity);
 }
 
+Vec3 CoherentTile::block_upper_of(const std::vector<uint32_t>& points, int32_t node) {
+    Block b;
+    b.x0 = b.y0 = 0, b.side = 1;  // (read by the coherence test's sample only)
+    b.pts = points;
+    init_geometry(b);
+    return block_upper(b, node);
+}
+
 // block_upper() of clusters a and c, the same floats: their box-cosine bounds four at a time
 // for a diffuse block (a glossy one's material bound has more boxes, and its own path).
 void CoherentTile::block_uppers(Block& b, int32_t a, int32_t c, Vec3 out[2]) {

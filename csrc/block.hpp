@@ -120,6 +120,10 @@ public:
 
     static constexpr std::size_t kMaxDeferred = 8;
 
+    // U_B (RGB) of global node `node` over a block of the tile's points `points`, with a cube
+    // map where the tile builds them (tests: the bound against each point's truth).
+    Vec3 block_upper_of(const std::vector<uint32_t>& points, int32_t node);
+
     struct Entry {               // a cluster on a block's cut that may still be refined
         float error;             // E (luminance), the heap key
         int32_t node;            // global node id (see Forest)

@@ -794,6 +794,26 @@ public:
         return out;
     }
 
+    // CoherentTile::block_upper_of (tests): U_B (3,) float32 of global node `node` over a block
+    // of the tile's points `points` (distinct, at least one).
+    py::array_t<float> block_upper(const std::vector<int64_t>& points, int64_t node) {
+        const Use use(*this);
+        if (points.empty()) throw std::invalid_argument("points: a block needs at least one point");
+        std::vector<uint32_t> pts;
+        for (int64_t p : points) {
+            if (p < 0 || p >= n_) throw std::invalid_argument("point " + std::to_string(p) + " out of range");
+            pts.push_back(static_cast<uint32_t>(p));
+        }
+        std::vector<uint32_t> sorted = pts;
+        std::sort(sorted.begin(), sorted.end());
+        if (std::adjacent_find(sorted.begin(), sorted.end()) != sorted.end())
+            throw std::invalid_argument("points: each at most once");
+        if (node < 0 || static_cast<std::size_t>(node) >= engine_->cuts().forest().size())
+            throw std::invalid_argument("node " + std::to_string(node) + " out of range");
+        const Vec3 u = engine_->block_upper_of(pts, static_cast<int32_t>(node));
+        return to_numpy(std::vector<float>{u.x, u.y, u.z}, {3});
+    }
+
 private:
     // Results exist once the waves have run: begun, and no point active.
     void finished(const char* name) const {
@@ -1085,7 +1105,8 @@ a tile takes it only with those VPLs: the same arrays (not changed since), or eq
     bind_tile<LightcutsTile>(mod, "LightcutsTile", tile_doc)
         .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
     bind_tile<CoherentTile>(mod, "CoherentTile", tile_doc)
-        .def("built_before_split", &PyTile<CoherentTile>::built_before_split);
+        .def("built_before_split", &PyTile<CoherentTile>::built_before_split)
+        .def("_block_upper", &PyTile<CoherentTile>::block_upper, py::arg("points"), py::arg("node"));
     mod.def("lightcuts_tile", &make_lightcuts_tile, py::arg("points"), py::arg("materials"), py::arg("vpls"),
             py::arg("trees"), py::arg("error"), py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"),
             py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),

@@ -17,8 +17,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from coherent_lightcuts import bounds, color, data, load_scene, render, tolerances
-from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts
+from coherent_lightcuts import _core, bounds, color, data, load_scene, render, tolerances
+from coherent_lightcuts.cuts import CutSettings, _core_settings, coherent_lightcuts
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.reference import brute_force, unoccluded_contributions
@@ -267,6 +267,72 @@ def test_a_blocks_glossy_bound_holds_at_its_most_grazing_view(tmp_path):
     cuts = pipe.coherent(32)
     assert np.all(cuts.per_point["cut_size"] == 1)  # the root, read from the block
     check_cuts(pipe, cuts)
+
+
+def _halves_scene(tmp_path, seed: int = 5):
+    """A glossy floor of two halves, Blinn exponents 2 and 1000, seen at grazing angles (as
+    GRAZING), under 16 point lights scattered over the far half-space."""
+    rng = np.random.default_rng(seed)
+    text = GRAZING.split("[materials.gloss]")[0] + """
+[materials.broad]
+diffuse = 0.05
+specular = 0.8
+exponent = 2
+[materials.sharp]
+diffuse = 0.05
+specular = 0.8
+exponent = 1000
+[[meshes]]
+shape = "quad"
+corners = [[-10, -10, 0], [0, -10, 0], [0, 10, 0], [-10, 10, 0]]
+material = "broad"
+[[meshes]]
+shape = "quad"
+corners = [[0, -10, 0], [10, -10, 0], [10, 10, 0], [0, 10, 0]]
+material = "sharp"
+"""
+    for p in rng.uniform([-4, 1, 0.2], [4, 9, 6], size=(16, 3)):
+        text += f'[[lights]]\ntype = "point"\nposition = {p.tolist()}\nintensity = {rng.uniform(0.2, 2):.3f}\n'
+    path = tmp_path / "halves.toml"
+    path.write_text(text)
+    return load_scene(path)
+
+
+@pytest.mark.parametrize("cubemaps", [False, True])
+def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, cubemaps):
+    """U_B of every cluster, over the blocks of 4×4, 8×8 and 32×32 pixels of a glossy floor of
+    two Blinn exponents (2 and 1000), with and without cube maps, at or above
+    max_p Σ_{j∈C} M_j·G_j·I_j over the block's points: brute force per VPL. (Review 21a:
+    mutants that bounded the top exponent's lobe only, or scaled the cube map's cells by 1/8
+    for 1/4, passed every test, as the maps read max(L̂, U_B − L̂), which the estimate often
+    decides.)"""
+    from oracle import Pipeline
+
+    pipe = Pipeline.of(_halves_scene(tmp_path))
+    col, row = pipe.pixel_xy()
+    assert len(np.unique(pipe.points.material)) == 2  # both halves seen
+    tile = _core.coherent_tile(pipe.points.as_core(), col.astype(np.int32), row.astype(np.int32), pipe.materials,
+                               pipe.vpls.as_core(), [t.as_core() for t in pipe.trees], block=32, min_points=10,
+                               cubemaps=cubemaps, **_core_settings(pipe.settings()))
+    order, lo, hi = pipe.leaf_ranges
+    inner = np.flatnonzero(hi - lo > 1)
+    per_vpl = pipe.mg.astype(np.float64) * pipe.vpls.intensity.astype(np.float64)[None]  # (n, k, 3)
+    below = np.stack([per_vpl[:, order[lo[g]:hi[g]]].sum(axis=1) for g in inner], axis=1)  # (n, nodes, 3)
+    glossy_lobes = 0
+    for side in (4, 8, 32):
+        for key in np.unique((row // side) * 1000 + col // side):
+            pts = np.flatnonzero((row // side) * 1000 + col // side == key)
+            if len(pts) < 2:
+                continue
+            exponents = np.unique(pipe.materials["exponent"][pipe.points.material[pts]])
+            truth = below[pts].max(axis=0)  # (nodes, 3)
+            upper = np.array([tile._block_upper(pts.tolist(), int(g)) for g in inner], np.float64)
+            low = np.flatnonzero(np.any(upper < truth * (1 - 1e-4) - 1e-30, axis=1))
+            assert not len(low), (f"side {side}, block of {len(pts)} points, exponents {exponents}: node "
+                                  f"{inner[low[0]]}: U_B {upper[low[0]]} below the largest contribution "
+                                  f"{truth[low[0]]}")
+            glossy_lobes += len(exponents) == 2
+    assert glossy_lobes > 0  # blocks that mix the exponents were checked
 
 
 def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
