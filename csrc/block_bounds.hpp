@@ -56,8 +56,11 @@ inline float block_geometric_bound(const ClusterBounds& c, const BlockGeometry& 
     const float d2 = fmax(box_box_distance2(c.box, g.points), sp.min_distance2);
     if (!(d2 > 0.f)) return INFINITY;
     float cosine = 1.f;
+    // (0 where the block lies beyond 90 degrees of every normal of the cone: cos(theta - gamma)
+    // is negative there, and U_B would be too, below the truth, 0)
     if (c.kind == kOriented && c.cone_cos > 0.f)
-        cosine = widened_by_cone(cos_away ? *cos_away : box_cos_bound(away_from_cluster(c, g), c.cone), c.cone_cos);
+        cosine = fmax(0.f, widened_by_cone(cos_away ? *cos_away : box_cos_bound(away_from_cluster(c, g), c.cone),
+                                           c.cone_cos));
     return cosine / d2;
 }
 

@@ -298,19 +298,21 @@ material = "sharp"
     return load_scene(path)
 
 
-@pytest.mark.parametrize("cubemaps", [False, True])
-def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, cubemaps):
-    """U_B of every cluster, over the blocks of 4×4, 8×8 and 32×32 pixels of a glossy floor of
-    two Blinn exponents (2 and 1000), with and without cube maps, at or above
-    max_p Σ_{j∈C} M_j·G_j·I_j over the block's points: brute force per VPL. (Review 21a:
-    mutants that bounded the top exponent's lobe only, or scaled the cube map's cells by 1/8
-    for 1/4, passed every test, as the maps read max(L̂, U_B − L̂), which the estimate often
-    decides.)"""
+@pytest.mark.parametrize("name, cubemaps", [("halves", False), ("halves", True), ("cornell-direct", False)])
+def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, name, cubemaps):
+    """U_B of every cluster, over the blocks of 2×2, 4×4, 8×8 and 32×32 pixels, at or above
+    max_p Σ_{j∈C} M_j·G_j·I_j over the block's points: brute force per VPL. On a glossy floor
+    of two Blinn exponents (2 and 1000), with and without cube maps (review 21a: mutants that
+    bounded the top exponent's lobe only, or scaled the cube map's cells by 1/8 for 1/4,
+    passed every test, as the maps read max(L̂, U_B − L̂), which the estimate often decides),
+    and on cornell-direct, whose ceiling lies behind its light's VPLs (U_B had been negative
+    there: the cone's cos(θ − γ) unclamped)."""
     from oracle import Pipeline
 
-    pipe = Pipeline.of(_halves_scene(tmp_path))
+    pipe = (Pipeline.of(_halves_scene(tmp_path)) if name == "halves" else
+            Pipeline.of(load_scene(name), width=16, height=12))
     col, row = pipe.pixel_xy()
-    assert len(np.unique(pipe.points.material)) == 2  # both halves seen
+    assert name != "halves" or len(np.unique(pipe.points.material)) == 2  # both halves seen
     tile = _core.coherent_tile(pipe.points.as_core(), col.astype(np.int32), row.astype(np.int32), pipe.materials,
                                pipe.vpls.as_core(), [t.as_core() for t in pipe.trees], block=32, min_points=10,
                                cubemaps=cubemaps, **_core_settings(pipe.settings()))
@@ -319,7 +321,7 @@ def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, cubemaps):
     per_vpl = pipe.mg.astype(np.float64) * pipe.vpls.intensity.astype(np.float64)[None]  # (n, k, 3)
     below = np.stack([per_vpl[:, order[lo[g]:hi[g]]].sum(axis=1) for g in inner], axis=1)  # (n, nodes, 3)
     glossy_lobes = 0
-    for side in (4, 8, 32):
+    for side in (2, 4, 8, 32):
         for key in np.unique((row // side) * 1000 + col // side):
             pts = np.flatnonzero((row // side) * 1000 + col // side == key)
             if len(pts) < 2:
@@ -332,7 +334,7 @@ def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, cubemaps):
                                   f"{inner[low[0]]}: U_B {upper[low[0]]} below the largest contribution "
                                   f"{truth[low[0]]}")
             glossy_lobes += len(exponents) == 2
-    assert glossy_lobes > 0  # blocks that mix the exponents were checked
+    assert name != "halves" or glossy_lobes > 0  # blocks that mix the exponents were checked
 
 
 def test_a_plane_under_one_area_light_is_coherent_almost_everywhere(tmp_path):
