@@ -216,12 +216,15 @@ Vec3 CoherentTile::block_upper(Block& b, int32_t node) {
     return cluster_upper(m, g, d.intensity);
 }
 
-Vec3 CoherentTile::block_upper_of(const std::vector<uint32_t>& points, int32_t node) {
+std::vector<Vec3> CoherentTile::block_uppers_of(const std::vector<uint32_t>& points,
+                                                const std::vector<int32_t>& nodes) {
     Block b;
     b.x0 = b.y0 = 0, b.side = 1;  // (read by the coherence test's sample only)
     b.pts = points;
     init_geometry(b);
-    return block_upper(b, node);
+    std::vector<Vec3> out;
+    for (int32_t node : nodes) out.push_back(block_upper(b, node));
+    return out;
 }
 
 // block_upper() of clusters a and c, the same floats: their box-cosine bounds four at a time

@@ -120,9 +120,9 @@ public:
 
     static constexpr std::size_t kMaxDeferred = 8;
 
-    // U_B (RGB) of global node `node` over a block of the tile's points `points`, with a cube
-    // map where the tile builds them (tests: the bound against each point's truth).
-    Vec3 block_upper_of(const std::vector<uint32_t>& points, int32_t node);
+    // U_B (RGB) of each global node of `nodes` over one block of the tile's points `points`,
+    // with a cube map where the tile builds them (tests: the bound against each point's truth).
+    std::vector<Vec3> block_uppers_of(const std::vector<uint32_t>& points, const std::vector<int32_t>& nodes);
 
     struct Entry {               // a cluster on a block's cut that may still be refined
         float error;             // E (luminance), the heap key

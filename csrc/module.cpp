@@ -794,9 +794,9 @@ public:
         return out;
     }
 
-    // CoherentTile::block_upper_of (tests): U_B (3,) float32 of global node `node` over a block
-    // of the tile's points `points` (distinct, at least one).
-    py::array_t<float> block_upper(const std::vector<int64_t>& points, int64_t node) {
+    // CoherentTile::block_uppers_of (tests): U_B (len(nodes), 3) float32 of global nodes `nodes`
+    // over one block of the tile's points `points` (distinct, at least one).
+    py::array_t<float> block_uppers(const std::vector<int64_t>& points, const std::vector<int64_t>& nodes) {
         const Use use(*this);
         if (points.empty()) throw std::invalid_argument("points: a block needs at least one point");
         std::vector<uint32_t> pts;
@@ -808,10 +808,15 @@ public:
         std::sort(sorted.begin(), sorted.end());
         if (std::adjacent_find(sorted.begin(), sorted.end()) != sorted.end())
             throw std::invalid_argument("points: each at most once");
-        if (node < 0 || static_cast<std::size_t>(node) >= engine_->cuts().forest().size())
-            throw std::invalid_argument("node " + std::to_string(node) + " out of range");
-        const Vec3 u = engine_->block_upper_of(pts, static_cast<int32_t>(node));
-        return to_numpy(std::vector<float>{u.x, u.y, u.z}, {3});
+        std::vector<int32_t> ids;
+        for (int64_t node : nodes) {
+            if (node < 0 || static_cast<std::size_t>(node) >= engine_->cuts().forest().size())
+                throw std::invalid_argument("node " + std::to_string(node) + " out of range");
+            ids.push_back(static_cast<int32_t>(node));
+        }
+        std::vector<float> out;
+        for (const Vec3& u : engine_->block_uppers_of(pts, ids)) out.insert(out.end(), {u.x, u.y, u.z});
+        return to_numpy(std::move(out), {static_cast<py::ssize_t>(ids.size()), 3});
     }
 
 private:
@@ -1106,7 +1111,7 @@ a tile takes it only with those VPLs: the same arrays (not changed since), or eq
         .def("regions", &PyTile<LightcutsTile>::regions, py::arg("pixel_x"), py::arg("pixel_y"), py::arg("sides"));
     bind_tile<CoherentTile>(mod, "CoherentTile", tile_doc)
         .def("built_before_split", &PyTile<CoherentTile>::built_before_split)
-        .def("_block_upper", &PyTile<CoherentTile>::block_upper, py::arg("points"), py::arg("node"));
+        .def("_block_uppers", &PyTile<CoherentTile>::block_uppers, py::arg("points"), py::arg("nodes"));
     mod.def("lightcuts_tile", &make_lightcuts_tile, py::arg("points"), py::arg("materials"), py::arg("vpls"),
             py::arg("trees"), py::arg("error"), py::arg("floor"), py::arg("max_cut"), py::arg("min_cos_view"),
             py::arg("min_distance2"), py::arg("ray_offset"), py::arg("luminance"),

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import _core, bounds, color, data, load_scene, render, tolerances
-from coherent_lightcuts.cuts import CutSettings, _core_settings, coherent_lightcuts
+from coherent_lightcuts.cuts import CutSettings, _core_settings, _core_trees, coherent_lightcuts
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.reference import brute_force, unoccluded_contributions
@@ -314,21 +314,25 @@ def test_a_blocks_bound_holds_at_each_of_its_points(tmp_path, name, cubemaps):
     col, row = pipe.pixel_xy()
     assert name != "halves" or len(np.unique(pipe.points.material)) == 2  # both halves seen
     tile = _core.coherent_tile(pipe.points.as_core(), col.astype(np.int32), row.astype(np.int32), pipe.materials,
-                               pipe.vpls.as_core(), [t.as_core() for t in pipe.trees], block=32, min_points=10,
+                               pipe.vpls.as_core(), _core_trees(pipe.trees), block=32, min_points=10,
                                cubemaps=cubemaps, **_core_settings(pipe.settings()))
     order, lo, hi = pipe.leaf_ranges
     inner = np.flatnonzero(hi - lo > 1)
+    # Each inner node's sum over its VPLs' range at every point: reduceat over [lo0, hi0, lo1,
+    # hi1, ...], every other result (a zero row ends the last range).
     per_vpl = pipe.mg.astype(np.float64) * pipe.vpls.intensity.astype(np.float64)[None]  # (n, k, 3)
-    below = np.stack([per_vpl[:, order[lo[g]:hi[g]]].sum(axis=1) for g in inner], axis=1)  # (n, nodes, 3)
+    padded = np.concatenate([per_vpl[:, order], np.zeros((len(col), 1, 3))], axis=1)
+    below = np.add.reduceat(padded, np.stack([lo[inner], hi[inner]], axis=1).reshape(-1), axis=1)[:, ::2]
     glossy_lobes = 0
     for side in (2, 4, 8, 32):
-        for key in np.unique((row // side) * 1000 + col // side):
-            pts = np.flatnonzero((row // side) * 1000 + col // side == key)
+        _, block_of = np.unique((row // side) * pipe.width + col // side, return_inverse=True)
+        for b in range(block_of.max() + 1):
+            pts = np.flatnonzero(block_of == b)
             if len(pts) < 2:
                 continue
             exponents = np.unique(pipe.materials["exponent"][pipe.points.material[pts]])
             truth = below[pts].max(axis=0)  # (nodes, 3)
-            upper = np.array([tile._block_upper(pts.tolist(), int(g)) for g in inner], np.float64)
+            upper = tile._block_uppers(pts.tolist(), inner.tolist()).astype(np.float64)
             low = np.flatnonzero(np.any(upper < truth * (1 - 1e-4) - 1e-30, axis=1))
             assert not len(low), (f"side {side}, block of {len(pts)} points, exponents {exponents}: node "
                                   f"{inner[low[0]]}: U_B {upper[low[0]]} below the largest contribution "
