@@ -66,8 +66,7 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
     f = hits.face[hit]
     tri = geo.vertices[geo.faces[f]]
     u, v = hits.u[hit].astype(np.float64), hits.v[hit].astype(np.float64)
-    bary = np.stack([1 - u - v, u, v], axis=1)
-    position = np.einsum("ij,ijk->ik", bary, tri)  # on the triangle, in float64
+    bary, position = _on_triangle(u, v, tri)
     # Embree's u, v are float32 and go wrong on triangles with edges below ~1e-8 m (review
     # 21b: pixels off by up to 0.1 of the scene at 1e-8, everywhere at 1e-10), where its t
     # stays right: where the two disagree, the hit is recomputed in float64.
@@ -76,8 +75,7 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
     if len(off):
         k = hit[off]
         u[off], v[off] = _barycentrics(origins[k], directions[k], tri[off].astype(np.float64), u[off], v[off])
-        bary[off] = np.stack([1 - u[off] - v[off], u[off], v[off]], axis=1)
-        position[off] = np.einsum("ij,ijk->ik", bary[off], tri[off])
+        bary[off], position[off] = _on_triangle(u[off], v[off], tri[off])
     geo_n = triangle_normals(tri)  # as Geometry.face_normals, for the faces seen only
     shading = geo_n.copy()
     smooth = geo.face_smooth[f]
@@ -101,6 +99,13 @@ def camera_hits(scene, tracer: Tracer) -> tuple[GatherPoints, np.ndarray]:
         material=np.ascontiguousarray(geo.face_material[f], dtype=np.int32),
     )
     return points, direct
+
+
+def _on_triangle(u, v, tri) -> tuple[np.ndarray, np.ndarray]:
+    """The barycentric weights (k, 3) of (u, v) and the point (k, 3) float64 they give on each
+    triangle (k, 3, 3)."""
+    bary = np.stack([1 - u - v, u, v], axis=1)
+    return bary, np.einsum("ij,ijk->ik", bary, tri)
 
 
 def _barycentrics(origin, direction, tri, u32, v32) -> tuple[np.ndarray, np.ndarray]:

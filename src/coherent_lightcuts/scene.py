@@ -429,7 +429,7 @@ class Scene:
 
     def _light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> tuple[list, bool]:
         """(trees, reused): reused is True if an earlier call built them."""
-        from .light_tree import build_light_trees, check_summed_intensity
+        from .light_tree import build_light_trees
         from .vpl import Float32Overflow
 
         key = self._vpl_key(seed, indirect_vpls)
@@ -437,10 +437,9 @@ class Scene:
         def build() -> list:
             vpls = self.vpls(*key)
             try:
-                check_summed_intensity(vpls)  # (lights that fit float32 one by one, not together)
-            except Float32Overflow as e:
+                return build_light_trees(vpls, seed=key[0])
+            except Float32Overflow as e:  # lights that fit float32 one by one, not together
                 raise SceneError(f"{self.path or self.name}: {e}") from e
-            return build_light_trees(vpls, seed=key[0])
 
         return self._derived.get("trees", key, build)
 
