@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from coherent_lightcuts import _core, bounds, color, tolerances
+from coherent_lightcuts.gather import GatherPoints
 from coherent_lightcuts.light_tree import build_light_trees
+from coherent_lightcuts.reference import unoccluded_contributions
 from coherent_lightcuts.vpl import DIRECTIONAL, VPLSet
 from core_tiles import f32, make_tile, run_tile
 
@@ -216,24 +218,31 @@ def test_a_tile_reads_its_own_copy_of_the_points_and_materials(engine):
         np.testing.assert_array_equal(results[0][key], results[1][key], err_msg=key)
 
 
-def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), exponent: float = 0,
-              wo=(0, 0, 1), extent: float = 1.0, **settings):
-    """A tile big enough that its waves take milliseconds: n points on z = 0, a square of side
-    `extent`, under k omni VPLs at `heights` (VPLs near the plane make blocks incoherent),
-    seen from `wo`; `exponent` > 0: a Phong lobe of that exponent too."""
+def busy_scene(n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), exponent: float = 0,
+               wo=(0, 0, 1), extent: float = 1.0):
+    """(points, materials, vpls, trees, px, py) of busy_tile: n points on z = 0, a square of
+    side `extent`, under k omni VPLs at `heights` (VPLs near the plane make blocks
+    incoherent), seen from `wo`; `exponent` > 0: a Phong lobe of that exponent too."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     px, py = (np.arange(n) % side).astype(np.int32), (np.arange(n) // side).astype(np.int32)
-    up = np.tile([0, 0, 1.0], (n, 1))
-    view = np.tile(np.asarray(wo, float) / np.linalg.norm(wo), (n, 1))
-    points = {"position": f32(np.c_[extent * px / side, extent * py / side, np.zeros(n)]), "normal": f32(up),
-              "geo_normal": f32(up), "wo": f32(view), "material": np.zeros(n, np.int32)}
+    up = f32(np.tile([0, 0, 1.0], (n, 1)))
+    view = f32(np.tile(np.asarray(wo, float) / np.linalg.norm(wo), (n, 1)))
+    points = GatherPoints(np.arange(n, dtype=np.int64), f32(np.c_[extent * px / side, extent * py / side, np.zeros(n)]),
+                          up, up, view, np.zeros(n, np.int32))
     materials = {"diffuse": f32([[0.5, 0.5, 0.5]]), "specular": f32([[0.3, 0.3, 0.3] if exponent else [0, 0, 0]]),
                  "exponent": f32([exponent or 1])}
     vpls = VPLSet.make(np.zeros(k, np.uint8), np.c_[rng.uniform(-1, 2, (k, 2)), rng.uniform(*heights, k)],
                        intensity=rng.uniform(0.01, 0.1, (k, 3)))
-    trees = [t.as_core() for t in build_light_trees(vpls)]
-    return make_tile(engine, points, materials, vpls.as_core(), trees, px, py, block=16, **settings)
+    return points, materials, vpls, build_light_trees(vpls), px, py
+
+
+def busy_tile(engine: str, n: int = 4096, k: int = 500, seed: int = 0, heights=(0.2, 1.0), exponent: float = 0,
+              wo=(0, 0, 1), extent: float = 1.0, **settings):
+    """A tile big enough that its waves take milliseconds (busy_scene's), in blocks of 16."""
+    points, materials, vpls, trees, px, py = busy_scene(n, k, seed, heights, exponent, wo, extent)
+    return make_tile(engine, points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees], px, py,
+                     block=16, **settings)
 
 
 @pytest.mark.parametrize("engine", CUT_METHODS)
@@ -437,6 +446,93 @@ def test_the_error_maps_read_off_shared_cuts_are_those_of_each_point(engine, cas
     reference = tile._error_maps_point_by_point()
     for key in ("error_bound", "largest_error"):
         assert result[key].tobytes() == reference[key].tobytes(), key
+
+
+#: The NumPy twins agree with the core's float32 bounds to ~1e-6, and to ~e·ulp for a
+#: glossy lobe of exponent e (test_bounds.py): 100 in the glossy busy tile.
+TWIN_SLACK = 1e-3
+
+
+def _own_cluster_errors(points: GatherPoints, materials, vpls, trees, remaining):
+    """(point, max(L̂, Y(U) − L̂)) of each cluster left on a cut under the point's own bound,
+    from the NumPy twins of the bounds and the shading (every ray unoccluded)."""
+    own = ~remaining["from_block"]
+    p, t, node = remaining["point"][own], remaining["tree"][own], remaining["node"][own]
+    field = {name: np.stack([getattr(trees[i], name)[j] for i, j in zip(t, node)])
+             for name in ("box_min", "box_max", "cone_axis", "cone_cos", "intensity", "rep")}
+    kind = np.array([trees[i].kind for i in t], np.uint8)
+    x, mat = points.position[p], points.material[p]
+    g = bounds.geometric_bound(kind, field["box_min"], field["box_max"], field["cone_axis"], field["cone_cos"], x, 0.0)
+    m = bounds.material_bound(materials["diffuse"][mat], materials["specular"][mat], materials["exponent"][mat],
+                              points.normal[p], points.wo[p], kind, field["box_min"], field["box_max"], x,
+                              tolerances.MIN_COS_VIEW)
+    intensity = field["intensity"].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        upper = np.where((m == 0) | (intensity == 0), 0.0, m * g[:, None] * intensity)
+    estimate = np.zeros((len(p), 3))
+    for q in np.unique(p):  # each cluster's representative's M·G at the point
+        here = np.flatnonzero(p == q)
+        rep = field["rep"][here]
+        light = VPLSet(vpls.kind[rep], vpls.position[rep], vpls.normal[rep], np.ones((len(here), 3), np.float32))
+        estimate[here] = unoccluded_contributions(points.subset([q]), materials, light)[0]
+    estimate *= intensity
+    y_est, y_up = color.luminance(estimate), color.luminance(upper)
+    return p, np.maximum(y_est, y_up - y_est)
+
+
+def test_largest_error_is_at_least_each_own_cluster_bound_of_points_finished_in_glossy_blocks():
+    """A glossy block whose E of a cluster was tightened to the largest per-point error hands
+    that cluster to each finished point under the point's own bound: seed() takes them in
+    any order and makes a heap (dary_make), whose top largest_error reads. A heap made
+    wrongly (dary_make one slot short: review 22a) reported some cluster's bound, not the
+    largest, and only the C++ heap check saw it (the oracle checks largest_error from below,
+    and the point-by-point maps read the same heap top)."""
+    points, materials, vpls, trees, px, py = busy_scene(n=1024, k=300, heights=(0.5, 2.0), exponent=100,
+                                                        wo=(1, 0, 1), extent=0.3)
+    tile = make_tile("coherent", points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
+                     px, py, block=16, min_points=10, max_cut=1000)
+    result = run_tile(tile)
+    point, error = _own_cluster_errors(points, materials, vpls, trees, tile.remaining())
+    assert np.count_nonzero(np.bincount(point, minlength=len(points)) >= 2) > 100  # several own clusters
+    largest = np.zeros(len(points))
+    np.maximum.at(largest, point, error)
+    low = np.flatnonzero(result["largest_error"] < largest * (1 - TWIN_SLACK) - 1e-30)
+    assert not len(low), (f"{len(low)} points report a largest_error below the bound of a cluster they hold, "
+                          f"e.g. point {low[0]}: {result['largest_error'][low[0]]:.6g} < {largest[low[0]]:.6g}")
+
+
+@pytest.mark.parametrize("exponents", [(2.0, 1000.0), (1.0, 300.0), (20.0, 1000.0)])
+@pytest.mark.parametrize("offset_deg", [0.0, 1.0, 2.0, 4.0, 6.0, 10.0, 20.0])
+def test_a_blocks_glossy_bound_covers_its_sharpest_lobe_near_the_mirror_direction(exponents, offset_deg):
+    """blinn_max (block_bounds.hpp) maximises (e + 2)/(2π)·c^e over the block's exponents
+    [lo, hi] at e* = −1/ln c − 2 clamped into [lo, hi]. Near the mirror direction of a tight
+    block (c close to 1) e* is far above lo, and a bound taken at lo (``fmax(lo, e*)``
+    written ``fmin``: review 22a) falls ~60× below the sharp lobe of the block's
+    high-exponent point. test_coherent's halves scene mixes exponents only in blocks whose
+    H cone is wide, where the lobe of exponent 2 dominates, and let that through."""
+    # Two points 1 mm apart on a floor (normal +z) viewed at 45°, one of each exponent; two
+    # omni lights 1 mm apart 5 m away, `offset_deg` beyond the mirror direction of the view.
+    wo = np.array([0.0, -1.0, 1.0]) / np.sqrt(2.0)
+    angle = np.radians(45.0 + offset_deg)
+    toward = np.array([0.0, np.sin(angle), np.cos(angle)])
+    lights = np.stack([5.0 * toward, 5.0 * toward + [1e-3, 0.0, 0.0]])
+    vpls = VPLSet.make(np.zeros(2, np.uint8), lights, normal=np.tile([0.0, 0.0, -1.0], (2, 1)),
+                       intensity=np.ones((2, 3)))
+    trees = build_light_trees(vpls)
+    assert len(trees) == 1 and len(trees[0].left) == 3  # two leaves and their root
+    root = int(np.flatnonzero(trees[0].left >= 0)[0])
+    normal = f32([[0.0, 0.0, 1.0]] * 2)
+    points = GatherPoints(np.arange(2, dtype=np.int64), f32([[0.0, 0.0, 0.0], [1e-3, 0.0, 0.0]]), normal, normal,
+                          f32([wo, wo]), np.array([0, 1], np.int32))
+    materials = {"diffuse": f32([[0.05] * 3] * 2), "specular": f32([[0.8] * 3] * 2), "exponent": f32(exponents)}
+    tile = make_tile("coherent", points.as_core(), materials, vpls.as_core(), [t.as_core() for t in trees],
+                     np.array([0, 1], np.int32), np.array([0, 0], np.int32), block=2, min_points=2)
+    upper = tile._block_uppers([0, 1], [root]).astype(np.float64)[0]  # U_B of the root over both points
+    truth = unoccluded_contributions(points, materials, vpls).sum(axis=1).max(axis=0)  # max_p Σ_j M·G·I
+    assert truth.max() > 0
+    assert np.all(upper >= truth * (1 - 1e-4)), (
+        f"exponents {exponents}, {offset_deg}° off the mirror direction: U_B {upper} below the "
+        f"largest contribution of the block's points {truth}")
 
 
 def test_a_block_finished_as_it_reaches_the_cut_limit_finishes_in_it():
