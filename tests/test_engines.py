@@ -11,7 +11,7 @@ import gc
 import numpy as np
 import pytest
 
-from coherent_lightcuts import _core, bounds, color, tolerances
+from coherent_lightcuts import bounds, color, tolerances
 from coherent_lightcuts.gather import GatherPoints
 from coherent_lightcuts.light_tree import build_light_trees
 from coherent_lightcuts.reference import unoccluded_contributions
