@@ -22,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from coherent_lightcuts import load_scene
 from coherent_lightcuts.cuts import CutSettings, coherent_lightcuts, floor_fraction

@@ -1062,7 +1062,7 @@ def test_integers_beyond_every_float_are_scene_errors_naming_the_key(tmp_path, t
     if table == "render":
         text = scene_text(render=f"[render]\n{key} = {huge}\n")
     else:
-        text = scene_text(lights=f'[[lights]]\ntype = "point"\nposition = [0, 0, 1]\nintensity = 1.0\n'
+        text = scene_text(lights='[[lights]]\ntype = "point"\nposition = [0, 0, 1]\nintensity = 1.0\n'
                           .replace(f"{key} = " + ("[0, 0, 1]" if key == "position" else "1.0"), f"{key} = {huge}"))
     with pytest.raises(SceneError, match=rf"{key}.*(finite|<=)"):
         load(tmp_path, text)
