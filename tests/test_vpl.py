@@ -158,6 +158,21 @@ def test_scene_vpls_point_directional_one_to_one_and_seeded(tmp_path):
     assert np.mean(np.any(vpls.position[~(omni | d)] != other.position[~(omni | d)], axis=1)) > 0.99
 
 
+def test_a_scenes_vpls_are_read_only_as_their_light_trees_are_built_from_them(tmp_path):
+    """Renders reuse a scene's VPLs with light trees whose clusters hold their VPLs' summed
+    intensity: an edit in place (intensity *= 2) would leave the trees stale, and Lightcuts
+    would then disagree with brute force without an error. The edit is refused instead."""
+    file = tmp_path / "lights.toml"
+    file.write_text(SCENE)
+    scene = load_scene(file)
+    vpls = scene.vpls(seed=3)
+    scene.light_trees(seed=3)
+    for field in ("kind", "position", "normal", "intensity"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(vpls, field)[0] = 0
+    assert scene.vpls(seed=3) is vpls
+
+
 # --------------------------------------------------------------------------- environment maps
 def random_envmap(layout: str, seed: int = 0, vpls: int = 4000) -> EnvironmentMap:
     """A 32×64 map of log-normal radiance with a black band and a bright sun-like patch."""

@@ -403,12 +403,21 @@ class Scene:
         return self._derived.get("tracer", None, lambda: Tracer(geo.vertices, geo.faces))
 
     def vpls(self, seed: int | None = None, indirect_vpls: int | None = None):
-        """The scene's VPLs (``vpl.VPLSet``), generated once per (seed, indirect count)."""
+        """The scene's VPLs (``vpl.VPLSet``), generated once per (seed, indirect count). Their
+        arrays are read-only: renders reuse them with light trees built from them, which an
+        edit in place would leave stale (each cluster's intensity is its VPLs' sum)."""
         from .vpl import generate_vpls
 
         key = self._vpl_key(seed, indirect_vpls)
         self._check_vpl_memory(key[1])
-        return self._derived.get("vpls", key, lambda: generate_vpls(self, seed=key[0], indirect_vpls=key[1]))[0]
+
+        def generate():
+            vpls = generate_vpls(self, seed=key[0], indirect_vpls=key[1])
+            for a in (vpls.kind, vpls.position, vpls.normal, vpls.intensity):
+                a.flags.writeable = False
+            return vpls
+
+        return self._derived.get("vpls", key, generate)[0]
 
     def _check_vpl_memory(self, indirect: int) -> None:
         """A MemoryError naming the counts when the VPLs and their trees alone would exceed
