@@ -158,19 +158,23 @@ def test_scene_vpls_point_directional_one_to_one_and_seeded(tmp_path):
     assert np.mean(np.any(vpls.position[~(omni | d)] != other.position[~(omni | d)], axis=1)) > 0.99
 
 
-def test_a_scenes_vpls_are_read_only_as_their_light_trees_are_built_from_them(tmp_path):
+def test_a_scenes_vpls_and_light_trees_are_read_only(tmp_path):
     """Renders reuse a scene's VPLs with light trees whose clusters hold their VPLs' summed
-    intensity: an edit in place (intensity *= 2) would leave the trees stale, and Lightcuts
-    would then disagree with brute force without an error. The edit is refused instead."""
+    intensity, packed once for the core: an edit in place (intensity *= 2) would leave the
+    trees or their packing stale, and Lightcuts would then disagree with brute force without
+    an error. The edit is refused instead."""
     file = tmp_path / "lights.toml"
     file.write_text(SCENE)
     scene = load_scene(file)
     vpls = scene.vpls(seed=3)
-    scene.light_trees(seed=3)
-    for field in ("kind", "position", "normal", "intensity"):
+    trees = scene.light_trees(seed=3)
+    arrays = [getattr(vpls, f) for f in ("kind", "position", "normal", "intensity")]
+    arrays += [a for tree in trees for a in vars(tree).values() if isinstance(a, np.ndarray)]
+    assert len(arrays) == 4 + 8 * len(trees) and len(trees) == 3
+    for a in arrays:
         with pytest.raises(ValueError, match="read-only"):
-            getattr(vpls, field)[0] = 0
-    assert scene.vpls(seed=3) is vpls
+            a[0] = 0
+    assert scene.vpls(seed=3) is vpls and scene.light_trees(seed=3) is trees
 
 
 # --------------------------------------------------------------------------- environment maps

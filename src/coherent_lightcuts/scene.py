@@ -433,7 +433,8 @@ class Scene:
 
     def light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> list:
         """The light trees (``light_tree.LightTree``) of ``vpls(seed, indirect_vpls)``, one per
-        VPL kind present, built once (the tree's representatives are drawn with ``seed``)."""
+        VPL kind present, built once (the tree's representatives are drawn with ``seed``);
+        read-only, as the VPLs."""
         return self._light_trees(seed, indirect_vpls)[0]
 
     def _light_trees(self, seed: int | None = None, indirect_vpls: int | None = None) -> tuple[list, bool]:
@@ -446,9 +447,14 @@ class Scene:
         def build() -> list:
             vpls = self.vpls(*key)
             try:
-                return build_light_trees(vpls, seed=key[0])
+                trees = build_light_trees(vpls, seed=key[0])
             except Float32Overflow as e:  # lights that fit float32 one by one, not together
                 raise SceneError(f"{self.path or self.name}: {e}") from e
+            for tree in trees:  # read-only, as the VPLs: renders reuse them, packed for the core
+                for a in vars(tree).values():
+                    if isinstance(a, np.ndarray):
+                        a.flags.writeable = False
+            return trees
 
         return self._derived.get("trees", key, build)
 
