@@ -884,3 +884,34 @@ def test_bounds_are_tight_for_single_vpls():
     lit = lambert[:, None] & (m[..., 0] > 1e-3)
     assert lit.sum() > 100
     np.testing.assert_allclose(m_ub[lit], m[lit], rtol=1e-4, atol=1e-6)
+
+
+# The twin at an axis whose z is −0 (review 22b): The bounds' twin at an axis whose z is −0: bounds.basis must take the sign bit's branch,
+# as the core's ``basis`` (std::copysign) does, or the twin, the C++ kernels' oracle, builds
+# another frame there and its box_cos_bound differs from the core's by up to ~0.6.
+#
+# (tests/test_bounds.py draws its axes at random and from ±x, ±y, ±z with +0 components: none
+# has z = −0, so a twin taking −0 as positive, as shapes.tangents rightly does for Mitsuba,
+# passed every test.)
+def test_basis_at_negative_zero_z_is_the_negative_branch():
+    # Duff et al.'s frame with sign = −1, a = −1/(sign + n_z) = 1, b = n_x n_y a, by hand:
+    # t = (1 − n_x², −n_x n_y, n_x), s = (n_x n_y, −1 + n_y², −n_y).
+    t, s = bounds.basis(np.array([0.6, 0.8, -0.0]))
+    np.testing.assert_allclose(t, [0.64, -0.48, 0.6], atol=1e-15)
+    np.testing.assert_allclose(s, [0.48, -0.36, -0.8], atol=1e-15)
+    np.testing.assert_allclose(np.cross(t, s), [0.6, 0.8, 0.0], atol=1e-15)  # right-handed
+    t, s = bounds.basis(np.array([0.6, 0.8, 0.0]))  # +0: the positive branch
+    np.testing.assert_allclose(t, [0.64, -0.48, -0.6], atol=1e-15)
+
+
+def test_box_cos_bound_twin_matches_the_core_at_negative_zero_z():
+    rng = np.random.default_rng(5)
+    k = 2000
+    axis = np.broadcast_to(np.float32([0.6, 0.8, -0.0]), (k, 3)).copy()
+    centre, half = rng.normal(size=(k, 3)), rng.uniform(0.05, 0.5, (k, 3))
+    lo, hi = (centre - half).astype(np.float32), (centre + half).astype(np.float32)
+    got = _core.box_cos_bound(lo, hi, axis).astype(np.float64)
+    want = bounds.box_cos_bound(lo, hi, axis)
+    far = np.all((lo > 0.05) | (hi < -0.05), axis=1)  # away from the origin: well conditioned
+    assert far.sum() > 100
+    assert np.abs(got - want)[far].max() < 1e-5

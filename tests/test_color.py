@@ -65,3 +65,12 @@ def test_a_render_does_not_import_colour_science(tmp_path):
               "print(sorted(m for m in ('colour', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
+
+
+def test_a_flat_emission_spectrum_of_value_v_has_luminance_v():
+    """color.py's closed form (review 22b): a flat spectrum of value v has luminance v and
+    XYZ ≈ (v, v, v)."""
+    for v in (1.0, 2.5):
+        rgb = color.emission_to_rgb([360.0, 830.0], [v, v])
+        np.testing.assert_allclose(color.luminance(rgb), v, rtol=1e-3)
+        np.testing.assert_allclose(rgb, np.array([1.20, 0.95, 0.91]) * v, rtol=0.02)  # Mitsuba 3's pink

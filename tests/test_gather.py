@@ -256,3 +256,116 @@ intensity = 1e-20
     expected = o - (o[:, 2] / d[:, 2])[:, None] * d  # the ray meets z = 0
     assert len(points) > 100
     np.testing.assert_allclose(points.position, expected, rtol=0, atol=1e-6 * s)
+
+
+# ----------------------------------------------------------------------------- shading normals
+# Gather points' shading normals on a smooth mesh whose triangles have a distinct vertex
+# normal at every corner, against normals interpolated by hand.
+#
+# (tests/test_gather.py's ridge is a quad: its triangles A B C and C D A put the diagonal's
+# two vertices, whose normals are equal, at corners 0 and 2 of both, so a swap of those two
+# barycentric weights, or any error that pairs weight 0 with corner 2, cannot show there.)
+#
+# A tall four-sided tent seen from low on one side: near its apex the interpolated normal
+# leans toward the apex's vertical normal and so away from a viewer below it, while the face
+# itself faces the viewer. The shading normal must then be flipped on its own (gather.py: "unit
+# shading normal facing the viewer"), not with the geometric normal. (review 22b)
+TENT_APEX = np.array([0.0, 0.0, 3.0])
+TENT_BASE = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+#: The four sides, counter-clockwise seen from outside; the apex is a different corner of each.
+TENT_FACES = [(TENT_BASE[0], TENT_BASE[1], TENT_APEX), (TENT_APEX, TENT_BASE[1], TENT_BASE[2]), (TENT_BASE[3], TENT_APEX, TENT_BASE[2]), (TENT_BASE[3], TENT_BASE[0], TENT_APEX)]
+TENT_CAMERA = dict(position=[0.4, -5.0, 0.5], look_at=[0.0, 0.0, 1.8], up=[0.0, 0.0, 1.0], fov_deg=40.0, width=40, height=40)
+
+
+def tent_obj() -> str:
+    vertices = [*TENT_BASE, TENT_APEX]
+    index = {tuple(v): i + 1 for i, v in enumerate(vertices)}
+    lines = [f"v {v[0]} {v[1]} {v[2]}" for v in vertices]
+    lines += ["f " + " ".join(str(index[tuple(p)]) for p in face) for face in TENT_FACES]
+    return "\n".join(lines) + "\n"
+
+
+def tent_scene() -> str:
+    c = TENT_CAMERA
+    return f"""
+[camera]
+position = {c['position']}
+look_at = {c['look_at']}
+up = {c['up']}
+fov_deg = {c['fov_deg']}
+width = {c['width']}
+height = {c['height']}
+[materials.m]
+diffuse = [0.5, 0.5, 0.5]
+[[meshes]]
+file = "tent.obj"
+material = "m"
+smooth = true
+[[lights]]
+type = "directional"
+direction = [0.0, -1.0, 1.0]
+irradiance = 1.0
+"""
+
+
+def tent_pixel_rays():
+    """The tent camera's rays through pixel centres, its axes from its definition."""
+    c = TENT_CAMERA
+    pos, target, up = (np.array(c[k], float) for k in ("position", "look_at", "up"))
+    forward = (target - pos) / np.linalg.norm(target - pos)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, forward)
+    _, d = pixel_rays(pos, right, true_up, forward, c["fov_deg"], c["width"], c["height"])
+    return pos, d
+
+
+def tent_normals():
+    """Per pixel: the hand-interpolated unit shading normal (area-weighted vertex normals,
+    keyed by position), the face normal, and whether the hit is well inside a face."""
+    vertex_normal = {}
+    for p, q, r in TENT_FACES:
+        cross = np.cross(q - p, r - p)
+        for v in (p, q, r):
+            vertex_normal[tuple(v)] = vertex_normal.get(tuple(v), 0) + cross
+    vertex_normal = {v: n / np.linalg.norm(n) for v, n in vertex_normal.items()}  # unit, then interpolated
+    origin, d = tent_pixel_rays()
+    best = np.full(len(d), np.inf)
+    shading, geo, inner = np.zeros((len(d), 3)), np.zeros((len(d), 3)), np.zeros(len(d), bool)
+    for p, q, r in TENT_FACES:
+        e1, e2 = q - p, r - p
+        h = np.cross(d, e2)
+        a = h @ e1
+        s = origin - p
+        u = (h @ s) / a  # Möller–Trumbore, in float64
+        qv = np.cross(s, e1)
+        v = (d @ qv) / a
+        t = (e2 @ qv) / a
+        hit = (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < best)
+        n = (1 - u - v)[:, None] * vertex_normal[tuple(p)] + u[:, None] * vertex_normal[tuple(q)] \
+            + v[:, None] * vertex_normal[tuple(r)]
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        g = np.cross(e1, e2) / np.linalg.norm(np.cross(e1, e2))
+        best[hit], shading[hit], geo[hit] = t[hit], n[hit], g
+        inner[hit] = np.minimum(np.minimum(u, v), 1 - u - v)[hit] > 0.02
+    return shading, geo, inner, np.isfinite(best), -d
+
+
+def test_shading_normals_are_the_interpolated_vertex_normals_facing_the_viewer(tmp_path):
+    (tmp_path / "tent.obj").write_text(tent_obj())
+    scene = load_toml(tmp_path, tent_scene())
+    points, _ = camera_hits(scene, Tracer(scene.geometry.vertices, scene.geometry.faces))
+    shading, geo, inner, hit, wo = tent_normals()
+    assert np.array_equal(np.sort(points.pixel), np.flatnonzero(hit))  # the same pixels see the tent
+    k = points.pixel
+    sel = inner[k]
+    assert sel.sum() > 300
+    # Facing the viewer: each flipped on its own side of wo.
+    want = shading[k] * np.where(np.einsum("ij,ij->i", shading[k], wo[k]) >= 0, 1.0, -1.0)[:, None]
+    want_geo = geo[k] * np.where(np.einsum("ij,ij->i", geo[k], wo[k]) >= 0, 1.0, -1.0)[:, None]
+    np.testing.assert_allclose(points.normal[sel], want[sel], atol=2e-5)
+    np.testing.assert_allclose(points.geo_normal[sel], want_geo[sel], atol=2e-5)
+    assert np.all(np.einsum("ij,ij->i", points.normal, points.wo) >= -1e-6)
+    # The case that matters is there: the interpolated normal faces away while the face does not.
+    away = (np.einsum("ij,ij->i", shading[k], wo[k]) < -0.05) & (np.einsum("ij,ij->i", geo[k], wo[k]) > 0.05)
+    assert (away & sel).sum() >= 10

@@ -497,3 +497,24 @@ def test_coincident_vpls_merge_in_few_rounds(kind, monkeypatch):
     tree = build_tree(vpls, np.arange(n))
     assert tree.root == 2 * n - 2
     assert len(rounds) < 80, len(rounds)
+
+
+@pytest.mark.parametrize("build", [build_tree, exact_greedy_tree])
+def test_the_first_merge_is_the_pair_of_least_summed_intensity_times_diagonal_squared(build):
+    """The size metric sums the intensities of the two clusters it merges (Walter et al. 2005,
+    §3: I_C is the cluster's total intensity), checked on three omni VPLs whose first merge
+    the sum and, say, the larger of the two intensities order differently.
+    
+    A (x = −1, I = 1), B (x = 0, I = 1), C (x = √1.5, I = 0.01), grey, so Y(I) = I:
+        size(A+B) = (1 + 1) · 1²      = 2
+        size(B+C) = (1 + 0.01) · 1.5  = 1.515   (the cheapest: B and C merge first)
+        size(A+C) = 1.01 · (1 + √1.5)² ≈ 5.0
+    With max(I) in place of the sum, A+B would cost 1 < 1.5 and merge first.
+    """
+    position = [[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.sqrt(1.5), 0.0, 0.0]]
+    intensity = np.array([1.0, 1.0, 0.01])[:, None] * np.ones(3)
+    vpls = VPLSet.make(OMNI, position, intensity=intensity)
+    tree = build(vpls, np.arange(3))
+    assert {int(tree.left[3]), int(tree.right[3])} == {1, 2}  # B + C first
+    assert {int(tree.left[4]), int(tree.right[4])} == {0, 3}
+    np.testing.assert_allclose(tree.intensity[3], 1.01, rtol=1e-6)
