@@ -229,7 +229,9 @@ def test_the_float64_hit_is_the_point_aimed_at(scale):
 def test_gather_points_of_a_tiny_scene_lie_on_its_surface(tmp_path):
     """A floor at z = 0 of a scene 4e-10 m across, seen obliquely: every gather point is on the
     floor where its pixel's ray meets it (embree's own barycentrics put them off it by up to
-    a tenth of the scene at 1e-10: review 21b)."""
+    a tenth of the scene at 1e-10: review 21b). At 64×48 some of embree's hits are off by less
+    than a tenth of their distance and more than RAY_AGREEMENT: a looser agreement keeps
+    them (a point half the scene off at 0.1: review 22b)."""
     s = 1e-10
     scene = load_toml(tmp_path, f"""
 [camera]
@@ -237,8 +239,8 @@ position = [0.0, {-3 * s}, {2 * s}]
 look_at = [0.0, 0.0, 0.0]
 up = [0.0, 0.0, 1.0]
 fov_deg = 40
-width = 16
-height = 12
+width = 64
+height = 48
 [materials.white]
 diffuse = 0.5
 [[meshes]]
