@@ -400,6 +400,35 @@ def _twin_upper(pipe: Pipeline, point, gid, tree_of, intensity) -> np.ndarray:
         return np.where((m_ub == 0) | (intensity[gid] == 0), 0.0, m_ub * g_ub[:, None] * intensity[gid])
 
 
+def twin_terms(points, materials: dict, vpls: VPLSet, trees: list, point, tree, node) -> tuple[np.ndarray, np.ndarray]:
+    """(U, L̂) (k, 3) float64 of clusters (tree, node) (k,) at ``points[point]`` by the NumPy
+    twins: U = M_ub·G_ub·I (no distance clamp), L̂ = the representative's M·G·I, unoccluded."""
+    from coherent_lightcuts.reference import unoccluded_contributions
+
+    if len(tree) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    kind = np.array([trees[k].kind for k in tree], np.uint8)
+    field = {name: np.stack([getattr(trees[k], name)[j] for k, j in zip(tree, node)])
+             for name in ("box_min", "box_max", "cone_axis", "cone_cos", "intensity", "rep")}
+    x, mat = points.position[point], points.material[point]
+    g_ub = bounds.geometric_bound(kind, field["box_min"], field["box_max"], field["cone_axis"], field["cone_cos"],
+                                  x, 0.0)
+    m_ub = bounds.material_bound(materials["diffuse"][mat], materials["specular"][mat], materials["exponent"][mat],
+                                 points.normal[point], points.wo[point], kind, field["box_min"], field["box_max"], x,
+                                 tolerances.MIN_COS_VIEW)
+    intensity = field["intensity"].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        upper = np.where((m_ub == 0) | (intensity == 0), 0.0, m_ub * g_ub[:, None] * intensity)
+    rep = field["rep"]
+    estimate = np.zeros((len(point), 3))
+    for q in np.unique(point):  # one twin call per point, over the representatives of its clusters
+        here = np.flatnonzero(point == q)
+        light = VPLSet(vpls.kind[rep[here]], vpls.position[rep[here]], vpls.normal[rep[here]],
+                       np.ones((len(here), 3), np.float32))
+        estimate[here] = unoccluded_contributions(points.subset([q]), materials, light)[0]
+    return upper, estimate * intensity
+
+
 # ----------------------------------------------------------------------------- refinements
 def tree_arrays(pipe: Pipeline) -> dict:
     """Global node arrays of all trees: left, right (global ids, −1 at leaves), parent (−1 at

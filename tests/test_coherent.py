@@ -17,14 +17,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from coherent_lightcuts import _core, bounds, color, data, load_scene, render, tolerances
+from coherent_lightcuts import _core, color, data, load_scene, render
 from coherent_lightcuts.cuts import CutSettings, _core_settings, _core_trees, coherent_lightcuts
 from coherent_lightcuts.gather import camera_hits
 from coherent_lightcuts.light_tree import build_light_trees
-from coherent_lightcuts.reference import brute_force, unoccluded_contributions
+from coherent_lightcuts.reference import brute_force
 from coherent_lightcuts.render import estimate_adaptation_luminance, material_arrays
 from coherent_lightcuts.visibility import Tracer
-from coherent_lightcuts.vpl import VPLSet
 
 #: Float slack: estimates are float32 products in a different order than the oracle's,
 #: and the twins run in float64 (their agreement with the core: tests/test_bounds.py).
@@ -68,27 +67,11 @@ class Setup:
 def per_pixel_errors(s: Setup, remaining: dict) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel luminance error bound of each remaining cluster (k,) and its per-channel
     error bound (k, 3), from the twins: max(L̂, U − L̂) with U = M_ub·G_ub·I."""
-    p, t, node = remaining["point"], remaining["tree"], remaining["node"]
-    kind = np.array([s.trees[k].kind for k in t], np.uint8)
-    field = {name: np.stack([getattr(s.trees[k], name)[n] for k, n in zip(t, node)]) if len(t) else None
-             for name in ("box_min", "box_max", "cone_axis", "cone_cos", "intensity", "rep")}
-    x, n, wo, mat = s.points.position[p], s.points.normal[p], s.points.wo[p], s.points.material[p]
-    m = s.materials
-    g_ub = bounds.geometric_bound(kind, field["box_min"], field["box_max"], field["cone_axis"], field["cone_cos"],
-                                  x, 0.0)
-    m_ub = bounds.material_bound(m["diffuse"][mat], m["specular"][mat], m["exponent"][mat], n, wo, kind,
-                                 field["box_min"], field["box_max"], x, tolerances.MIN_COS_VIEW)
-    intensity = field["intensity"].astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        upper = np.where((m_ub == 0) | (intensity == 0), 0.0, m_ub * g_ub[:, None] * intensity)
-    # The estimate: the representative's exact M·G (NumPy twin) times its visibility and I.
-    rep = field["rep"]
-    estimate = np.zeros((len(p), 3))
-    for point in np.unique(p):  # one twin call per pixel, over the reps of its clusters
-        here = np.flatnonzero(p == point)
-        light = VPLSet(s.vpls.kind[rep[here]], s.vpls.position[rep[here]], s.vpls.normal[rep[here]],
-                       np.ones((len(here), 3), np.float32))
-        estimate[here] = unoccluded_contributions(s.points.subset([point]), m, light)[0]
+    from oracle import twin_terms
+
+    p = remaining["point"]
+    upper, estimate = twin_terms(s.points, s.materials, s.vpls, s.trees, p, remaining["tree"], remaining["node"])
+    rep = np.array([s.trees[k].rep[j] for k, j in zip(remaining["tree"], remaining["node"])], np.int64)
     # Visibility of each representative: the shadow ray the renderer traces (offset
     # origin, stopping ray_offset short of a positional VPL), all in one batch.
     offset = np.float32(s.scene.ray_offset)
@@ -100,7 +83,6 @@ def per_pixel_errors(s: Setup, remaining: dict) -> tuple[np.ndarray, np.ndarray]
     far = np.where(directional, np.inf, np.maximum(0.0, length - offset))
     occluded = s.tracer.occluded(origin, d / np.maximum(length, 1e-30)[:, None], far)
     estimate[occluded] = 0.0
-    estimate *= intensity
     y_est, y_up = color.luminance(estimate), color.luminance(upper)
     return np.maximum(y_est, y_up - y_est), np.maximum(estimate, upper - estimate)
 

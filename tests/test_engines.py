@@ -456,26 +456,11 @@ TWIN_SLACK = 1e-3
 def _own_cluster_errors(points: GatherPoints, materials, vpls, trees, remaining):
     """(point, max(L̂, Y(U) − L̂)) of each cluster left on a cut under the point's own bound,
     from the NumPy twins of the bounds and the shading (every ray unoccluded)."""
+    from oracle import twin_terms
+
     own = ~remaining["from_block"]
-    p, t, node = remaining["point"][own], remaining["tree"][own], remaining["node"][own]
-    field = {name: np.stack([getattr(trees[i], name)[j] for i, j in zip(t, node)])
-             for name in ("box_min", "box_max", "cone_axis", "cone_cos", "intensity", "rep")}
-    kind = np.array([trees[i].kind for i in t], np.uint8)
-    x, mat = points.position[p], points.material[p]
-    g = bounds.geometric_bound(kind, field["box_min"], field["box_max"], field["cone_axis"], field["cone_cos"], x, 0.0)
-    m = bounds.material_bound(materials["diffuse"][mat], materials["specular"][mat], materials["exponent"][mat],
-                              points.normal[p], points.wo[p], kind, field["box_min"], field["box_max"], x,
-                              tolerances.MIN_COS_VIEW)
-    intensity = field["intensity"].astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        upper = np.where((m == 0) | (intensity == 0), 0.0, m * g[:, None] * intensity)
-    estimate = np.zeros((len(p), 3))
-    for q in np.unique(p):  # each cluster's representative's M·G at the point
-        here = np.flatnonzero(p == q)
-        rep = field["rep"][here]
-        light = VPLSet(vpls.kind[rep], vpls.position[rep], vpls.normal[rep], np.ones((len(here), 3), np.float32))
-        estimate[here] = unoccluded_contributions(points.subset([q]), materials, light)[0]
-    estimate *= intensity
+    p = remaining["point"][own]
+    upper, estimate = twin_terms(points, materials, vpls, trees, p, remaining["tree"][own], remaining["node"][own])
     y_est, y_up = color.luminance(estimate), color.luminance(upper)
     return p, np.maximum(y_est, y_up - y_est)
 

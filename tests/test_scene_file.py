@@ -16,7 +16,6 @@ from coherent_lightcuts import scene as scene_module
 from coherent_lightcuts.errors import SceneError
 from coherent_lightcuts.scene import load_scene
 from pipe_reads import load_beside
-from scene_text import load_toml
 
 # ----------------------------------------------------------------------------- a good scene
 CAMERA = """[camera]
@@ -1083,34 +1082,11 @@ def test_an_integer_python_will_not_convert_is_a_scene_error_naming_the_file(tmp
         load_scene(path)
 
 
-DEFAULTS_SCENE = """
-[camera]
-position = [0, 0, 4]
-look_at = [0, 0, 0]
-up = [0, 1, 0]
-width = 8
-height = 8
-[materials.m]
-diffuse = [0.5, 0.5, 0.5]
-[[meshes]]
-shape = "quad"
-corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
-material = "m"
-[[lights]]
-type = "area"
-shape = "quad"
-corners = [[-0.1, -0.1, 2], [-0.1, 0.1, 2], [0.1, 0.1, 2], [0.1, -0.1, 2]]
-radiance = 1.0
-[[lights]]
-type = "envmap"
-radiance = 0.5
-"""
-
-
 def test_scene_file_defaults(tmp_path):
     """The documented defaults of keys a scene file leaves out (review 22b): an area light's
     1000 VPLs, a 40° field of view, the pbrt layout of an environment map."""
-    scene = load_toml(tmp_path, DEFAULTS_SCENE)
+    lights = AREA_LIGHT.replace("vpls = 16\n", "") + '[[lights]]\ntype = "envmap"\nradiance = 0.5\n'
+    scene = load(tmp_path, scene_text(lights=lights))
     assert scene.area_lights[0].vpls == 1000
     assert scene.camera.fov_deg == 40.0
     assert scene.envmaps[0].layout == "pbrt"
